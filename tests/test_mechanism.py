@@ -241,7 +241,7 @@ def test_functions_batch_under_vmap_and_differentiate_in_parameters():
     ("rod_diameter", 0.05, r"rod_diameter = 0.05.* < bore_diameter"),
     ("supply_pressure", 5e4, r"supply_pressure = 50000.* > tank_pressure"),
     ("platform_inertia", jnp.array([1.0, 1.0, 5.0]), r"platform_inertia .* triangle inequality"),
-    ("rod_inertia_axial", 1.0, r"rod_inertia_axial = 1.* triangle inequality"),
+    ("rod_inertia_axial", 1.0, r"rod_inertia_axial = 1.*triangle inequality"),
     ("stroke", 3.0, r"stroke = 3.* < 2 \* home leg length"),
     ("viscous_friction", float("nan"), r"viscous_friction = nan .* finite"),
 ])

@@ -9,3 +9,12 @@ from .dynamics import (body_jacobians, mass_matrix, bias_forces, generalized_act
                        forward_dynamics, kinetic_energy, potential_energy)
 
 __version__ = "0.1.0"
+from .plant import PlantConfig, PlantState, initial_state, plant_rhs
+from .references import (Reference, paper_motion, sine_motion, chirp_motion, smoothed_step,
+                         sea_state_motion, leg_reference, check_reference)
+from .sensors import SensorConfig
+from .rollout import RolloutConfig, Trajectory, reference_samples, rollout
+from .simulation import simulate, control_times
+from .metrics import (comprehensive_error, command_speed, attitude_error, error_summary,
+                      error_report, binned_error_vs_speed, smooth_comprehensive_error)
+from . import control, hydraulics

@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 
 from .kinematics import leg_geometry, leg_jacobian, rotation_matrix
+from .linalg import dot3, matmul, matvec, small_sum, solve3, vecmat
 from .params import Params
 
 __all__ = [
@@ -82,18 +83,18 @@ def body_jacobians(q, p: Params) -> BodyJacobians:
     rot = rotation_matrix(q)
     g = leg_geometry(q, p)
     s, l = g.direction, g.length[:, None, None]
-    com_arm = rot @ p.platform_com
+    com_arm = matvec(rot, p.platform_com)
     v_arm = -_skew(g.upper_arm)                                  # v_A = v_arm @ omega
     ss = s[:, :, None] * s[:, None, :]
     perp = jnp.eye(3, dtype=s.dtype) - ss
-    sdot = perp @ v_arm / l                                      # sdot = sdot_map @ omega
+    sdot = matmul(perp, v_arm) / l                                     # sdot = sdot_map @ omega
     return BodyJacobians(
         platform_com_arm=com_arm,
         platform_com=-_skew(com_arm),
-        platform_inertia=(rot * p.platform_inertia) @ rot.T,
+        platform_inertia=matmul(rot * p.platform_inertia, rot.T),
         barrel_com=p.barrel_com_offset * sdot,
-        rod_com=ss @ v_arm + (l - p.rod_com_offset) * sdot,
-        leg_angular=_skew(s) @ sdot,
+        rod_com=matmul(ss, v_arm) + (l - p.rod_com_offset) * sdot,
+        leg_angular=matmul(_skew(s), sdot),
         leg_jacobian=jnp.cross(g.upper_arm, s),
         geometry=g,
     )
@@ -102,6 +103,16 @@ def body_jacobians(q, p: Params) -> BodyJacobians:
 def mapping_matrix(q, p: Params):
     """M(q) = J(q)^T, (3, 3): generalised force of the actuator forces is M Q (Eq. 8, A4)."""
     return leg_jacobian(q, p).T
+
+
+def _leg_gram(a):
+    """sum over legs l and rows k of a[l, k, i] a[l, k, j]: (3, 3, 3) -> (3, 3)."""
+    return small_sum(a[..., :, None] * a[..., None, :], (0, 1))
+
+
+def _leg_transpose_apply(a, v):
+    """sum over legs l and rows k of a[l, k, i] v[l, k]: (3, 3, 3), (3, 3) -> (3,)."""
+    return small_sum(a * v[..., None], (0, 1))
 
 
 def _leg_transverse_inertia(p: Params):
@@ -114,10 +125,10 @@ def mass_matrix(q, p: Params, bodies: BodyJacobians | None = None):
     H = m_p V_c^T V_c + I_p + sum_i (m_b V_b^T V_b + m_r V_r^T V_r + I_t Omega_L^T Omega_L).
     """
     b = body_jacobians(q, p) if bodies is None else bodies
-    h = p.platform_mass * b.platform_com.T @ b.platform_com + b.platform_inertia
-    h = h + p.barrel_mass * jnp.einsum("lki,lkj->ij", b.barrel_com, b.barrel_com)
-    h = h + p.rod_mass * jnp.einsum("lki,lkj->ij", b.rod_com, b.rod_com)
-    h = h + _leg_transverse_inertia(p) * jnp.einsum("lki,lkj->ij", b.leg_angular, b.leg_angular)
+    h = p.platform_mass * matmul(b.platform_com.T, b.platform_com) + b.platform_inertia
+    h = h + p.barrel_mass * _leg_gram(b.barrel_com)
+    h = h + p.rod_mass * _leg_gram(b.rod_com)
+    h = h + _leg_transverse_inertia(p) * _leg_gram(b.leg_angular)
     return h
 
 
@@ -128,22 +139,22 @@ def bias_forces(q, omega, p: Params, bodies: BodyJacobians | None = None):
     s, l = g.direction, g.length
     # platform: a_c = w x (w x r_c); Euler term w x (I w)
     acc_com = jnp.cross(omega, jnp.cross(omega, b.platform_com_arm))
-    c = p.platform_mass * b.platform_com.T @ acc_com
-    c = c + jnp.cross(omega, b.platform_inertia @ omega)
+    c = p.platform_mass * vecmat(acc_com, b.platform_com)
+    c = c + jnp.cross(omega, matvec(b.platform_inertia, omega))
     # legs (velocity-product part of A10)
     v_a = jnp.cross(omega, g.upper_arm)
     a_a = jnp.cross(omega, v_a)
-    ldot = jnp.sum(s * v_a, -1)
+    ldot = dot3(s, v_a)
     sdot = (v_a - ldot[:, None] * s) / l[:, None]
-    lddot = jnp.sum(s * a_a, -1) + l * jnp.sum(sdot**2, -1)
+    lddot = dot3(s, a_a) + l * dot3(sdot, sdot)
     sddot = (a_a - lddot[:, None] * s - 2 * ldot[:, None] * sdot) / l[:, None]
     acc_barrel = p.barrel_com_offset * sddot
     acc_rod = lddot[:, None] * s + 2 * ldot[:, None] * sdot + (l - p.rod_com_offset)[:, None] * sddot
     alpha_leg = jnp.cross(s, sddot)
-    c = c + p.barrel_mass * jnp.einsum("lki,lk->i", b.barrel_com, acc_barrel)
-    c = c + p.rod_mass * jnp.einsum("lki,lk->i", b.rod_com, acc_rod)
+    c = c + p.barrel_mass * _leg_transpose_apply(b.barrel_com, acc_barrel)
+    c = c + p.rod_mass * _leg_transpose_apply(b.rod_com, acc_rod)
     # omega_L x (I omega_L) = 0 for an axisymmetric leg that does not spin
-    c = c + _leg_transverse_inertia(p) * jnp.einsum("lki,lk->i", b.leg_angular, alpha_leg)
+    c = c + _leg_transverse_inertia(p) * _leg_transpose_apply(b.leg_angular, alpha_leg)
     return c
 
 
@@ -166,16 +177,16 @@ def generalized_active_force(q, p: Params, wrench=None, bodies: BodyJacobians | 
     if wrench is not None:
         force = force + wrench[0]
         torque = torque + wrench[1]
-    t = b.platform_com.T @ force + torque
-    t = t + p.barrel_mass * jnp.einsum("lki,k->i", b.barrel_com, grav)
-    t = t + p.rod_mass * jnp.einsum("lki,k->i", b.rod_com, grav)
+    t = vecmat(force, b.platform_com) + torque
+    t = t + p.barrel_mass * _leg_transpose_apply(b.barrel_com, jnp.broadcast_to(grav, (3, 3)))
+    t = t + p.rod_mass * _leg_transpose_apply(b.rod_com, jnp.broadcast_to(grav, (3, 3)))
     return t
 
 
 def generalized_inertia_force(q, omega, omegadot, p: Params, bodies: BodyJacobians | None = None):
     """F*(q, omega, omegadot) = -(H omegadot + c), (3,) N m (A6-A8)."""
     b = body_jacobians(q, p) if bodies is None else bodies
-    return -(mass_matrix(q, p, b) @ omegadot + bias_forces(q, omega, p, b))
+    return -(matvec(mass_matrix(q, p, b), omegadot) + bias_forces(q, omega, p, b))
 
 
 def inverse_dynamics(q, omega, omegadot, p: Params, wrench=None):
@@ -190,28 +201,28 @@ def inverse_dynamics(q, omega, omegadot, p: Params, wrench=None):
     b = body_jacobians(q, p)
     rhs = generalized_active_force(q, p, wrench, b) + generalized_inertia_force(q, omega, omegadot,
                                                                                 p, b)
-    return -jnp.linalg.solve(b.leg_jacobian.T, rhs)
+    return -solve3(b.leg_jacobian.T, rhs)
 
 
 def forward_dynamics(q, omega, actuator_forces, p: Params, wrench=None):
     """Angular acceleration omegadot (3,) rad/s^2 from actuator forces Q (3,) N (Eq. 8 solved):
     H omegadot = J^T Q + T - c."""
     b = body_jacobians(q, p)
-    rhs = (b.leg_jacobian.T @ actuator_forces + generalized_active_force(q, p, wrench, b)
+    rhs = (vecmat(actuator_forces, b.leg_jacobian) + generalized_active_force(q, p, wrench, b)
            - bias_forces(q, omega, p, b))
-    return jnp.linalg.solve(mass_matrix(q, p, b), rhs)
+    return solve3(mass_matrix(q, p, b), rhs)
 
 
 def kinetic_energy(q, omega, p: Params):
     """Kinetic energy of all seven bodies, J: (1/2) omega^T H(q) omega."""
-    return 0.5 * omega @ mass_matrix(q, p) @ omega
+    return 0.5 * jnp.sum(omega * matvec(mass_matrix(q, p), omega))
 
 
 def potential_energy(q, p: Params):
     """Gravitational potential of all seven bodies relative to z = 0, J (no external load)."""
     g = leg_geometry(q, p)
     rot = rotation_matrix(q)
-    z_platform = p.joint_height + (rot @ p.platform_com)[2]
+    z_platform = p.joint_height + matvec(rot, p.platform_com)[2]
     # the lower joints B_i lie in the plane z = 0
     z_barrel = p.barrel_com_offset * g.direction[:, 2]
     z_rod = (g.length - p.rod_com_offset) * g.direction[:, 2]

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .linalg import dot3, matmul, matvec, solve3
 from .params import Params, home_attitude, lower_joints, upper_joints_platform
 
 __all__ = [
@@ -52,7 +53,7 @@ def rotation_matrix(q):
     """R(q) = Ry(q2) Rx(q1) Rz(q3), (3,) rad -> (3, 3); maps {A} components to {N} (SPEC 1, Eq. 3
     transposed: the paper prints R^T in a row-vector convention)."""
     q = jnp.asarray(q)
-    return _ry(q[1]) @ _rx(q[0]) @ _rz(q[2])
+    return matmul(matmul(_ry(q[1]), _rx(q[0])), _rz(q[2]))
 
 
 def angular_velocity_map(q):
@@ -71,7 +72,7 @@ def angular_velocity_map(q):
 
 def attitude_rate(q, omega):
     """qdot = W(q)^{-1} omega, (3,), (3,) -> (3,) rad/s."""
-    return jnp.linalg.solve(angular_velocity_map(q), omega)
+    return solve3(angular_velocity_map(q), omega)
 
 
 class LegGeometry(NamedTuple):
@@ -92,11 +93,11 @@ class LegGeometry(NamedTuple):
 def leg_geometry(q, p: Params) -> LegGeometry:
     """Upper arms R a_i, leg vectors, lengths and unit vectors at q (SPEC 1, Eq. 5-6)."""
     rot = rotation_matrix(q)
-    upper_arm = upper_joints_platform(p) @ rot.T
+    upper_arm = matvec(rot, upper_joints_platform(p))
     centre = jnp.stack([jnp.zeros_like(p.joint_height), jnp.zeros_like(p.joint_height),
                         p.joint_height])
     leg_vector = centre + upper_arm - lower_joints(p)
-    length = jnp.sqrt(jnp.sum(leg_vector**2, axis=-1))
+    length = jnp.sqrt(dot3(leg_vector, leg_vector))
     return LegGeometry(upper_arm, leg_vector, length, leg_vector / length[:, None])
 
 
@@ -146,16 +147,16 @@ def forward_kinematics(lengths, p: Params, q_guess=None, iterations: int = 8):
         return leg_lengths(q, p) - lengths
 
     def jac(q):
-        return leg_jacobian(q, p) @ angular_velocity_map(q)
+        return matmul(leg_jacobian(q, p), angular_velocity_map(q))
 
     def solve(f, q_init):
         def body(_, q):
-            return q - jnp.linalg.solve(jac(q), f(q))
+            return q - solve3(jac(q), f(q))
         return jax.lax.fori_loop(0, iterations, body, q_init)
 
     def tangent_solve(g, y):
         # g is the linearisation of the residual at the solution: a (3,)->(3,) linear map.
-        return jnp.linalg.solve(jax.jacfwd(g)(y), y)
+        return solve3(jax.jacfwd(g)(y), y)
 
     return jax.lax.custom_root(residual, q0, solve, tangent_solve)
 

@@ -1,0 +1,163 @@
+"""The full plant and the rollout engine (issue: plant and rollout)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ups3s_jax as ups
+from ups3s_jax import hydraulics as hyd
+from ups3s_jax.control import Controller, PIDGains, get_controller
+from ups3s_jax.plant import PlantConfig, initial_state, plant_rhs
+from ups3s_jax.references import paper_motion, sine_motion
+from ups3s_jax.rollout import RolloutConfig
+from ups3s_jax.sensors import SensorConfig
+from ups3s_jax.simulation import compiled_rollout, control_times, simulate
+from ups3s_jax.validation import open_loop_fixed_step, open_loop_radau, open_loop_test_input
+
+P = ups.default_params(jnp.float64)
+IDEAL = SensorConfig.ideal()
+
+
+def test_initial_state_is_static_equilibrium_at_any_attitude():
+    # solved, not guessed: every rate vanishes with the valve held at the solved spool position
+    for q0 in ([0.0, 0.0, np.pi / 6], [0.12, -0.08, np.pi / 6 + 0.05], [-0.15, 0.1, 0.45]):
+        state = initial_state(jnp.asarray(q0), P)
+        rates = plant_rhs(state, state.spool_position, P)
+        assert float(jnp.max(jnp.abs(rates.omega))) < 1e-9          # rad/s^2
+        # pressure rates relative to their scale E'/V * (valve flow ~ 1e-6 m^3/s) ~ 1e7 Pa/s
+        assert float(jnp.max(jnp.abs(rates.pressure_a))) < 1e-3
+        assert float(jnp.max(jnp.abs(rates.pressure_b))) < 1e-3
+        assert float(jnp.max(jnp.abs(rates.spool_velocity))) < 1e-9
+        assert bool(jnp.all(state.pressure_a > P.tank_pressure))
+        assert bool(jnp.all(state.pressure_a < P.supply_pressure))
+
+
+def test_valve_input_outside_range_is_saturated():
+    state = initial_state(ups.home_attitude(P), P)
+    over = plant_rhs(state, jnp.array([2.0, -5.0, 1.0]), P)
+    at = plant_rhs(state, jnp.array([1.0, -1.0, 1.0]), P)
+    np.testing.assert_array_equal(over.spool_velocity, at.spool_velocity)
+
+
+def test_fixed_step_agrees_with_stiff_radau_reference():
+    # Open-loop valve sequence crossing zero opening, 60 ms; Radau at rtol 1e-9 restarted at every
+    # sample. RK4 at the rollout's step has a local error ~ (lambda h)^5 for the fastest modes
+    # (spool 377 rad/s, hydraulic ~300 rad/s): far below 1e-8 rad over this horizon.
+    n = 60
+    state0 = initial_state(ups.home_attitude(P), P)
+    u = open_loop_test_input(jnp.arange(n) * 1e-3, state0.spool_position, amplitude=0.2)
+    fixed = jax.jit(open_loop_fixed_step, static_argnames=("substeps", "config"))(
+        P, state0, u, substeps=RolloutConfig().substeps)
+    stiff = open_loop_radau(P, state0, u)
+    assert float(jnp.max(jnp.abs(fixed.q - stiff.q))) < 1e-8
+    # pressures: 10 MPa scale; 1 Pa is 1e-7 relative
+    assert float(jnp.max(jnp.abs(fixed.pressure_a - stiff.pressure_a))) < 1.0
+    assert float(jnp.max(jnp.abs(fixed.pressure_b - stiff.pressure_b))) < 1.0
+    assert float(jnp.max(jnp.abs(fixed.q[-1] - fixed.q[0]))) > 1e-4   # it did move
+
+
+def _short_pid(p, duration=0.3, config=RolloutConfig(), gains=None):
+    return simulate(p, "pid", gains=gains, duration=duration, sensors=IDEAL, config=config)
+
+
+def test_full_and_reduced_models_agree_and_differ_more_at_low_bulk_modulus():
+    # Singular perturbation: the pressure dynamics are fast when E'/V is large, so the reduced
+    # model (Eq. 16-18) approaches the full one as E' grows. Paper motion, PID, 1 s. The reduced
+    # model is the stiffer one for RK4 (its force-velocity slope ~ A1^2 x2 / (K_Q x_v)^2 grows
+    # as the valve closes), so it gets 16 substeps; measured: at 4 its own step error (~3e-3
+    # rad in yaw) would hide the model difference at high E'.
+    reduced = RolloutConfig(substeps=16, plant=PlantConfig(model="reduced"))
+    diffs = []
+    for modulus in (2e8, 7e8, 1.4e9):
+        p = P.replace(bulk_modulus=jnp.asarray(modulus))
+        full = _short_pid(p, 1.0)
+        red = _short_pid(p, 1.0, reduced)
+        assert not bool(full.diverged) and not bool(red.diverged)
+        diffs.append(float(jnp.max(jnp.abs(full.q - red.q))))
+    assert diffs[0] > diffs[1] > diffs[2]
+    # and agree at the nominal modulus to a small fraction of the 0.15 rad motion (measured 8e-4)
+    assert diffs[1] < 2e-3
+
+
+def _open_loop_loss(p, inputs, state0):
+    traj = open_loop_fixed_step(p, state0, inputs, substeps=2)
+    roll_pitch = traj.q[:, :2] - state0.q[:2]
+    return jnp.sum(roll_pitch**2) * 1e4 + jnp.mean(traj.pressure_a) * 1e-7
+
+
+def test_rollout_gradients_finite_for_every_leaf_and_match_finite_differences():
+    # 30 ms open loop with the valve input crossing zero (and the pressure drops near zero in the
+    # lap region). Every leaf's gradient must be finite; jax.grad must agree with central finite
+    # differences (relative step 1e-5: truncation ~1e-10, round-off ~1e-16/1e-5 relative).
+    n = 30
+    state0 = initial_state(ups.home_attitude(P), P)
+    u = open_loop_test_input(jnp.arange(n) * 1e-3, state0.spool_position, amplitude=0.3)
+    loss = jax.jit(_open_loop_loss)
+    grad_p, grad_u = jax.jit(jax.grad(_open_loop_loss, argnums=(0, 1)))(P, u, state0)
+    for name, g in zip(P.__dataclass_fields__, jax.tree.leaves(grad_p)):
+        assert bool(jnp.all(jnp.isfinite(g))), name
+    assert bool(jnp.all(jnp.isfinite(grad_u)))
+    for name in ("bulk_modulus", "platform_mass", "valve_flow_gain", "viscous_friction",
+                 "supply_pressure"):
+        value = getattr(P, name)
+        h = 1e-5 * value
+        fd = (loss(P.replace(**{name: value + h}), u, state0)
+              - loss(P.replace(**{name: value - h}), u, state0)) / (2 * h)
+        np.testing.assert_allclose(getattr(grad_p, name), fd, rtol=1e-5, err_msg=name)
+    for k, i in ((3, 0), (15, 1), (25, 2)):
+        e = jnp.zeros_like(u).at[k, i].set(1e-6)
+        fd = (loss(P, u + e, state0) - loss(P, u - e, state0)) / 2e-6
+        np.testing.assert_allclose(grad_u[k, i], fd, rtol=1e-5)
+
+
+def test_simulate_pid_paper_motion_returns_full_trajectory():
+    traj = _short_pid(P, 0.5)
+    n = 500
+    assert traj.t.shape == (n,) and traj.q.shape == (n, 3)
+    for field in ("omega", "q_ref", "leg_lengths", "displacement", "displacement_ref",
+                  "pressure_a", "pressure_b", "valve_input", "actuator_force", "spool_position"):
+        assert getattr(traj, field).shape == (n, 3), field
+    assert not bool(traj.diverged) and float(traj.first_bad_time) == np.inf
+    np.testing.assert_allclose(traj.q[0], paper_motion(traj.t[:1]).q[0], atol=1e-12)
+    # the plant starts at rest while the reference moves at full speed; within 0.5 s the PID has
+    # caught up to well under the motion's 0.15 rad amplitude
+    err = jnp.abs(traj.q[-100:, :2] - traj.q_ref[-100:, :2])
+    assert float(jnp.max(err)) < 0.01
+    # a second call with the same shapes reuses the compiled rollout
+    size = compiled_rollout._cache_size()
+    _short_pid(P.replace(bulk_modulus=jnp.asarray(9e8)), 0.5)
+    assert compiled_rollout._cache_size() == size
+
+
+def test_reference_leaving_the_stroke_is_rejected_before_simulation():
+    t = control_times(2.0)
+    big = sine_motion(t, amplitude=(0.9, 0.0, 0.0), frequency_hz=(0.5, 0.5, 0.5))
+    with pytest.raises(ValueError, match=r"leg \d out of its stroke at t = .* s"):
+        simulate(P, "pid", reference=big)
+
+
+def _nan_after(controller: Controller, t_bad: float) -> Controller:
+    def step(state, measurement, ref, gains):
+        state, u = controller.step(state, measurement, ref, gains)
+        return state, jnp.where(measurement.t >= t_bad, jnp.nan, u)
+    return controller._replace(name="nan-after", step=step)
+
+
+def test_non_finite_state_marks_trajectory_diverged_with_first_bad_time():
+    faulty = _nan_after(get_controller("pid"), 0.05)
+    traj = simulate(P, faulty, duration=0.1, sensors=IDEAL)
+    assert bool(traj.diverged)
+    # u_k at t_k = 0.050 is NaN; the state first turns NaN at the next sample
+    np.testing.assert_allclose(float(traj.first_bad_time), 0.051, atol=1e-9)
+
+
+def test_invalid_parameters_are_rejected_by_simulate():
+    with pytest.raises(ValueError, match="bulk_modulus"):
+        simulate(P.replace(bulk_modulus=jnp.asarray(-1.0)), "pid", duration=0.01)
+    with pytest.raises(ValueError, match="duration"):
+        simulate(P, "pid", duration=-1.0)
+    with pytest.raises(ValueError, match="model"):
+        simulate(P, "pid", duration=0.01, config=RolloutConfig(plant=PlantConfig(model="stiff")))
+    with pytest.raises(ValueError, match="controller"):
+        simulate(P, "lqr", duration=0.01)

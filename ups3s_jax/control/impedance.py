@@ -1,0 +1,480 @@
+"""Joint-space and compound (joint + task-space) impedance control (paper Eq. 36-51, SPEC 4).
+
+Inner loop: joint-space impedance, per actuator i
+-------------------------------------------------
+    e      = r - x1                       (displacement error, m; x1 measured)
+    F_v    = F_s(e) + K2 (rdot - x2_est)  (desired force, N; Eq. 36 / 41)
+             F_s = K1 e (spring="linear", Eq. 36) or F_m tanh(k e) (spring="tanh", Eq. 41)
+    F      = F_v + dQ_i                   (dQ_i: extra force from the outer loop, 0 joint-only)
+    D+     = A1 Ps - F - F_Lmax,   D- = A2 Ps + F - F_Lmax                       (Eq. 51)
+    u+     = v sqrt(K_A / D+),     u- = -v sqrt(K_A / D-)
+    w      = (1 + tanh(k (e + h_v))) / 2                                        (Eq. 50)
+    u      = sat(w u+ + (1 - w) u-)                                             (Eq. 43)
+
+with the SPEC errata: K_A = A1^3 / K_Q^2 + A2^3 / K_Q^2 (Eq. 38; K_Q the valve flow gain of one
+land) and the second weight (1 - w) (the paper's (tanh - 1)/2 drives the valve the wrong way on
+retraction). x2_est is the filtered derivative of the measured displacement
+(:func:`ups3s_jax.sensors.derivative_filter_step`, cut-off ``velocity_cutoff_hz``).
+
+What the law is (useful for tuning): F_D = A1 Ps - K_A x2^2 / u^2 (Eq. 37) inverted for u at the
+"command speed" v gives u+ = v sqrt(K_A / (A1 Ps - F_D)), i.e. the opening that moves the piston at
+speed v while it pushes with F_D. So u+ and u- are velocity commands of size ~v, the tanh blend
+picks the direction from the sign of the error (a smoothed relay of width ~1/k), and F_v only
+modulates their size (du/dF ~ 1e-5 per N at home). The small-signal position gain is therefore
+dominated by k: du/de ~ k (u+ - u-) / 2 ~ 0.28 k (1/m) at v = 0.1 m/s, plus the spring's
+~1.5e-5 K1. Because A1 != A2, u+ != |u-| at zero error, so the law has a small built-in bias that
+h_v (shifting the blend) can cancel.
+
+Smoothing (gradients pass through every step; all choices are factory arguments):
+- v = min(v_max, max(|rdot|, v_min)): |rdot| -> sqrt(rdot^2 + s_v^2), then
+  smooth max(a, b) = b + s_v softplus((a - b)/s_v) (>= max, excess <= s_v ln 2) and
+  smooth min(a, b) = a - s_v softplus((a - b)/s_v) (<= min), width s_v = ``speed_smoothing``
+  (default 2e-3 m/s, well below v_min = 0.1 m/s). Note: the paper motion asks for at most
+  ~0.075 m/s of leg speed, so with v_min = 0.1 m/s the speed-dependent part of the law is idle (v is
+  constant ~ v_min) at the paper's values (SPEC 4).
+- Eq. 42 (denominators > 0): D -> D_min + D_min softplus((D - D_min)/D_min), a smooth max with the
+  floor D_min = ``denominator_floor`` * A Ps (default 5 %, per side: 635 N for A1 Ps = 12.7 kN),
+  so D_safe > D_min > 0 always; it equals D to 1e-4 D_min once D > 0.5 A Ps.
+- Eq. 43 (|u| <= S_m = 1): u -> u - s softplus((u - 1)/s) + s softplus((-u - 1)/s), s =
+  ``saturation_smoothing`` (default 0.02): identity to < 1e-12 for |u| < 0.5, strictly inside
+  (-1, 1) mathematically; a final hard clip to [-1, 1] only removes floating-point round-off.
+
+Outer loop: task-space impedance (Eq. 49), compound controller only
+------------------------------------------------------------------
+    l_meas = x1_meas + L_min (nominal L_min)
+    q_est  = forward kinematics of l_meas: Newton (``kinematics.forward_kinematics``, nominal
+             geometry) warm-started from the previous estimate kept in ctrl_state
+             (``fk_iterations`` steps, default 3: from a 1 ms old guess Newton is at machine
+             precision after 2), or the MLP of :mod:`.attitude_estimation` (estimator="mlp")
+    qdot_est = filtered derivative of q_est (same first-order filter and cut-off as x2_est; the
+             alternative J^-1 x2_est has the same small-signal noise, so the simpler one was taken)
+    e      = q_est - q_ref       roll/pitch/yaw *difference* (not a rotation vector)
+    edot   = qdot_est - qdot_ref
+    dQ     = -J(q_est)^{-T} (K e + C edot),   K, C diagonal (3,) gains, J = ``leg_jacobian``.
+J maps omega to leg rates, so J^T dQ is a torque in {N} components; K e is read as such a torque.
+The roll/pitch/yaw difference and omega components in {N} agree to first order near home
+(W(q) = I at zero roll and pitch; |W - I| ~ 0.25 at the extreme of the paper motion), so the
+generalised force opposes the error: e . (J^T dQ) = -e . K e < 0 for edot = 0.
+dQ enters the inner law as the extra load dQ_i (so the actuators are asked for F_v + dQ).
+Joint-only impedance is the same law with dQ = 0 (and equals compound with K = C = 0 exactly).
+
+Nominal model
+-------------
+The controller knows only nominal values fixed when it is built, from ``nominal`` (a Params,
+default ``default_params()``): Ps, A1, A2, K_A, L_min and the geometry for FK and J. The true plant
+parameters of a sweep never reach it (``step`` has no params argument).
+
+Default gains and how they were found
+-------------------------------------
+See :data:`HAND_SET_NOTES` (filled in after hand tuning on the nominal plant; the numbers quoted
+there come from ``simulate(default_params(), ctrl, duration=10)`` with the prototype sensors).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import sensors
+from ..kinematics import forward_kinematics, leg_jacobian, min_leg_length
+from ..params import Params, default_params, home_attitude, piston_areas
+from .base import Controller, Measurement, ReferenceSample
+
+__all__ = [
+    "JointImpedanceGains",
+    "TanhJointImpedanceGains",
+    "CompoundImpedanceGains",
+    "TanhCompoundImpedanceGains",
+    "NominalModel",
+    "nominal_model",
+    "valve_coefficient",
+    "ImpedanceTerms",
+    "joint_impedance_terms",
+    "joint_impedance_law",
+    "task_space_force",
+    "JointImpedanceState",
+    "CompoundImpedanceState",
+    "make_joint_impedance",
+    "make_compound_impedance",
+    "validate_gains",
+    "default_joint_gains",
+    "default_compound_gains",
+    "HAND_SET_NOTES",
+]
+
+
+# ---------------------------------------------------------------------------------------------
+# gains
+
+
+class JointImpedanceGains(NamedTuple):
+    """Gains of the joint-space impedance with the linear spring (Eq. 36). Scalars apply to all
+    three actuators; (3,) arrays set each.
+
+    K1 N/m (> 0) spring stiffness; K2 N s/m (> 0) damping; k 1/m (> 0) tanh steepness of the
+    blend; h_v m (any sign) blend offset; F_Lmax N (>= 0) assumed maximum load;
+    v_min, v_max m/s (> 0) bounds of the command speed v.
+    """
+
+    K1: Any
+    K2: Any
+    k: Any
+    h_v: Any
+    F_Lmax: Any
+    v_min: Any
+    v_max: Any
+
+
+class TanhJointImpedanceGains(NamedTuple):
+    """As :class:`JointImpedanceGains` with the tanh-planned spring F_m tanh(k e) (Eq. 41):
+    F_m N (> 0) replaces K1."""
+
+    F_m: Any
+    K2: Any
+    k: Any
+    h_v: Any
+    F_Lmax: Any
+    v_min: Any
+    v_max: Any
+
+
+class CompoundImpedanceGains(NamedTuple):
+    """Inner gains as :class:`JointImpedanceGains` plus the outer task-space impedance (Eq. 49):
+    K (3,) N m/rad (>= 0) and C (3,) N m s/rad (>= 0), diagonal, per (roll, pitch, yaw)."""
+
+    K1: Any
+    K2: Any
+    k: Any
+    h_v: Any
+    F_Lmax: Any
+    v_min: Any
+    v_max: Any
+    K: Any
+    C: Any
+
+
+class TanhCompoundImpedanceGains(NamedTuple):
+    """:class:`CompoundImpedanceGains` with the tanh spring: F_m N (> 0) replaces K1."""
+
+    F_m: Any
+    K2: Any
+    k: Any
+    h_v: Any
+    F_Lmax: Any
+    v_min: Any
+    v_max: Any
+    K: Any
+    C: Any
+
+
+_POSITIVE = ("K1", "F_m", "K2", "k", "v_min", "v_max")
+_NON_NEGATIVE = ("F_Lmax", "K", "C")
+
+
+def validate_gains(g):
+    """Reject impossible gains (concrete values) with a ``ValueError`` naming field and value:
+    K1 / F_m, K2, k, v_min, v_max must be > 0; F_Lmax, K, C >= 0; all finite. Returns ``g``."""
+    for name, value in g._asdict().items():
+        a = np.asarray(value, dtype=float)
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"gain {name} = {a} is not allowed: must be finite")
+        if name in _POSITIVE and np.any(a <= 0):
+            raise ValueError(f"gain {name} = {a} is not allowed: must be > 0")
+        if name in _NON_NEGATIVE and np.any(a < 0):
+            raise ValueError(f"gain {name} = {a} is not allowed: must be >= 0")
+    return g
+
+
+# Hand-set defaults (see HAND_SET_NOTES for how they were found).
+_INNER_DEFAULTS = dict(K1=3.0e5, K2=3.0e3, k=300.0, h_v=0.0, F_Lmax=0.0, v_min=0.1, v_max=0.5)
+_TANH_SPRING_F_M = 1.0e3
+_OUTER_DEFAULTS = dict(K=(3.0e3, 3.0e3, 0.0), C=(30.0, 30.0, 0.0))
+
+HAND_SET_NOTES = """(to be filled in after hand tuning)"""
+
+
+def _as(x):
+    return jnp.asarray(x, dtype=jnp.result_type(float))
+
+
+def default_joint_gains(spring: str = "linear"):
+    """The hand-set inner-loop gains (linear or tanh spring)."""
+    d = {k: _as(v) for k, v in _INNER_DEFAULTS.items()}
+    if spring == "linear":
+        return JointImpedanceGains(**d)
+    d.pop("K1")
+    return TanhJointImpedanceGains(F_m=_as(_TANH_SPRING_F_M), **d)
+
+
+def default_compound_gains(spring: str = "linear"):
+    """The hand-set compound gains (inner gains + K, C)."""
+    inner = default_joint_gains(spring)._asdict()
+    outer = {k: _as(v) for k, v in _OUTER_DEFAULTS.items()}
+    cls = CompoundImpedanceGains if spring == "linear" else TanhCompoundImpedanceGains
+    return cls(**inner, **outer)
+
+
+# ---------------------------------------------------------------------------------------------
+# nominal model
+
+
+class NominalModel(NamedTuple):
+    """What the controller knows of the plant, fixed at build time (Python floats, SI):
+    A1, A2 m^2; Ps Pa; K_Q m^3/(s sqrt(Pa)); K_A N s^2/m^2 (Eq. 38 erratum); L_min m; and the
+    nominal Params (geometry for FK and J)."""
+
+    A1: float
+    A2: float
+    Ps: float
+    K_Q: float
+    K_A: float
+    L_min: float
+    params: Params
+
+
+def valve_coefficient(p: Params):
+    """K_A = A1^3 / K_Q^2 + A2^3 / K_Q^2, N s^2/m^2 (Eq. 38 with the SPEC erratum; both lands have
+    the same flow gain K_Q = ``valve_flow_gain``). About 7.67e4 with the defaults."""
+    a1, a2 = piston_areas(p)
+    return (a1**3 + a2**3) / p.valve_flow_gain**2
+
+
+def nominal_model(p: Params | None = None) -> NominalModel:
+    """Freeze the nominal values the controller may know (default: ``default_params()``)."""
+    p = default_params() if p is None else p
+    a1, a2 = (float(np.asarray(a)) for a in piston_areas(p))
+    return NominalModel(a1, a2, float(np.asarray(p.supply_pressure)),
+                        float(np.asarray(p.valve_flow_gain)),
+                        float(np.asarray(valve_coefficient(p))),
+                        float(np.asarray(min_leg_length(p))), p)
+
+
+def _cast_params(p: Params, dtype) -> Params:
+    return jax.tree.map(lambda a: jnp.asarray(a, dtype), p)
+
+
+# ---------------------------------------------------------------------------------------------
+# smooth helpers
+
+
+def _smax(a, b, s):
+    """Smooth max(a, b) >= max(a, b), excess <= s ln 2."""
+    return b + s * jax.nn.softplus((a - b) / s)
+
+
+def _smin(a, b, s):
+    """Smooth min(a, b) <= min(a, b), deficit <= s ln 2."""
+    return a - s * jax.nn.softplus((a - b) / s)
+
+
+def _soft_clip(u, limit, s):
+    """Smooth saturation to (-limit, limit): identity in the middle, width s at the knees."""
+    out = (u - s * jax.nn.softplus((u - limit) / s) + s * jax.nn.softplus((-u - limit) / s))
+    return jnp.clip(out, -limit, limit)   # value-only guard against round-off at |u| >> 1
+
+
+# ---------------------------------------------------------------------------------------------
+# the inner law
+
+
+class ImpedanceTerms(NamedTuple):
+    """Intermediate values of the inner law, (3,) each: F_v N, v m/s, w (blend weight),
+    D_plus, D_minus N (raw denominators of Eq. 51), D_plus_safe, D_minus_safe N (after the
+    smooth Eq. 42 floor), u_plus, u_minus, u_raw (before Eq. 43), u (valve input)."""
+
+    F_v: Any
+    v: Any
+    w: Any
+    D_plus: Any
+    D_minus: Any
+    D_plus_safe: Any
+    D_minus_safe: Any
+    u_plus: Any
+    u_minus: Any
+    u_raw: Any
+    u: Any
+
+
+def _spring_force(g, error):
+    if hasattr(g, "K1"):
+        return g.K1 * error
+    return g.F_m * jnp.tanh(g.k * error)
+
+
+def joint_impedance_terms(error, rdot, x2_est, dQ, g, nominal: NominalModel,
+                          speed_smoothing: float = 2e-3, denominator_floor: float = 0.05,
+                          saturation_smoothing: float = 0.02) -> ImpedanceTerms:
+    """The inner impedance law (module docstring), all terms.
+
+    Args:
+      error: (3,) m, r - x1 (measured x1); rdot (3,) m/s; x2_est (3,) m/s; dQ (3,) N extra load.
+      g: any of the four gains NamedTuples (K1 -> linear spring, F_m -> tanh spring; K, C unused).
+      nominal: :class:`NominalModel`.
+      speed_smoothing: m/s, width of the smooth |.|, max and min in v.
+      denominator_floor: fraction of A Ps below which the denominators are smoothly held (Eq. 42).
+      saturation_smoothing: width of the smooth valve saturation (Eq. 43), valve-input units.
+    """
+    error = jnp.asarray(error)
+    if not jnp.issubdtype(error.dtype, jnp.floating):
+        error = error.astype(jnp.result_type(float))
+    dtype = error.dtype
+    a1, a2, ps, k_a = (jnp.asarray(c, dtype) for c in (nominal.A1, nominal.A2, nominal.Ps,
+                                                         nominal.K_A))
+    s_v = jnp.asarray(speed_smoothing, dtype)
+    f_v = _spring_force(g, error) + g.K2 * (rdot - x2_est)
+    force = f_v + dQ
+    speed = jnp.sqrt(rdot**2 + s_v**2)
+    v = _smin(_smax(speed, g.v_min, s_v), g.v_max, s_v)
+    d_plus = a1 * ps - force - g.F_Lmax
+    d_minus = a2 * ps + force - g.F_Lmax
+    floor_p = denominator_floor * a1 * ps
+    floor_m = denominator_floor * a2 * ps
+    d_plus_safe = _smax(d_plus, floor_p, floor_p)
+    d_minus_safe = _smax(d_minus, floor_m, floor_m)
+    u_plus = v * jnp.sqrt(k_a / d_plus_safe)
+    u_minus = -v * jnp.sqrt(k_a / d_minus_safe)
+    w = 0.5 * (1.0 + jnp.tanh(g.k * (error + g.h_v)))
+    u_raw = w * u_plus + (1.0 - w) * u_minus
+    u = _soft_clip(u_raw, jnp.asarray(1.0, dtype), jnp.asarray(saturation_smoothing, dtype))
+    return ImpedanceTerms(f_v, v, w, d_plus, d_minus, d_plus_safe, d_minus_safe, u_plus, u_minus,
+                          u_raw, u)
+
+
+def joint_impedance_law(error, rdot, x2_est, dQ, g, nominal: NominalModel, **smoothing):
+    """The valve input u (3,) of the inner law; see :func:`joint_impedance_terms`."""
+    return joint_impedance_terms(error, rdot, x2_est, dQ, g, nominal, **smoothing).u
+
+
+def task_space_force(q_est, qdot_est, q_ref, qdot_ref, K, C, nominal_params: Params):
+    """Outer loop (Eq. 49): dQ = -J(q_est)^{-T} (K e + C edot), e = q_est - q_ref (roll, pitch,
+    yaw difference), edot = qdot_est - qdot_ref; K, C (3,) diagonal. Returns dQ (3,) N."""
+    e = q_est - q_ref
+    edot = qdot_est - qdot_ref
+    torque = K * e + C * edot
+    jac = leg_jacobian(q_est, nominal_params)
+    return -jnp.linalg.solve(jac.T, torque)
+
+
+# ---------------------------------------------------------------------------------------------
+# controllers
+
+
+class JointImpedanceState(NamedTuple):
+    derivative: Any        # derivative-filter state of the measured displacement
+
+
+class CompoundImpedanceState(NamedTuple):
+    derivative: Any        # derivative-filter state of the measured displacement
+    q_est: Any             # (3,) rad, last attitude estimate (warm start of Newton FK)
+    attitude_derivative: Any   # derivative-filter state of q_est
+
+
+def _check_spring(spring):
+    if spring not in ("linear", "tanh"):
+        raise ValueError(f"spring = {spring!r} is not allowed: must be 'linear' or 'tanh'")
+
+
+def make_joint_impedance(dt: float = 1e-3, nominal: Params | None = None,
+                         spring: str = "linear", velocity_cutoff_hz: float = 50.0,
+                         gains=None, speed_smoothing: float = 2e-3,
+                         denominator_floor: float = 0.05,
+                         saturation_smoothing: float = 0.02) -> Controller:
+    """Joint-space impedance control (inner loop only, dQ = 0), Eq. 36-43 and 50-51.
+
+    Args:
+      dt: s, control period.
+      nominal: the nominal Params the controller is built from (default ``default_params()``).
+      spring: "linear" (K1 e) or "tanh" (F_m tanh(k e)).
+      velocity_cutoff_hz: cut-off of the filtered derivative giving x2_est.
+      gains: default gains returned by ``default_gains()`` (hand-set if None).
+      speed_smoothing, denominator_floor, saturation_smoothing: see the module docstring.
+    Returns: Controller named "joint" (or "joint_tanh").
+    """
+    _check_spring(spring)
+    nom = nominal_model(nominal)
+    hand_set = validate_gains(gains if gains is not None else default_joint_gains(spring))
+    smoothing = dict(speed_smoothing=speed_smoothing, denominator_floor=denominator_floor,
+                     saturation_smoothing=saturation_smoothing)
+
+    def init(measurement: Measurement, ref: ReferenceSample, g):
+        return JointImpedanceState(sensors.derivative_filter_init(measurement.displacement))
+
+    def step(state: JointImpedanceState, measurement: Measurement, ref: ReferenceSample, g):
+        x1 = measurement.displacement
+        deriv, x2_est = sensors.derivative_filter_step(state.derivative, x1, dt,
+                                                       velocity_cutoff_hz)
+        u = joint_impedance_law(ref.displacement - x1, ref.velocity, x2_est,
+                                jnp.zeros_like(x1), g, nom, **smoothing)
+        return JointImpedanceState(deriv), u
+
+    name = "joint" if spring == "linear" else "joint_tanh"
+    return Controller(name, init, step, lambda: hand_set)
+
+
+def make_compound_impedance(dt: float = 1e-3, nominal: Params | None = None,
+                            spring: str = "linear", estimator: str = "newton",
+                            velocity_cutoff_hz: float = 50.0, gains=None,
+                            fk_iterations: int = 3, mlp_params=None,
+                            speed_smoothing: float = 2e-3, denominator_floor: float = 0.05,
+                            saturation_smoothing: float = 0.02) -> Controller:
+    """Compound impedance control: the inner law with dQ from the task-space loop (Eq. 49-51).
+
+    Args:
+      dt, nominal, spring, velocity_cutoff_hz, smoothing: as :func:`make_joint_impedance`
+        (the filtered derivative of q_est uses the same cut-off).
+      estimator: "newton" (FK by Newton on the nominal IK, warm-started from the previous
+        estimate, ``fk_iterations`` steps; 12 at init from home) or "mlp" (the network of
+        :mod:`.attitude_estimation`; ``mlp_params`` from ``train_attitude_mlp``, or None to
+        train the default network once, cached, which takes some seconds).
+      gains: default gains (hand-set if None).
+    Returns: Controller named "compound" (suffixes "_tanh", "_mlp" for the options).
+    """
+    _check_spring(spring)
+    if estimator not in ("newton", "mlp"):
+        raise ValueError(f"estimator = {estimator!r} is not allowed: must be 'newton' or 'mlp'")
+    nom = nominal_model(nominal)
+    hand_set = validate_gains(gains if gains is not None else default_compound_gains(spring))
+    smoothing = dict(speed_smoothing=speed_smoothing, denominator_floor=denominator_floor,
+                     saturation_smoothing=saturation_smoothing)
+    if estimator == "mlp":
+        from . import attitude_estimation as att
+        if mlp_params is None:
+            mlp_params = att.default_attitude_mlp(nom.params)
+        mlp_params = jax.tree.map(np.asarray, mlp_params)
+
+    def estimate(lengths, q_guess, iterations):
+        p = _cast_params(nom.params, lengths.dtype)
+        if estimator == "newton":
+            return forward_kinematics(lengths, p, q_guess=q_guess, iterations=iterations)
+        params = jax.tree.map(lambda a: jnp.asarray(a, lengths.dtype), mlp_params)
+        return att.mlp_forward_kinematics(params, lengths)
+
+    def init(measurement: Measurement, ref: ReferenceSample, g):
+        x1 = measurement.displacement
+        lengths = x1 + jnp.asarray(nom.L_min, x1.dtype)
+        q0 = home_attitude(_cast_params(nom.params, x1.dtype))
+        q_est = estimate(lengths, q0, 12)
+        return CompoundImpedanceState(sensors.derivative_filter_init(x1), q_est,
+                                      sensors.derivative_filter_init(q_est))
+
+    def step(state: CompoundImpedanceState, measurement: Measurement, ref: ReferenceSample, g):
+        x1 = measurement.displacement
+        deriv, x2_est = sensors.derivative_filter_step(state.derivative, x1, dt,
+                                                       velocity_cutoff_hz)
+        lengths = x1 + jnp.asarray(nom.L_min, x1.dtype)
+        q_est = estimate(lengths, state.q_est, fk_iterations)
+        att_deriv, qdot_est = sensors.derivative_filter_step(state.attitude_derivative, q_est, dt,
+                                                             velocity_cutoff_hz)
+        dQ = task_space_force(q_est, qdot_est, ref.q, ref.qdot, g.K, g.C,
+                              _cast_params(nom.params, x1.dtype))
+        u = joint_impedance_law(ref.displacement - x1, ref.velocity, x2_est, dQ, g, nom,
+                                **smoothing)
+        return CompoundImpedanceState(deriv, q_est, att_deriv), u
+
+    name = "compound" + ("_tanh" if spring == "tanh" else "") + \
+        ("_mlp" if estimator == "mlp" else "")
+    return Controller(name, init, step, lambda: hand_set)

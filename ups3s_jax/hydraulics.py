@@ -1,0 +1,556 @@
+"""Hydraulic actuators: valve, chambers, friction, end stops (SPEC section 3; paper Eq. 10-18).
+
+The formulas are those of ``docs/hydraulics_contract.md`` (binding; the NumPy peer implements the
+same). Per actuator, SI units, absolute pressures:
+
+  x1  displacement (m, 0 .. S)        x2  extension velocity (m/s)
+  P_A cap-side (chamber A) pressure   P_B rod-side (chamber B) pressure (Pa)
+  x_v spool position (dimensionless, valve input units, S_m = 1)
+
+Every function is pure and elementwise over the actuators: inputs of shape (3,) (or anything that
+broadcasts against each other and against the parameter leaves) give outputs of that shape. They
+work under ``jit``, ``vmap`` and ``grad`` and in float32 or float64 (the result dtype follows the
+usual promotion of the inputs and the ``Params`` leaves).
+
+Regularisation (SPEC 3): the ideal orifice law ``K_Q max(x_v, 0) sqrt(|dp|) sign(dp)`` of Eq. (10)
+has a kink in x_v and an infinite slope at dp = 0. The contract replaces it by
+
+  * smooth positive part  ``pos(x) = (x + sqrt(x^2 + lap^2)) / 2`` (each land open lap/2 at x_v = 0,
+    a small centre leakage), and
+  * the Simscape-form orifice ``q = K_Q o dp / (dp^2 + p_cr^2)^(1/4)``: laminar (linear) for
+    |dp| << p_cr, turbulent (``K_Q o sqrt|dp|``) for |dp| >> p_cr, odd in dp, C-infinity.
+
+No ``jnp.where`` branches are used in the model itself, so values and gradients are finite
+everywhere, including x_v = 0, dp = 0, x2 = 0.
+
+Physical pressures: the effective bulk modulus ``E(P) = E' tanh(P / p_cav)`` vanishes at zero
+absolute pressure, so P = 0 is a barrier that the pressure ODE approaches but does not cross
+(entrained air / cavitation), without a clamp. Note that P = 0 is then a fixed point of the ODE:
+start chambers at a positive pressure (e.g. from :func:`equilibrium_pressures_and_spool`).
+
+The reduced (singular-perturbation, Eq. 16-18) model :func:`quasi_static_pressures` solves the
+same regularised flow balance with dP/dt = 0, so the full model converges to it as E' grows.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .params import Params, piston_areas
+
+__all__ = [
+    "smooth_positive",
+    "orifice_flow",
+    "orifice_flow_inverse",
+    "valve_openings",
+    "valve_flows",
+    "leakage_flow",
+    "chamber_volumes",
+    "effective_bulk_modulus",
+    "pressure_rates",
+    "friction_force",
+    "end_stop_force",
+    "actuator_force",
+    "saturate_valve_input",
+    "spool_acceleration",
+    "equilibrium_pressures_and_spool",
+    "quasi_static_pressures",
+    "reduced_actuator_force",
+    "turbulent_quasi_static_pressures",
+]
+
+
+# ---------------------------------------------------------------------------------------------
+# Valve (Eq. 10-11)
+
+
+def smooth_positive(x, width):
+    """Smooth positive part ``(x + sqrt(x^2 + width^2)) / 2`` (C-infinity, > 0 everywhere).
+
+    Equals max(x, 0) up to ``width^2 / (4 |x|)`` for |x| >> width and ``width / 2`` at x = 0.
+    It satisfies ``smooth_positive(x, w) * smooth_positive(-x, w) = w^2 / 4`` exactly.
+    Shapes broadcast; units of ``x`` and ``width`` must agree.
+    """
+    x = jnp.asarray(x)
+    return 0.5 * (x + jnp.sqrt(x * x + width * width))
+
+
+def _g(dp, p_cr):
+    """Regularised square root ``dp / (dp^2 + p_cr^2)^(1/4)`` (sqrt(Pa)): odd, increasing."""
+    return dp * (dp * dp + p_cr * p_cr) ** (-0.25)
+
+
+def _g_prime(dp, p_cr):
+    """d _g / d dp = (dp^2 / 2 + p_cr^2) / (dp^2 + p_cr^2)^(5/4) > 0 (1/sqrt(Pa))."""
+    s = dp * dp + p_cr * p_cr
+    return (0.5 * dp * dp + p_cr * p_cr) * s ** (-1.25)
+
+
+def _g_inverse(s, p_cr):
+    """Inverse of :func:`_g`: the pressure drop (Pa) whose regularised root is ``s`` (sqrt(Pa)).
+
+    From ``g^4 (dp^2 + p_cr^2) = dp^4``: ``dp = s sqrt((s^2 + sqrt(s^4 + 4 p_cr^2)) / 2)``; smooth,
+    odd, no branch (the inner square roots have arguments >= p_cr > 0)."""
+    s2 = s * s
+    return s * jnp.sqrt(0.5 * (s2 + jnp.sqrt(s2 * s2 + 4.0 * p_cr * p_cr)))
+
+
+def orifice_flow(opening, pressure_drop, p: Params):
+    """Flow through one valve land (m^3/s), regularised Eq. (10):
+    ``K_Q o dp / (dp^2 + p_cr^2)^(1/4)``.
+
+    Args:
+      opening: land opening o >= 0 (dimensionless, valve input units), any shape.
+      pressure_drop: dp (Pa) from the upstream to the downstream port, any shape.
+      p: parameters (``valve_flow_gain`` K_Q, ``laminar_pressure`` p_cr).
+    Returns ``K_Q o sqrt|dp| sign(dp)`` for |dp| >> p_cr (turbulent), ``K_Q o dp / sqrt(p_cr)``
+    for |dp| << p_cr (laminar); odd in dp, smooth, passive (``flow * dp >= 0`` for o >= 0).
+    """
+    return p.valve_flow_gain * opening * _g(jnp.asarray(pressure_drop), p.laminar_pressure)
+
+
+def orifice_flow_inverse(opening, flow, p: Params):
+    """Pressure drop (Pa) that drives ``flow`` (m^3/s) through a land of opening ``opening`` > 0
+    under :func:`orifice_flow` (exact inverse, closed form)."""
+    return _g_inverse(flow / (p.valve_flow_gain * opening), p.laminar_pressure)
+
+
+def valve_openings(spool_position, p: Params):
+    """(o_plus, o_minus) = (pos(x_v), pos(-x_v)), lap = ``spool_lap``: openings of the lands
+    P->A, B->T (o_plus, open for x_v > 0) and P->B, A->T (o_minus, open for x_v < 0)."""
+    return (smooth_positive(spool_position, p.spool_lap),
+            smooth_positive(-jnp.asarray(spool_position), p.spool_lap))
+
+
+def valve_flows(spool_position, pressure_a, pressure_b, p: Params):
+    """Net valve flows into the chambers (m^3/s), Eq. (10-11) regularised:
+    ``(Q_PA - Q_AT, Q_PB - Q_BT)``; leakage and piston flow not included.
+
+    Args: spool_position x_v (-), pressure_a P_A (Pa), pressure_b P_B (Pa); shapes broadcast
+    (normally (3,)).
+    """
+    o_p, o_m = valve_openings(spool_position, p)
+    ps, p0 = p.supply_pressure, p.tank_pressure
+    q_pa = orifice_flow(o_p, ps - pressure_a, p)
+    q_at = orifice_flow(o_m, pressure_a - p0, p)
+    q_pb = orifice_flow(o_m, ps - pressure_b, p)
+    q_bt = orifice_flow(o_p, pressure_b - p0, p)
+    return q_pa - q_at, q_pb - q_bt
+
+
+def leakage_flow(pressure_a, pressure_b, p: Params):
+    """Internal (cross-piston) leakage A -> B, ``C_L (P_A - P_B)`` (m^3/s); 0 by default."""
+    return p.internal_leakage * (pressure_a - pressure_b)
+
+
+# ---------------------------------------------------------------------------------------------
+# Chambers (Eq. 13)
+
+
+def chamber_volumes(displacement, p: Params):
+    """(V_A, V_B) in m^3: ``V_A = V_A0 + A1 x1``, ``V_B = V_B0 + A2 (S - x1)`` (SPEC 3).
+
+    ``displacement`` x1 in m, any shape. Not clamped (contract formula): the volumes stay positive
+    for -V_A0/A1 < x1 < S + V_B0/A2 (-32 mm .. S + 52 mm with the defaults), far beyond the ~1 mm
+    that the end stops let the piston penetrate at full force.
+    """
+    a1, a2 = piston_areas(p)
+    x1 = jnp.asarray(displacement)
+    return p.dead_volume_a + a1 * x1, p.dead_volume_b + a2 * (p.stroke - x1)
+
+
+def effective_bulk_modulus(pressure, p: Params):
+    """``E(P) = E' tanh(P / p_cav)`` (Pa), E' = ``bulk_modulus``, p_cav = ``cavitation_pressure``.
+
+    Equal to E' (to 1e-8) above ~10 p_cav = 0.2 MPa; falls linearly to zero at P = 0 (absolute):
+    oil with entrained air, which is what keeps pressures physical (P >= ~0) without a clamp.
+    """
+    return p.bulk_modulus * jnp.tanh(jnp.asarray(pressure) / p.cavitation_pressure)
+
+
+def pressure_rates(displacement, velocity, pressure_a, pressure_b, spool_position, p: Params):
+    """Chamber pressure rates (Pa/s), Eq. (13) with the contract's regularisations:
+
+      dP_A/dt = E(P_A)/V_A (Q_PA - Q_AT - Q_L - A1 x2)
+      dP_B/dt = E(P_B)/V_B (Q_PB - Q_BT + Q_L + A2 x2)
+
+    Args: displacement x1 (m), velocity x2 (m/s), pressure_a / pressure_b (Pa), spool_position x_v
+    (-); shapes broadcast (normally (3,)). Returns (dP_A/dt, dP_B/dt).
+    """
+    a1, a2 = piston_areas(p)
+    v_a, v_b = chamber_volumes(displacement, p)
+    q_a, q_b = valve_flows(spool_position, pressure_a, pressure_b, p)
+    q_l = leakage_flow(pressure_a, pressure_b, p)
+    dpa = effective_bulk_modulus(pressure_a, p) / v_a * (q_a - q_l - a1 * velocity)
+    dpb = effective_bulk_modulus(pressure_b, p) / v_b * (q_b + q_l + a2 * velocity)
+    return dpa, dpb
+
+
+# ---------------------------------------------------------------------------------------------
+# Forces
+
+
+def friction_force(velocity, p: Params):
+    """Cylinder friction (N), Eq. (12) generalised: ``C_v x2 + F_c tanh(x2 / v_c)``.
+
+    Opposes motion (it is subtracted in :func:`actuator_force`); zero at rest, smooth."""
+    v = jnp.asarray(velocity)
+    return p.viscous_friction * v + p.coulomb_friction * jnp.tanh(v / p.coulomb_velocity)
+
+
+def end_stop_force(displacement, velocity, p: Params):
+    """End-stop force (N, + extends) outside [0, S], smooth spring-damper (contract):
+
+      pen_low = d softplus(-x1/d), pen_high = d softplus((x1 - S)/d),
+      contact = sigmoid(-x1/d) + sigmoid((x1 - S)/d),
+      F_stop = k_s (pen_low - pen_high) - c_s contact x2,   d = ``end_stop_smoothing``.
+
+    Inside the stroke (more than ~30 d = 3 mm from an end) it is zero to float precision.
+    """
+    x1 = jnp.asarray(displacement)
+    d = p.end_stop_smoothing
+    pen_low = d * jax.nn.softplus(-x1 / d)
+    pen_high = d * jax.nn.softplus((x1 - p.stroke) / d)
+    contact = jax.nn.sigmoid(-x1 / d) + jax.nn.sigmoid((x1 - p.stroke) / d)
+    return p.end_stop_stiffness * (pen_low - pen_high) - p.end_stop_damping * contact * velocity
+
+
+def actuator_force(displacement, velocity, pressure_a, pressure_b, p: Params):
+    """Force of the actuator on the mechanism along its leg (N, + extends), Eq. (13) second line:
+    ``Q = A1 P_A - A2 P_B - F_f(x2) + F_stop(x1, x2)``. Shapes broadcast (normally (3,))."""
+    a1, a2 = piston_areas(p)
+    return (a1 * pressure_a - a2 * pressure_b - friction_force(velocity, p)
+            + end_stop_force(displacement, velocity, p))
+
+
+# ---------------------------------------------------------------------------------------------
+# Spool
+
+
+def saturate_valve_input(u):
+    """``clip(u, -1, 1)`` (S_m = 1, Eq. 43). The gradient is 1 inside and exactly 0 outside the
+    band (|u| > 1): a controller that saturates gets no gradient through this path."""
+    return jnp.clip(u, -1.0, 1.0)
+
+
+def spool_acceleration(spool_position, spool_velocity, valve_input, p: Params):
+    """Second-order spool dynamics (1/s^2): ``x_v'' = w^2 (sat(u) - x_v) - 2 zeta w x_v'``,
+    w = 2 pi ``spool_natural_frequency``, zeta = ``spool_damping``; u saturated by
+    :func:`saturate_valve_input`. (Ideal valve option: x_v = ``saturate_valve_input(u)``.)"""
+    w = 2.0 * jnp.pi * p.spool_natural_frequency
+    u = saturate_valve_input(valve_input)
+    return w * w * (u - spool_position) - 2.0 * p.spool_damping * w * spool_velocity
+
+
+# ---------------------------------------------------------------------------------------------
+# Root-finding helpers (elementwise blocks of n unknowns, stacked on axis 0)
+
+
+def _block_solve(matvec, x_like, rhs):
+    """Solve J y = rhs where ``matvec`` is linear and acts independently on each element (a block
+    of n = x_like.shape[0] unknowns per element): columns from n basis vectors, then a batched
+    dense solve of the (n, n) blocks."""
+    n = x_like.shape[0]
+    cols = [matvec(jnp.zeros_like(x_like).at[k].set(1.0)) for k in range(n)]
+    jac = jnp.stack(cols, axis=1)                     # (n_out, n_in, ...)
+    jac = jnp.moveaxis(jac, (0, 1), (-2, -1))          # (..., n, n)
+    b = jnp.moveaxis(rhs, 0, -1)[..., None]            # (..., n, 1)
+    return jnp.moveaxis(jnp.linalg.solve(jac, b)[..., 0], -1, 0)
+
+
+def _block_newton(fun, x0, iterations):
+    """``iterations`` plain Newton steps on an elementwise-block system (fixed count: jit-able)."""
+
+    def body(_, x):
+        r, lin = jax.linearize(fun, x)
+        return x - _block_solve(lin, x, r)
+
+    return jax.lax.fori_loop(0, iterations, body, x0)
+
+
+def _bracketed_root(fun, lo, hi, x0, iterations):
+    """Safeguarded Newton (Newton-bisection, 'rtsafe') for an increasing scalar function, applied
+    elementwise, fixed iteration count. Requires fun(lo) <= 0 <= fun(hi); the bracket shrinks every
+    iteration, Newton steps that leave it are replaced by bisection, so it converges for any
+    monotone function (quadratically near a simple root). No gradient (used under custom_root)."""
+    lo, hi, x0 = (jax.lax.stop_gradient(a) for a in (lo, hi, x0))
+    x0 = jnp.clip(x0, lo, hi)
+
+    def body(_, state):
+        x, lo, hi = state
+        f, df = jax.jvp(fun, (x,), (jnp.ones_like(x),))
+        lo = jnp.where(f < 0, x, lo)
+        hi = jnp.where(f > 0, x, hi)
+        x_n = x - f / df
+        inside = (x_n >= lo) & (x_n <= hi) & jnp.isfinite(x_n)  # non-strict: x_n == x once converged
+        x_new = jnp.where(inside, x_n, 0.5 * (lo + hi))
+        x_new = jnp.where(f == 0, x, x_new)
+        return x_new, lo, hi
+
+    x, _, _ = jax.lax.fori_loop(0, iterations, body, (x0, lo, hi))
+    return x
+
+
+def _supply_drop_root(o_s, o_t, r, lam, b0, span, p_cr, iterations):
+    """Root a (Pa) of the increasing function
+    ``R(a) = o_s g(a) + o_t g(a - span) + lam (a - b0) - r`` (g = regularised root, o_s, o_t > 0,
+    lam >= 0). Here a is the drop across the supply land of a chamber, ``span = Ps - P0``, and
+    ``o_t g(a - span) = -o_t g(P - P0)`` is the tank land.
+
+    Bracket: with c = o_s + o_t, c g(a - span) <= o_s g(a) + o_t g(a - span) <= c g(a), so
+    a_lo = min(g^-1(r/c), b0) and a_hi = max(span + g^-1(r/c), b0) bracket the root for every
+    input (no division by lam). Start: the single-land (Eq. 16-17) estimate of the dominant land.
+    """
+    c = o_s + o_t
+    s = _g_inverse(r / c, p_cr)
+    lo = jnp.minimum(s, b0)
+    hi = jnp.maximum(span + s, b0)
+    guess = jnp.where(o_s >= o_t, _g_inverse(r / o_s, p_cr), span - _g_inverse(-r / o_t, p_cr))
+
+    def fun(a):
+        return o_s * _g(a, p_cr) + o_t * _g(a - span, p_cr) + lam * (a - b0) - r
+
+    return _bracketed_root(fun, lo, hi, guess, iterations)
+
+
+def _smooth_clip(x, lo, hi, w_lo, w_hi):
+    """Smooth clip to [lo, hi]: softplus smooth max with lo (scale w_lo), then smooth min with hi
+    (scale w_hi). Deviates from the identity by < w e^(-distance / w) away from the bounds."""
+    y = lo + w_lo * jax.nn.softplus((x - lo) / w_lo)
+    return hi - w_hi * jax.nn.softplus((hi - y) / w_hi)
+
+
+# ---------------------------------------------------------------------------------------------
+# Equilibrium at rest
+
+
+def equilibrium_pressures_and_spool(static_force, p: Params, iterations: int = 2):
+    """Hold-still operating point of each actuator (x2 = 0): (spool_position, P_A, P_B).
+
+    Solves, per actuator, zero net flow into both chambers and the force balance
+
+      Q_PA - Q_AT - Q_L = 0,   Q_PB - Q_BT + Q_L = 0,   A1 P_A - A2 P_B = static_force
+
+    (friction is zero at rest and the stop force zero inside the stroke, so static_force is the
+    force the mechanism needs from the leg, e.g. about -12 N each at home).
+
+    Solution. Because pos(x) pos(-x) = lap^2/4, write o_plus = (lap/2) z, o_minus = (lap/2) / z
+    (z > 0, x_v = (lap/2)(z - 1/z)). The lands are mirror images: if P_A solves chamber A's
+    balance with leak flow Q_L, then Ps + P0 - P_A solves chamber B's with the same Q_L, and each
+    balance is monotone in its pressure, so P_A + P_B = Ps + P0 at rest, with or without leakage.
+    Hence, exactly,
+      P_A = (F + A2 (Ps + P0)) / (A1 + A2),  P_B = Ps + P0 - P_A,
+      g_s z^2 - l z - g_t = 0  ->  z = (l + sqrt(l^2 + 4 g_s g_t)) / (2 g_s)
+    with g_s = g(Ps - P_A), g_t = g(P_A - P0) (g the regularised root) and
+    l = 2 C_L (P_A - P_B) / (K_Q lap). This is the start of ``iterations`` Newton steps on the full
+    3x3 system in (log z, P_A, P_B) (a fixed count, so it jits; at the exact root they only remove
+    round-off); the gradient w.r.t. static_force and every Params leaf is implicit
+    (``jax.lax.custom_root``). Tests check the residuals.
+
+    Args:
+      static_force: (3,) N (any shape broadcasting with the leaves).
+    Returns:
+      (spool_position (-), P_A (Pa), P_B (Pa)), each of the broadcast shape. Without leakage the
+      spool sits inside the lap region (|x_v| ~ lap: about -1.3e-4 for -12 N).
+    A solution exists only for A1 P0 - A2 Ps < F < A1 Ps - A2 P0 (-7.6 kN .. 12.6 kN with the
+    defaults: the piston force with one chamber at Ps and the other at P0); outside it the result
+    is NaN.
+    """
+    a1, a2 = piston_areas(p)
+    ps, p0, p_cr = p.supply_pressure, p.tank_pressure, p.laminar_pressure
+    half_lap = 0.5 * p.spool_lap
+    lam = p.internal_leakage / p.valve_flow_gain
+    f = jnp.asarray(static_force)
+    shape = jnp.broadcast_shapes(f.shape, jnp.shape(ps), jnp.shape(p0), jnp.shape(a1),
+                                 jnp.shape(a2), jnp.shape(p_cr), jnp.shape(half_lap),
+                                 jnp.shape(lam))
+    f = jnp.broadcast_to(f, shape)
+
+    def residual(x):
+        t, pa, pb = x[0], x[1], x[2]
+        ep, em = jnp.exp(t), jnp.exp(-t)
+        ql = lam * (pa - pb)
+        r_a = half_lap * (ep * _g(ps - pa, p_cr) - em * _g(pa - p0, p_cr)) - ql
+        r_b = half_lap * (em * _g(ps - pb, p_cr) - ep * _g(pb - p0, p_cr)) + ql
+        r_f = (a1 * pa - a2 * pb - f) / a1
+        return jnp.stack([r_a, r_b, r_f])
+
+    pa0 = (f + a2 * (ps + p0)) / (a1 + a2)
+    pb0 = ps + p0 - pa0
+    g_s, g_t = _g(ps - pa0, p_cr), _g(pa0 - p0, p_cr)
+    ell = lam * (pa0 - pb0) / half_lap
+    root = jnp.sqrt(ell * ell + 4.0 * g_s * g_t)
+    # two algebraically equal forms of the positive root, each free of cancellation on its side
+    z = jnp.where(ell >= 0, (ell + root) / (2.0 * g_s), 2.0 * g_t / (root - ell))
+    x0 = jax.lax.stop_gradient(jnp.stack([jnp.log(z), pa0, pb0]))
+
+    def solve(fun, x_init):
+        return _block_newton(fun, x_init, iterations)
+
+    def tangent_solve(lin, y):
+        return _block_solve(lin, y, y)
+
+    x = jax.lax.custom_root(residual, x0, solve, tangent_solve)
+    return p.spool_lap * jnp.sinh(x[0]), x[1], x[2]
+
+
+# ---------------------------------------------------------------------------------------------
+# Reduced model (Eq. 16-18)
+
+
+def turbulent_quasi_static_pressures(velocity, spool_position, p: Params):
+    """The paper's closed form, Eq. (16-17), for reference: ideal turbulent lands, no lap, no
+    leakage. For x_v > 0: P_A = Ps - (A1 x2 / (K_Q x_v))^2, P_B = P0 + (A2 x2 / (K_Q x_v))^2;
+    for x_v < 0: P_A = P0 + (...)^2, P_B = Ps - (...)^2 (written with sign(x2) so that it also
+    holds for flow against the valve). Singular at x_v = 0 and unbounded: not for simulation."""
+    a1, a2 = piston_areas(p)
+    x2 = jnp.asarray(velocity)
+    xv = jnp.asarray(spool_position)
+    k = p.valve_flow_gain
+    da = jnp.sign(x2) * (a1 * x2 / (k * xv)) ** 2
+    db = jnp.sign(x2) * (a2 * x2 / (k * xv)) ** 2
+    pos = xv > 0
+    pa = jnp.where(pos, p.supply_pressure - da, p.tank_pressure + da)
+    pb = jnp.where(pos, p.tank_pressure + db, p.supply_pressure - db)
+    return pa, pb
+
+
+def quasi_static_pressures(velocity, spool_position, p: Params, *, bounded: bool = True,
+                           pressure_max=None, iterations: int = 20,
+                           leak_iterations: int = 12):
+    """Quasi-static chamber pressures of the reduced model, Eq. (16-17) regularised: (P_A, P_B).
+
+    The pressures at which the regularised valve flows (the SAME law as :func:`valve_flows`)
+    balance the piston flows, i.e. dP/dt = 0 in :func:`pressure_rates`:
+
+      Q_PA - Q_AT - Q_L = A1 x2,    Q_PB - Q_BT + Q_L = -A2 x2.
+
+    As E' -> infinity the full model's pressures converge to these (Tikhonov; the boundary layer
+    is exponentially stable, Eq. 19-35). For |dp| >> p_cr and |x_v| >> lap they reduce to the
+    turbulent closed form (:func:`turbulent_quasi_static_pressures`).
+
+    Solution. For a given leak flow each equation is increasing in the drop across its chamber's
+    supply land and is solved by a bracketed safeguarded Newton iteration (``iterations`` fixed
+    steps; the bracket c g(a - (Ps - P0)) <= valve flow <= c g(a), c the sum of the two openings,
+    holds for every input; start: the single-land Eq. 16-17 estimate), robust for any x_v including
+    0 and any x2 (converges in <= 10 steps over x_v in [-1, 1], |x2| <= 0.5 m/s). With leakage
+    (C_L > 0) the outer unknown is the pressure difference d = P_A - P_B that drives the leak:
+    psi(d) = P_A(C_L d) - P_B(C_L d) - d is decreasing with slope <= -1, its root lies between 0
+    and psi(0), and it is solved by the same safeguarded Newton (``leak_iterations`` steps; skipped
+    with ``lax.cond`` when every C_L is 0). The derivative (w.r.t. velocity, spool position and
+    every Params leaf) is implicit (``jax.lax.custom_root``), never through the iterations.
+
+    Physical range: when the valve is (nearly) closed while the piston moves, the flow balance
+    asks for pressures far outside [P0, Ps]: the expanding chamber's root goes below P0 and even
+    below zero absolute (in the full model that chamber cavitates: E(P) -> 0 pins it at ~0 Pa),
+    and the compressed chamber's root rises without bound above Ps (in the full model the
+    pressure builds until the motion stops). With ``bounded=True`` (default) the root is mapped
+    smoothly into [0, pressure_max]: a softplus floor at 0 Pa (scale cavitation_pressure / 10,
+    i.e. the full model's cavitation limit; < 1e-9 Pa change at P >= P0) and a softplus ceiling at
+    ``pressure_max`` (default 2 Ps; scale Ps / 100), a stand-in for port relief valves that keeps
+    the reduced plant from producing unbounded forces. There the gradient w.r.t. x2 and x_v fades
+    to zero. ``bounded=False`` returns the raw roots (leakage is evaluated on the raw roots).
+
+    Args:
+      velocity: x2 (m/s); spool_position: x_v (-); shapes broadcast (normally (3,)).
+    Returns (P_A, P_B) in Pa.
+    """
+    a1, a2 = piston_areas(p)
+    ps, p0, p_cr, k = p.supply_pressure, p.tank_pressure, p.laminar_pressure, p.valve_flow_gain
+    lam = p.internal_leakage / k
+    x2 = jnp.asarray(velocity)
+    xv = jnp.asarray(spool_position)
+    o_p, o_m = valve_openings(xv, p)
+    shape = jnp.broadcast_shapes(x2.shape, o_p.shape, jnp.shape(ps), jnp.shape(p0),
+                                 jnp.shape(a1), jnp.shape(a2), jnp.shape(k), jnp.shape(p_cr),
+                                 jnp.shape(lam))
+    span = ps - p0
+    r_a = a1 * x2 / k            # flow demands / K_Q (opening x sqrt(Pa))
+    r_b = -a2 * x2 / k
+
+    def residual(x):
+        pa, pb = x[0], x[1]
+        qa, qb = valve_flows(xv, pa, pb, p)
+        ql = leakage_flow(pa, pb, p)
+        return jnp.stack([(qa - ql) / k - r_a, (qb + ql) / k - r_b])
+
+    def solve(fun, x_init):
+        del fun, x_init
+        sg = jax.lax.stop_gradient
+        o_p_, o_m_, ra, rb, ps_, sp, pc, lm = (sg(jnp.broadcast_to(v, shape)) for v in
+                                                (o_p, o_m, r_a, r_b, ps, span, p_cr, lam))
+        zero = jnp.zeros(shape, ps_.dtype)
+
+        def chambers(d):
+            """Raw (P_A, P_B) for leak flow lam d, and d(P_A - P_B)/d(d)."""
+            # chamber A: supply land o_plus, tank land o_minus; a = Ps - P_A
+            a = _supply_drop_root(o_p_, o_m_, ra + lm * d, zero, zero, sp, pc, iterations)
+            # chamber B: supply land o_minus, tank land o_plus; b = Ps - P_B
+            b = _supply_drop_root(o_m_, o_p_, rb - lm * d, zero, zero, sp, pc, iterations)
+            ra_prime = o_p_ * _g_prime(a, pc) + o_m_ * _g_prime(a - sp, pc)
+            rb_prime = o_m_ * _g_prime(b, pc) + o_p_ * _g_prime(b - sp, pc)
+            return ps_ - a, ps_ - b, -lm / ra_prime - lm / rb_prime
+
+        pa0, pb0, _ = chambers(zero)
+        d0 = pa0 - pb0
+
+        def leaky(_):
+            # increasing function -psi(d) = d - (P_A - P_B)(d), root in [min(0, d0), max(0, d0)].
+            # The bracket can span many decades (d0 ~ 1e13 Pa for a closed valve and a moving
+            # piston), so bisection halves it in w = asinh(d / p_cr) (decades in a few steps),
+            # and a Newton step is taken only if it stays inside the bracket and is shorter than
+            # half the step before last (as in Numerical Recipes' rtsafe).
+            lo, hi = jnp.minimum(zero, d0), jnp.maximum(zero, d0)
+
+            def body(_, state):
+                d, lo, hi, step_last, step_old = state
+                pa, pb, slope = chambers(d)
+                f = d - (pa - pb)
+                df = 1.0 - slope
+                lo = jnp.where(f < 0, d, lo)
+                hi = jnp.where(f > 0, d, hi)
+                step = f / df
+                d_n = d - step
+                good = ((d_n >= lo) & (d_n <= hi) & jnp.isfinite(d_n)
+                        & (2.0 * jnp.abs(step) <= jnp.abs(step_old)))
+                w_mid = 0.5 * (jnp.arcsinh(lo / pc) + jnp.arcsinh(hi / pc))
+                d_b = pc * jnp.sinh(w_mid)
+                d_new = jnp.where(good, d_n, d_b)
+                d_new = jnp.where(f == 0, d, d_new)
+                return d_new, lo, hi, jnp.where(good, step, d - d_b), step_last
+
+            big = jnp.full(shape, jnp.inf, ps_.dtype)
+            d, _, _, _, _ = jax.lax.fori_loop(0, leak_iterations, body, (d0, lo, hi, big, big))
+            pa, pb, _ = chambers(d)
+            return jnp.stack([pa, pb])
+
+        def tight(_):
+            return jnp.stack([pa0, pb0])
+
+        return jax.lax.cond(jnp.any(lm != 0), leaky, tight, None)
+
+    x0 = jnp.zeros((2,) + tuple(shape), jnp.result_type(ps, r_a))
+    x = jax.lax.custom_root(residual, x0, solve, tangent_solve=lambda lin, y: _block_solve(lin, y, y))
+    pa, pb = x[0], x[1]
+    if bounded:
+        p_hi = 2.0 * ps if pressure_max is None else pressure_max
+        w_lo = 0.1 * p.cavitation_pressure
+        w_hi = 0.01 * ps
+        pa = _smooth_clip(pa, 0.0, p_hi, w_lo, w_hi)
+        pb = _smooth_clip(pb, 0.0, p_hi, w_lo, w_hi)
+    return pa, pb
+
+
+def reduced_actuator_force(velocity, spool_position, p: Params, displacement=None, **kwargs):
+    """Actuator force of the reduced model (N, + extends), Eq. (18):
+    ``A1 h1 - A2 h2 - F_f(x2)`` with (h1, h2) = :func:`quasi_static_pressures` (the paper's
+    ``C_v x_v`` is a misprint for the friction ``C_v x2``; friction is the same as the full
+    model's). If ``displacement`` is given the end-stop force :func:`end_stop_force` is added.
+    ``kwargs`` go to :func:`quasi_static_pressures`."""
+    a1, a2 = piston_areas(p)
+    h1, h2 = quasi_static_pressures(velocity, spool_position, p, **kwargs)
+    force = a1 * h1 - a2 * h2 - friction_force(velocity, p)
+    if displacement is not None:
+        force = force + end_stop_force(displacement, velocity, p)
+    return force
