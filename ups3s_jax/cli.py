@@ -45,14 +45,112 @@ def cmd_info(args) -> int:
     return 0
 
 
+def _parse_overrides(pairs, p):
+    """--set name=value (repeatable) -> Params with those leaves replaced (validated later)."""
+    import jax.numpy as jnp
+
+    changes = {}
+    for pair in pairs or []:
+        name, sep, value = pair.partition("=")
+        if not sep or name not in p.__dataclass_fields__:
+            raise SystemExit(f"ups3s: --set {pair!r}: expected NAME=VALUE with NAME one of the "
+                             f"parameters listed by 'ups3s info'")
+        try:
+            changes[name] = jnp.asarray(float(value), dtype=getattr(p, name).dtype)
+        except ValueError:
+            raise SystemExit(f"ups3s: --set {pair!r}: VALUE must be a number") from None
+    return p.replace(**changes)
+
+
+def load_gains(path, controller):
+    """Gains JSON ({"controller": name, "gains": {...}}, as written by ``ups3s tune``)."""
+    import json
+    import pathlib
+
+    from ups3s_jax.control import gains_from_dict
+
+    data = json.loads(pathlib.Path(path).read_text())
+    values = data.get("gains", data)
+    named = data.get("controller")
+    if named is not None and named != controller.name:
+        raise SystemExit(f"ups3s: {path} holds gains for controller {named!r}, not "
+                         f"{controller.name!r}; pass --controller {named}")
+    try:
+        return gains_from_dict(controller, values)
+    except ValueError as err:
+        raise SystemExit(f"ups3s: {path}: {err}") from None
+
+
+def print_summary(label, traj):
+    from ups3s_jax.metrics import error_report
+
+    rep = error_report(traj, t_start=1.0)
+    force = float(np.max(np.abs(np.asarray(traj.actuator_force))))
+    if bool(traj.diverged):
+        print(f"{label}: DIVERGED at t = {float(traj.first_bad_time):.4f} s")
+        return
+    for name, s in (("whole run", rep.whole_run), ("from 1 s", rep.after_transient)):
+        print(f"{label} [{name}]: z_c mean {float(s.zc_mean):.3e} rad, peak {float(s.zc_peak):.3e} rad, "
+              f"RMS {float(s.zc_rms):.3e} rad; yaw error peak {float(s.err_peak[2]):.3e} rad")
+    print(f"{label}: peak leg force {force:.0f} N")
+
+
+def cmd_simulate(args) -> int:
+    _enable_x64()
+    import pathlib
+
+    import ups3s_jax as ups
+    from ups3s_jax.control import get_controller
+    from ups3s_jax.plotting import plot_trajectory, save_trajectory
+
+    p = _parse_overrides(args.set, ups.default_params())
+    controller = get_controller(args.controller)
+    gains = load_gains(args.gains, controller) if args.gains else None
+    config = ups.RolloutConfig(plant=ups.PlantConfig(model=args.model,
+                                                     ideal_valve=args.ideal_valve))
+    if args.substeps is not None:
+        if args.substeps < 1:
+            raise SystemExit(f"ups3s simulate: --substeps = {args.substeps} is not allowed: "
+                             "must be an integer >= 1")
+        config = config._replace(substeps=args.substeps)
+    sensors = ups.SensorConfig.ideal() if args.ideal_sensors else ups.SensorConfig()
+    try:
+        traj = ups.simulate(p, controller, gains=gains, duration=args.duration, sensors=sensors,
+                            config=config)
+    except ValueError as err:
+        raise SystemExit(f"ups3s simulate: {err}") from None
+    out = pathlib.Path(args.out)
+    print_summary(controller.name, traj)
+    npz = save_trajectory(traj, out / f"{controller.name}_trajectory.npz")
+    pngs = plot_trajectory(traj, out, prefix=f"{controller.name}_",
+                           title=f"{controller.name}, {args.duration:g} s, {args.model} plant")
+    print(f"wrote {npz}")
+    for path in pngs:
+        print(f"wrote {path}")
+    return 1 if bool(traj.diverged) else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ups3s", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("info", help="print the parameters, home leg length and static leg forces")
+    sim = sub.add_parser("simulate", help="closed-loop rollout of the paper's motion; writes "
+                                          "the trajectory (npz) and plots (PNG)")
+    sim.add_argument("--controller", default="compound", help="pid, joint or compound")
+    sim.add_argument("--gains", help="gains JSON (as written by 'ups3s tune')")
+    sim.add_argument("--duration", type=float, default=10.0, help="s (default 10)")
+    sim.add_argument("--model", default="full", help="plant model: full or reduced")
+    sim.add_argument("--ideal-valve", action="store_true", help="spool follows u instantly")
+    sim.add_argument("--ideal-sensors", action="store_true", help="no noise, no quantisation")
+    sim.add_argument("--substeps", type=int, default=None,
+                     help="RK4 steps per 1 ms control period (default: RolloutConfig's)")
+    sim.add_argument("--set", action="append", metavar="NAME=VALUE",
+                     help="override a plant parameter (repeatable), e.g. bulk_modulus=2e8")
+    sim.add_argument("--out", default="out/simulate", help="output folder")
     return parser
 
 
-COMMANDS = {"info": cmd_info}
+COMMANDS = {"info": cmd_info, "simulate": cmd_simulate}
 
 
 def main(argv=None) -> int:

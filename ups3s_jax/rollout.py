@@ -36,7 +36,7 @@ class RolloutConfig(NamedTuple):
     """
 
     dt: float = 1e-3
-    substeps: int = 4
+    substeps: int = 2
     plant: PlantConfig = PlantConfig()
     checkpoint: bool = True
     unroll: int = 1

@@ -17,7 +17,7 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 
-__all__ = ["Measurement", "ReferenceSample", "Controller"]
+__all__ = ["Measurement", "ReferenceSample", "Controller", "gains_to_dict", "gains_from_dict"]
 
 
 class Measurement(NamedTuple):
@@ -51,3 +51,23 @@ class Controller(NamedTuple):
     init: Callable[[Measurement, ReferenceSample, Any], Any]
     step: Callable[[Any, Measurement, ReferenceSample, Any], tuple[Any, jax.Array]]
     default_gains: Callable[[], Any]
+
+
+def gains_to_dict(gains) -> dict:
+    """A gains NamedTuple -> {name: float or list} (for JSON files)."""
+    import numpy as np
+
+    return {k: np.asarray(v).tolist() for k, v in gains._asdict().items()}
+
+
+def gains_from_dict(controller: Controller, values: dict):
+    """{name: value} -> the controller's gains NamedTuple; names not given keep their hand-set
+    values, an unknown name raises ``ValueError`` naming it and the allowed names."""
+    import jax.numpy as jnp
+
+    default = controller.default_gains()
+    unknown = sorted(set(values) - set(default._fields))
+    if unknown:
+        raise ValueError(f"gains for controller {controller.name!r}: unknown name(s) {unknown}; "
+                         f"allowed: {list(default._fields)}")
+    return default._replace(**{k: jnp.asarray(v) for k, v in values.items()})
