@@ -130,6 +130,21 @@ def cmd_simulate(args) -> int:
     return 1 if bool(traj.diverged) else 0
 
 
+def cmd_paper(args) -> int:
+    from experiments.paper.run import run_paper
+
+    if not np.isfinite(args.duration) or args.duration < 2.0:
+        raise SystemExit(f"ups3s paper: --duration = {args.duration} is not allowed: must be >= 2 s")
+    print(f"ups3s paper: PID, joint-only and compound impedance on the paper motion, "
+          f"{args.duration:g} s each")
+    result = run_paper(args.out, args.duration, gains_files=args.gains)
+    print(result["table"])
+    print(f"figures and tables in {args.out}/:")
+    for path in result["files"]:
+        print(f"  {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ups3s", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -147,10 +162,15 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--set", action="append", metavar="NAME=VALUE",
                      help="override a plant parameter (repeatable), e.g. bulk_modulus=2e8")
     sim.add_argument("--out", default="out/simulate", help="output folder")
+    pap = sub.add_parser("paper", help="reproduce the paper's experiment (Figs. 10-14, z_c table)")
+    pap.add_argument("--duration", type=float, default=20.0, help="s per controller (default 20)")
+    pap.add_argument("--gains", action="append", default=[],
+                     help="tuned gains JSON for one controller (repeatable)")
+    pap.add_argument("--out", default="out/paper", help="output folder")
     return parser
 
 
-COMMANDS = {"info": cmd_info, "simulate": cmd_simulate}
+COMMANDS = {"info": cmd_info, "simulate": cmd_simulate, "paper": cmd_paper}
 
 
 def main(argv=None) -> int:
