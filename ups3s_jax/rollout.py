@@ -24,7 +24,7 @@ from .params import Params
 from .plant import PlantConfig, PlantState, finalize_state, plant_outputs, plant_rhs
 from .references import Reference, leg_reference
 
-__all__ = ["RolloutConfig", "Trajectory", "reference_samples", "rollout", "divergence"]
+__all__ = ["RolloutConfig", "Trajectory", "reference_samples", "run_closed_loop", "divergence"]
 
 
 class RolloutConfig(NamedTuple):
@@ -91,7 +91,7 @@ def divergence(t, q, pressure_a, pressure_b, p: Params):
     return diverged, first
 
 
-def rollout(p: Params, controller: Controller, gains: Any, refs: ReferenceSample,
+def run_closed_loop(p: Params, controller: Controller, gains: Any, refs: ReferenceSample,
             state0: PlantState, key, sensor_config: sens.SensorConfig,
             config: RolloutConfig = RolloutConfig(), disturbance=None) -> Trajectory:
     """Run one closed loop over the N samples of ``refs``.

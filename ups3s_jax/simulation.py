@@ -17,7 +17,7 @@ from .control import Controller, get_controller
 from .params import Params, validate_params
 from .plant import PlantConfig, initial_state
 from .references import Reference, check_reference, paper_motion
-from .rollout import RolloutConfig, Trajectory, reference_samples, rollout
+from .rollout import RolloutConfig, Trajectory, reference_samples, run_closed_loop
 from .sensors import SensorConfig
 
 __all__ = ["simulate", "control_times", "compiled_rollout"]
@@ -40,7 +40,8 @@ def compiled_rollout(p, controller, gains, reference: Reference, key, sensor_con
     """jit-compiled: reference -> leg references -> equilibrium start -> rollout."""
     refs = reference_samples(reference, p)
     state0 = initial_state(reference.q[0], p, config.plant)
-    return rollout(p, controller, gains, refs, state0, key, sensor_config, config, disturbance)
+    return run_closed_loop(p, controller, gains, refs, state0, key, sensor_config, config,
+                           disturbance)
 
 
 def _strong(tree):
