@@ -480,8 +480,9 @@ def equilibrium_state(q0, prm):
 
 
 def default_pid_gains():
-    """Hand-set gains of ups3s_jax.control.pid: kp 60 1/m, ki 600 1/(m s), kd 0 s/m."""
-    return {"kp": 60.0, "ki": 600.0, "kd": 0.0}
+    """Hand-set gains of ups3s_jax.control.pid (``HAND_SET_GAINS``): kp 30 1/m, ki 400 1/(m s),
+    kd 0 s/m. (kp = 60 drives the soft yaw mode into a ~10 Hz limit cycle, see pid.py.)"""
+    return {"kp": 30.0, "ki": 400.0, "kd": 0.0}
 
 
 def _gains(gains):
@@ -620,7 +621,7 @@ def _main(argv=None):
     ap = argparse.ArgumentParser(description="Wall time of the NumPy/SciPy peer (PID, paper "
                                              "motion, default parameters)")
     ap.add_argument("--duration", type=float, default=1.0)
-    ap.add_argument("--jax-substeps", type=int, default=4,
+    ap.add_argument("--jax-substeps", type=int, default=2,
                     help="RK4 substeps per 1 ms of the JAX rollout (its plant step dt/substeps)")
     args = ap.parse_args(argv)
     prm = prepare(default_params())

@@ -1,4 +1,4 @@
-"""The NumPy/SciPy peer (benchmarks/numpy_peer.py) against the JAX model (issue: Performance, item 2).
+"""The NumPy/SciPy peer (benchmarks/numpy_peer.py) against the JAX model (issue: Performance 2).
 
 The peer is an independently written plain-NumPy twin of the plant, PID, reference and equilibrium
 start. These tests pin that both compute the same thing:
@@ -6,18 +6,20 @@ start. These tests pin that both compute the same thing:
 * RHS at random states (attitude, rates, pressures incl. the cavitation region, spool incl.
   saturation, end stops, leakage, external load): relative 1e-10 (observed ~1e-14).
 * equilibrium start: the peer's own Newton solve equals ``plant.initial_state``.
-* closed loop, 0.2 s of the paper motion, ideal sensors, the PID:
-  - peer NumPy RK4 at the JAX rollout's step (1 ms / 4): same scheme, so only round-off differs:
-    attitude within 1e-11 rad (observed ~2e-16), pressures within 1e-3 Pa (observed ~1e-7 Pa).
-    Also with integral-heavy gains that saturate the valve (anti-windup active) and kd != 0
-    (the filtered derivative active).
+* closed loop, 0.2 s of the paper motion, ideal sensors, the PID, the JAX default RolloutConfig
+  (RK4, h = 1 ms / substeps; 2 substeps = 0.5 ms when this was written):
+  - peer NumPy RK4 at the same step: same scheme, so only round-off differs: attitude within
+    1e-11 rad (observed ~1e-16), pressures within 1e-3 Pa (observed ~3e-8 Pa). Also with
+    kd != 0 (the filtered derivative active; the hand-set kd is 0) and a high integral gain that
+    takes a chamber into the cavitation region. Anti-windup under saturation: PID step test.
   - peer solve_ivp LSODA at rtol 1e-10: differs from the JAX rollout by the JAX RK4 truncation
-    error only. Measured: JAX at h = 0.25 ms vs h = 0.0625 ms differ by 1.4e-10 rad / 0.13 Pa,
-    and LSODA-1e-10 agrees with JAX at h = 0.0625 ms to 6e-13 rad / 6e-4 Pa. Bounds: 1e-9 rad,
-    2 Pa, valve input 3e-8, displacement 5e-10 m (about 7x the measured differences).
-  - peer LSODA at rtol 1e-6 (the default atol of ``default_atol``): its own error dominates,
-    measured 6.4e-9 rad / 2.3 Pa / 5.5e-8 in u. Bounds: 5e-8 rad (1.7e-6 of the 0.03 rad motion),
-    25 Pa (5e-6 of the 5 MPa pressures), u 5e-7, x1 1e-8 m.
+    error only. Measured at h = 0.5 ms: JAX at h vs JAX at h/8 differ by 1.18e-9 rad, 1.23 Pa,
+    1.3e-8 in u, 4.4e-10 m in x1, and LSODA-1e-10 agrees with JAX at h/8 to 3e-13 rad / 3e-4 Pa.
+    Bounds: 5e-9 rad, 5 Pa, 5e-8, 2e-9 m (about 4x the measured differences; RK4's error scales
+    as h^4, so a default of 4 substeps would pass with 60x margin).
+  - peer LSODA at rtol 1e-6 (``default_atol``): measured 1.8e-9 rad / 2.0 Pa / 2.1e-8 / 7e-10 m
+    from the JAX rollout, 1.4e-9 rad from the converged solution. Bounds 10x that: 2e-8 rad,
+    20 Pa, 2e-7, 1e-8 m (LSODA's global error is not as predictable as a fixed-step scheme's).
 """
 
 import importlib.util
@@ -50,8 +52,12 @@ _spec.loader.exec_module(peer)
 P = ups.default_params(jnp.float64)
 PRM = peer.prepare(peer.params_from_jax(P))
 DURATION = 0.2
-SUBSTEPS = 4                      # RolloutConfig default: plant step 1 ms / 4
-STRESS_GAINS = dict(kp=120.0, ki=20000.0, kd=0.5)   # saturates ~30 % of the samples in 0.2 s
+SUBSTEPS = RolloutConfig().substeps      # the JAX default plant step 1 ms / SUBSTEPS
+# kd != 0 and a high integral gain: the filtered derivative is active and chamber pressures dip to
+# a few kPa (the cavitation region of E(P)). (Gains that saturate the valve on the paper motion
+# also cavitate a chamber, and at the default RK4 step the pressure then undershoots zero and runs
+# away negative in both implementations; anti-windup is checked by test_pid_step_matches_jax.)
+STRESS_GAINS = dict(kp=50.0, ki=6000.0, kd=1.0)
 
 
 def _jax_state(y):
@@ -82,6 +88,10 @@ def test_params_from_jax_equals_peer_defaults():
     np.testing.assert_allclose(PRM["_Lmin"], float(ups.min_leg_length(P)), rtol=1e-15)
     a1, a2 = ups.piston_areas(P)
     np.testing.assert_allclose([PRM["_A1"], PRM["_A2"]], [float(a1), float(a2)], rtol=1e-15)
+    # the peer's hand-set PID gains are copied by hand (no JAX import): keep them in step
+    from ups3s_jax.control import get_controller
+    jg = get_controller("pid").default_gains()
+    assert peer.default_pid_gains() == {k: float(getattr(jg, k)) for k in ("kp", "ki", "kd")}
 
 
 def test_peer_dynamics_matches_reference_values():
@@ -179,6 +189,58 @@ def test_equilibrium_state_matches_jax_initial_state(q0):
     np.testing.assert_allclose(rate[15:], 0, atol=1e-12)
 
 
+# --- PID --------------------------------------------------------------------------------------
+
+def test_pid_step_matches_jax():
+    # random references and measurements large enough to saturate the valve half of the time, so
+    # the back-calculation anti-windup and the filtered derivative are both exercised
+    from ups3s_jax.control import make_pid
+    from ups3s_jax.control.base import Measurement, ReferenceSample
+    rng = np.random.default_rng(3)
+    gains = dict(kp=80.0, ki=900.0, kd=2.0)
+    pid = make_pid(dt=1e-3)
+    jg = _pid_gains(gains)
+    x = 0.225 + 1e-3 * rng.standard_normal(3)
+    zero = jnp.zeros(3)
+
+    def meas(x):
+        return Measurement(jnp.asarray(0.0), jnp.asarray(x), zero)
+
+    def ref(r, rdot):
+        return ReferenceSample(jnp.asarray(0.0), zero, zero, jnp.asarray(r), jnp.asarray(rdot))
+
+    r0 = x + 0.0
+    jstate = pid.init(meas(x), ref(r0, zero), jg)
+    mine = peer.pid_init(x)
+    step = jax.jit(pid.step)
+    saturated = 0
+    for k in range(60):
+        x = x + 2e-4 * rng.standard_normal(3)
+        r = 0.225 + 0.03 * rng.standard_normal(3)
+        rdot = 0.05 * rng.standard_normal(3)
+        jstate, ju = step(jstate, meas(x), ref(r, rdot), jg)
+        mine, u = peer.pid_step(mine, x, r, rdot, gains)
+        saturated += int(np.sum(np.abs(u) >= 1.0))
+        np.testing.assert_allclose(u, ju, rtol=1e-13, atol=1e-14)
+        np.testing.assert_allclose(mine["integral"], jstate.integral, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(mine["velocity"], jstate.derivative.velocity, rtol=1e-12,
+                                   atol=1e-14)
+    assert 20 < saturated < 160
+
+
+def test_peer_reference_matches_jax():
+    from ups3s_jax.references import leg_reference, paper_motion
+    t = np.arange(0, 3000, 37) * 1e-3
+    ref = paper_motion(jnp.asarray(t))
+    q, qdot = peer.paper_reference(t)
+    np.testing.assert_allclose(q, ref.q, atol=1e-15)
+    np.testing.assert_allclose(qdot, ref.qdot, atol=1e-15)
+    r, rdot = peer.leg_reference(q, qdot, PRM)
+    jr, jrdot = leg_reference(ref, P)
+    np.testing.assert_allclose(r, jr, atol=1e-14)
+    np.testing.assert_allclose(rdot, jrdot, atol=1e-15)
+
+
 # --- closed loop ------------------------------------------------------------------------------
 
 def _pid_gains(g):
@@ -219,9 +281,9 @@ def test_rk4_peer_matches_jax_rollout_same_step(jax_runs):
     _compare(mine, ref, q_tol=1e-11, p_tol=1e-3, u_tol=1e-11, x_tol=1e-12)
 
 
-def test_rk4_peer_matches_jax_rollout_saturating_gains(jax_runs):
+def test_rk4_peer_matches_jax_rollout_stress_gains(jax_runs):
     ref = jax_runs["stress"]
-    assert np.mean(np.abs(ref["valve_input"]) >= 1.0) > 0.1      # anti-windup is active
+    assert min(ref["pressure_a"].min(), ref["pressure_b"].min()) < 2e5    # cavitation region
     mine = peer.simulate_rk4(PRM, DURATION, STRESS_GAINS, dt_plant=1e-3 / SUBSTEPS,
                              y0=jax_runs["y0"])
     _compare(mine, ref, q_tol=1e-10, p_tol=1e-2, u_tol=1e-10, x_tol=1e-11)
@@ -230,10 +292,10 @@ def test_rk4_peer_matches_jax_rollout_saturating_gains(jax_runs):
 def test_lsoda_tight_matches_jax_rollout(jax_runs):
     mine = peer.simulate_solve_ivp(PRM, DURATION, peer.default_pid_gains(), y0=jax_runs["y0"],
                                    method="LSODA", rtol=1e-10)
-    _compare(mine, jax_runs["default"], q_tol=1e-9, p_tol=2.0, u_tol=3e-8, x_tol=5e-10)
+    _compare(mine, jax_runs["default"], q_tol=5e-9, p_tol=5.0, u_tol=5e-8, x_tol=2e-9)
 
 
 def test_lsoda_default_tolerance_matches_jax_rollout(jax_runs):
     mine = peer.simulate_solve_ivp(PRM, DURATION, peer.default_pid_gains(), y0=jax_runs["y0"],
                                    method="LSODA", rtol=1e-6)
-    _compare(mine, jax_runs["default"], q_tol=5e-8, p_tol=25.0, u_tol=5e-7, x_tol=1e-8)
+    _compare(mine, jax_runs["default"], q_tol=2e-8, p_tol=20.0, u_tol=2e-7, x_tol=1e-8)

@@ -42,18 +42,18 @@ def test_valve_input_outside_range_is_saturated():
 
 def test_fixed_step_agrees_with_stiff_radau_reference():
     # Open-loop valve sequence crossing zero opening, 60 ms; Radau at rtol 1e-9 restarted at every
-    # sample. RK4 at the rollout's step has a local error ~ (lambda h)^5 for the fastest modes
-    # (spool 377 rad/s, hydraulic ~300 rad/s): far below 1e-8 rad over this horizon.
+    # sample. benchmarks/integrator_study.py measured RK4 at the rollout's step (5e-4 s) within
+    # 2.6e-8 rad and 47 Pa of Radau over 10 s at every bulk modulus; allow 2x that.
     n = 60
     state0 = initial_state(ups.home_attitude(P), P)
     u = open_loop_test_input(jnp.arange(n) * 1e-3, state0.spool_position, amplitude=0.2)
     fixed = jax.jit(open_loop_fixed_step, static_argnames=("substeps", "config"))(
         P, state0, u, substeps=RolloutConfig().substeps)
     stiff = open_loop_radau(P, state0, u)
-    assert float(jnp.max(jnp.abs(fixed.q - stiff.q))) < 1e-8
-    # pressures: 10 MPa scale; 1 Pa is 1e-7 relative
-    assert float(jnp.max(jnp.abs(fixed.pressure_a - stiff.pressure_a))) < 1.0
-    assert float(jnp.max(jnp.abs(fixed.pressure_b - stiff.pressure_b))) < 1.0
+    assert float(jnp.max(jnp.abs(fixed.q - stiff.q))) < 5e-8
+    # pressures: 10 MPa scale; 100 Pa is 1e-5 relative
+    assert float(jnp.max(jnp.abs(fixed.pressure_a - stiff.pressure_a))) < 100.0
+    assert float(jnp.max(jnp.abs(fixed.pressure_b - stiff.pressure_b))) < 100.0
     assert float(jnp.max(jnp.abs(fixed.q[-1] - fixed.q[0]))) > 1e-4   # it did move
 
 

@@ -48,9 +48,10 @@ class Trajectory(NamedTuple):
     t (N,) s; q, omega (N,3) rad, rad/s; q_ref, qdot_ref (N,3) rad, rad/s;
     leg_lengths, displacement, displacement_ref (N,3) m; velocity (N,3) m/s;
     pressure_a, pressure_b (N,3) Pa; spool_position (N,3); valve_input (N,3) (the controller's
-    command, before the valve's saturation); actuator_force (N,3) N;
+    command as it left the controller; the valve saturates it to [-1, 1]); actuator_force (N,3) N;
     diverged () bool: a state became non-finite or left the physical envelope (|roll|, |pitch|
-    > 1 rad, a pressure outside [-Ps, 3 Ps]); first_bad_time () s, inf when not diverged.
+    > 1 rad, a pressure below -0.1 MPa absolute or above 3 Ps); first_bad_time () s, inf when
+    not diverged.
     """
 
     t: jax.Array
@@ -83,8 +84,8 @@ def divergence(t, q, pressure_a, pressure_b, p: Params):
     finite = (jnp.all(jnp.isfinite(q), -1) & jnp.all(jnp.isfinite(pressure_a), -1)
               & jnp.all(jnp.isfinite(pressure_b), -1))
     inside = (jnp.all(jnp.abs(q[:, :2]) < 1.0, -1)
-              & jnp.all(jnp.abs(pressure_a - p.supply_pressure) < 2 * p.supply_pressure, -1)
-              & jnp.all(jnp.abs(pressure_b - p.supply_pressure) < 2 * p.supply_pressure, -1))
+              & jnp.all((pressure_a > -1e5) & (pressure_a < 3 * p.supply_pressure), -1)
+              & jnp.all((pressure_b > -1e5) & (pressure_b < 3 * p.supply_pressure), -1))
     bad = ~(finite & inside)
     diverged = jnp.any(bad)
     first = jnp.where(diverged, t[jnp.argmax(bad)], jnp.inf)
