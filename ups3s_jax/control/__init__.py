@@ -3,7 +3,7 @@
 ``CONTROLLERS`` maps a name to a factory ``make(dt) -> Controller``.
 """
 
-from .base import Controller, Measurement, ReferenceSample
+from .base import Controller, Measurement, ReferenceSample, gains_from_dict, gains_to_dict
 from .pid import PIDGains, PIDState, make_pid
 from .impedance import (CompoundImpedanceGains, JointImpedanceGains, TanhCompoundImpedanceGains,
                         TanhJointImpedanceGains, make_compound_impedance, make_joint_impedance)
@@ -14,7 +14,7 @@ CONTROLLERS = {"pid": make_pid, "joint": make_joint_impedance,
 __all__ = ["Controller", "Measurement", "ReferenceSample", "PIDGains", "PIDState", "make_pid",
            "JointImpedanceGains", "TanhJointImpedanceGains", "CompoundImpedanceGains",
            "TanhCompoundImpedanceGains", "make_joint_impedance", "make_compound_impedance",
-           "CONTROLLERS", "get_controller"]
+           "CONTROLLERS", "get_controller", "gains_to_dict", "gains_from_dict"]
 
 _BUILT: dict = {}
 

@@ -53,10 +53,11 @@ Outer loop: task-space impedance (Eq. 49), compound controller only
     dQ     = -J(q_est)^{-T} (K e + C edot),   K, C diagonal (3,) gains, J = ``leg_jacobian``.
 J maps omega to leg rates, so J^T dQ is a torque in {N} components; K e is read as such a torque.
 The roll/pitch/yaw difference and omega components in {N} agree to first order near home
-(W(q) = I at zero roll and pitch; |W - I| ~ 0.25 at the extreme of the paper motion), so the
+(W(q) = I at zero roll and pitch; |W - I| ~ 0.2 at the extremes of the paper motion), so the
 generalised force opposes the error: e . (J^T dQ) = -e . K e < 0 for edot = 0.
 dQ enters the inner law as the extra load dQ_i (so the actuators are asked for F_v + dQ).
-Joint-only impedance is the same law with dQ = 0 (and equals compound with K = C = 0 exactly).
+Joint-only impedance is the same law with dQ = 0 (it equals compound with K = C = 0 up to
+floating-point round-off).
 
 Nominal model
 -------------
@@ -66,8 +67,12 @@ parameters of a sweep never reach it (``step`` has no params argument).
 
 Default gains and how they were found
 -------------------------------------
-See :data:`HAND_SET_NOTES` (filled in after hand tuning on the nominal plant; the numbers quoted
-there come from ``simulate(default_params(), ctrl, duration=10)`` with the prototype sensors).
+Hand-set on 10 s runs of the paper motion (nominal plant, prototype sensors):
+joint-only K1 = 3e5 N/m, K2 = 1e3 N s/m, k = 70 1/m, h_v = 1.77e-3 m, F_Lmax = 0, v_min = 0.1,
+v_max = 0.5 m/s; compound the same with k = 50 1/m, h_v = 2.48e-3 m, and K = (5e5, 5e5, 0)
+N m/rad, C = (30, 30, 0) N m s/rad; tanh spring F_m = 3e3 N. h_v is not tuned but derived
+(:func:`balanced_blend_offset`). The search, the numbers and the limits (the ~10 Hz yaw mode caps
+k and K_yaw; the 37-43 Hz roll/pitch modes cap K) are in :data:`HAND_SET_NOTES`.
 """
 
 from __future__ import annotations
@@ -103,6 +108,7 @@ __all__ = [
     "validate_gains",
     "default_joint_gains",
     "default_compound_gains",
+    "balanced_blend_offset",
     "HAND_SET_NOTES",
 ]
 
@@ -189,30 +195,113 @@ def validate_gains(g):
     return g
 
 
-# Hand-set defaults (see HAND_SET_NOTES for how they were found).
-_INNER_DEFAULTS = dict(K1=3.0e5, K2=3.0e3, k=300.0, h_v=0.0, F_Lmax=0.0, v_min=0.1, v_max=0.5)
-_TANH_SPRING_F_M = 1.0e3
-_OUTER_DEFAULTS = dict(K=(3.0e3, 3.0e3, 0.0), C=(30.0, 30.0, 0.0))
+# Hand-set defaults (see HAND_SET_NOTES for how they were found). h_v is not listed: it is
+# derived from k and the nominal areas by balanced_blend_offset.
+# k differs: joint-only takes the highest k with margin to the yaw oscillation (k = 100 starts it);
+# the compound loop's outer forces use up part of that margin, so its inner k is lower.
+_INNER_DEFAULTS = dict(K1=3.0e5, K2=1.0e3, F_Lmax=0.0, v_min=0.1, v_max=0.5)
+_JOINT_K = 70.0
+_COMPOUND_K = 50.0
+_TANH_SPRING_F_M = 3.0e3
+_OUTER_DEFAULTS = dict(K=(5.0e5, 5.0e5, 0.0), C=(30.0, 30.0, 0.0))
 
-HAND_SET_NOTES = """(to be filled in after hand tuning)"""
+HAND_SET_NOTES = """
+How the default gains were found (by hand, before any gradient tuning). Every number below is a
+10 s run of the paper motion on the nominal plant, prototype sensors (noise key PRNGKey(0)),
+statistics over t >= 1 s: z_c mean / peak (rad), yaw peak (rad), peak |leg force| (N).
+
+Reading of the law first (module docstring): v_min = 0.1 m/s binds, so u+ ~ 0.246 and
+u- ~ -0.315 are fixed-size velocity commands and the blend is a tanh relay of width ~1/k. The
+small-signal loop gain is ~k (u+ - u-) / 2 = 0.28 k per metre; the spring (~1.5e-5 K1) and the
+damping term add little. The law has no integral action, so its velocity lag is ~rdot / gain.
+
+Joint-only (K1 = 3e5, K2 = 1e3..3e3, F_Lmax = 0, v_min = 0.1, v_max = 0.5):
+- k = 300 (first guess) / 1000: 9.5 Hz yaw limit cycle, 10.6 kN / diverged. This is the SPEC 5
+  yaw mode: yaw moves all three legs together (J's yaw column is 0.082 m for each leg), so it is
+  the common mode of the three valve loops, the softest hydraulic mode (~10 Hz), and it caps k.
+- without h_v the area asymmetry leaves a common-mode error ~0.124/k -> yaw bias 0.02 rad at
+  k = 50; h_v = atanh((sqrt A1 - sqrt A2)/(sqrt A1 + sqrt A2)) / k (balanced_blend_offset)
+  removes it (yaw bias 2.3e-3 rad at k = 70, the rest comes from the load and the motion).
+- with that h_v: k = 50: 1.35e-2 / 2.9e-2, 186 N; k = 70: 1.07e-2 / 2.29e-2, yaw 3.9e-3,
+  219 N; k = 100: 8.1e-3 / 1.75e-2 but 1.0 kN (the yaw oscillation starts). At E' = 4e8 Pa
+  k = 70 already shows 1.15 kN, so k = 70 is the default (the largest with some margin).
+- K2 = 3e4: no gain; K2 = 1e5: diverges (filtered-derivative lag). K1 = 1e6 (k = 50):
+  8.3e-3 but 2.1 kN. v_min = 0.15 at k = 70: the yaw oscillation (9.4 kN) - v_min scales the
+  loop gain like k does. F_Lmax = 2000 (k = 50): 1.14e-2. The tanh spring (F_m = 3e3): z_c
+  within 10 % of the linear spring (joint 1.15e-2 / 2.5e-2).
+
+Compound (outer loop on top; inner k = 50, h_v from k, K1 = 3e5, K2 = 1e3):
+- the outer loop adds stiffness only where it is asked for: with K_yaw = 0 its leg forces are
+  differential (at home J^-T maps roll/pitch torques to forces summing to zero), so it raises
+  the roll/pitch gain without loading the yaw mode. To matter it must rival the inner gain:
+  ~1.5e-5 (du/dF) x 1.8 (J^-T) x K vs 0.28 k x 0.37 (J) -> K ~ 1e6 N m/rad doubles it.
+- K = (K, K, 0): K = 1e5: 9.5e-3 / 1.9e-2; 3e5: 5.8e-3 / 1.1e-2; 5e5: 4.2e-3 / 7.8e-3, 250 N;
+  7e5: 3.2e-3 / 6.1e-3, 0.5-0.8 kN; 8e5: 2.9e-3 / 5.6e-3, 0.9 kN; 1e6: 2.4e-3 but a 37 Hz
+  roll/pitch oscillation (the 43 Hz hydraulic mode) with 4-6 kN; 3e6 diverges. K = 5e5 is the
+  default (half the oscillation threshold; at E' = 4e8 Pa it gives 818 N, K = 6e5 1.2 kN).
+- K_yaw = 1e4 or 2e4: the 9-10 Hz yaw oscillation (9.4 / 11.2 kN) - K_yaw = 0.
+- C: <= 300 changes nothing measurable; 1e3: more force (0.8-3.8 kN), no z_c gain; 1e4
+  diverges; a faster rate filter (150 Hz) does not help. The rate of the FK estimate is noisy
+  (the 9e-5 m quantisation) and lags at the 37-43 Hz modes, so damping through it does not
+  work here. C = (30, 30, 0) is a token value (kept positive so tuners see a gradient).
+  C_yaw = 100-300 excites the yaw mode.
+- inner k = 60-70 with K = 4e5-6e5 is fine at the nominal E' but oscillates in yaw at
+  E' = 4e8 (9.6-11 kN) where k = 50 does not: the outer loop's forces are only differential to
+  first order (the law is nonlinear in F), and they eat part of the yaw margin. Hence k = 50.
+- v_min = 0.12: 3.6e-3 (better, kept at the paper's 0.1); K1 = 6e5: 3.8e-3 but 610 N;
+  F_Lmax = 500: 3.9e-3; K2 = 3e3: no change; tanh spring F_m = 300 / 1e3 / 3e3: 4.5e-3 /
+  4.5e-3 / 4.4e-3.
+
+Result (10 s, t >= 1 s; whole run in brackets):
+  joint-only  z_c 1.07e-2 / 2.29e-2  [1.13e-2 / 2.29e-2], yaw peak 3.9e-3, force 219 N
+  compound    z_c 4.17e-3 / 7.80e-3  [4.30e-3 / 7.80e-3], yaw peak 8.7e-3 [1.4e-2],
+              force 250 N [830 N in the start-up transient]
+  compound (MLP estimator, 32-32 net trained 20000 steps): 4.16e-3 / 7.83e-3, same otherwise.
+So the compound loop earns its place against joint-only (2.6x lower mean z_c, 2.9x lower peak),
+close to the paper's compound numbers (mean ~5e-3, peak ~1e-2). It does NOT beat this
+project's hand-set PID (kp = 30, ki = 400: 1.26e-3 / 2.32e-3, 476 N): the impedance law is a
+type-1 loop (no integral, no velocity feed-forward at v_min = 0.1) whose gain the hydraulic
+modes cap, while the PID's integral removes the velocity lag. At E' = 4e8 Pa the PID falls into
+the yaw oscillation (8.8 kN) while compound stays at 0.8 kN (z_c 4.2e-3 / 7.9e-3).
+"""
 
 
 def _as(x):
     return jnp.asarray(x, dtype=jnp.result_type(float))
 
 
-def default_joint_gains(spring: str = "linear"):
-    """The hand-set inner-loop gains (linear or tanh spring)."""
-    d = {k: _as(v) for k, v in _INNER_DEFAULTS.items()}
+def balanced_blend_offset(k, nominal: "NominalModel | None" = None):
+    """h_v (m) that makes the inner law output u = 0 at zero error, zero force and F_Lmax = 0.
+
+    At F = 0, u+ = v sqrt(K_A / (A1 Ps)) and u- = -v sqrt(K_A / (A2 Ps)), so u = 0 needs
+    w = |u-| / (u+ + |u-|), i.e. tanh(k h_v) = (sqrt(A1) - sqrt(A2)) / (sqrt(A1) + sqrt(A2))
+    (independent of v, Ps and K_A): h_v = 0.1238 / k with the default areas. Without it the
+    asymmetric cylinder (A1 != A2) leaves a steady common-mode displacement error of ~0.124 / k,
+    which shows up as a yaw bias (yaw = 12.2 rad/m x the common-mode leg error at home).
+    """
+    nominal = nominal_model() if nominal is None else nominal
+    r1, r2 = math.sqrt(nominal.A1), math.sqrt(nominal.A2)
+    return math.atanh((r1 - r2) / (r1 + r2)) / k
+
+
+def default_joint_gains(spring: str = "linear", nominal: "NominalModel | None" = None,
+                        k: float = _JOINT_K):
+    """The hand-set gains of the joint-only controller (linear or tanh spring); h_v from
+    :func:`balanced_blend_offset` for the nominal model (default ``default_params()``)."""
+    _check_spring(spring)
+    d = {name: _as(v) for name, v in _INNER_DEFAULTS.items()}
+    d["k"] = _as(k)
+    d["h_v"] = _as(balanced_blend_offset(k, nominal))
+    order = ("K2", "k", "h_v", "F_Lmax", "v_min", "v_max")
+    rest = {k: d[k] for k in order}
     if spring == "linear":
-        return JointImpedanceGains(**d)
-    d.pop("K1")
-    return TanhJointImpedanceGains(F_m=_as(_TANH_SPRING_F_M), **d)
+        return JointImpedanceGains(K1=d["K1"], **rest)
+    return TanhJointImpedanceGains(F_m=_as(_TANH_SPRING_F_M), **rest)
 
 
-def default_compound_gains(spring: str = "linear"):
+def default_compound_gains(spring: str = "linear", nominal: "NominalModel | None" = None):
     """The hand-set compound gains (inner gains + K, C)."""
-    inner = default_joint_gains(spring)._asdict()
+    inner = default_joint_gains(spring, nominal, k=_COMPOUND_K)._asdict()
     outer = {k: _as(v) for k, v in _OUTER_DEFAULTS.items()}
     cls = CompoundImpedanceGains if spring == "linear" else TanhCompoundImpedanceGains
     return cls(**inner, **outer)
@@ -396,7 +485,7 @@ def make_joint_impedance(dt: float = 1e-3, nominal: Params | None = None,
     """
     _check_spring(spring)
     nom = nominal_model(nominal)
-    hand_set = validate_gains(gains if gains is not None else default_joint_gains(spring))
+    hand_set = validate_gains(gains if gains is not None else default_joint_gains(spring, nom))
     smoothing = dict(speed_smoothing=speed_smoothing, denominator_floor=denominator_floor,
                      saturation_smoothing=saturation_smoothing)
 
@@ -419,13 +508,15 @@ def make_compound_impedance(dt: float = 1e-3, nominal: Params | None = None,
                             spring: str = "linear", estimator: str = "newton",
                             velocity_cutoff_hz: float = 50.0, gains=None,
                             fk_iterations: int = 3, mlp_params=None,
+                            attitude_rate_cutoff_hz: float | None = None,
                             speed_smoothing: float = 2e-3, denominator_floor: float = 0.05,
                             saturation_smoothing: float = 0.02) -> Controller:
     """Compound impedance control: the inner law with dQ from the task-space loop (Eq. 49-51).
 
     Args:
-      dt, nominal, spring, velocity_cutoff_hz, smoothing: as :func:`make_joint_impedance`
-        (the filtered derivative of q_est uses the same cut-off).
+      dt, nominal, spring, velocity_cutoff_hz, smoothing: as :func:`make_joint_impedance`.
+      attitude_rate_cutoff_hz: cut-off of the filtered derivative of q_est (default: the same
+        as ``velocity_cutoff_hz``).
       estimator: "newton" (FK by Newton on the nominal IK, warm-started from the previous
         estimate, ``fk_iterations`` steps; 12 at init from home) or "mlp" (the network of
         :mod:`.attitude_estimation`; ``mlp_params`` from ``train_attitude_mlp``, or None to
@@ -437,7 +528,10 @@ def make_compound_impedance(dt: float = 1e-3, nominal: Params | None = None,
     if estimator not in ("newton", "mlp"):
         raise ValueError(f"estimator = {estimator!r} is not allowed: must be 'newton' or 'mlp'")
     nom = nominal_model(nominal)
-    hand_set = validate_gains(gains if gains is not None else default_compound_gains(spring))
+    hand_set = validate_gains(gains if gains is not None
+                               else default_compound_gains(spring, nom))
+    rate_cutoff = velocity_cutoff_hz if attitude_rate_cutoff_hz is None else \
+        attitude_rate_cutoff_hz
     smoothing = dict(speed_smoothing=speed_smoothing, denominator_floor=denominator_floor,
                      saturation_smoothing=saturation_smoothing)
     if estimator == "mlp":
@@ -468,7 +562,7 @@ def make_compound_impedance(dt: float = 1e-3, nominal: Params | None = None,
         lengths = x1 + jnp.asarray(nom.L_min, x1.dtype)
         q_est = estimate(lengths, state.q_est, fk_iterations)
         att_deriv, qdot_est = sensors.derivative_filter_step(state.attitude_derivative, q_est, dt,
-                                                             velocity_cutoff_hz)
+                                                             rate_cutoff)
         dQ = task_space_force(q_est, qdot_est, ref.q, ref.qdot, g.K, g.C,
                               _cast_params(nom.params, x1.dtype))
         u = joint_impedance_law(ref.displacement - x1, ref.velocity, x2_est, dQ, g, nom,
