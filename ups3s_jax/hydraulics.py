@@ -34,6 +34,8 @@ same regularised flow balance with dP/dt = 0, so the full model converges to it 
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -77,14 +79,16 @@ def smooth_positive(x, width):
 
 
 def _g(dp, p_cr):
-    """Regularised square root ``dp / (dp^2 + p_cr^2)^(1/4)`` (sqrt(Pa)): odd, increasing."""
-    return dp * (dp * dp + p_cr * p_cr) ** (-0.25)
+    """Regularised square root ``dp / (dp^2 + p_cr^2)^(1/4)`` (sqrt(Pa)): odd, increasing.
+    Written with hypot so that no intermediate overflows in float32."""
+    return dp / jnp.sqrt(jnp.hypot(dp, p_cr))
 
 
 def _g_prime(dp, p_cr):
     """d _g / d dp = (dp^2 / 2 + p_cr^2) / (dp^2 + p_cr^2)^(5/4) > 0 (1/sqrt(Pa))."""
-    s = dp * dp + p_cr * p_cr
-    return (0.5 * dp * dp + p_cr * p_cr) * s ** (-1.25)
+    t = jnp.hypot(dp, p_cr)
+    r = dp / t
+    return (1.0 - 0.5 * r * r) / jnp.sqrt(t)
 
 
 def _g_inverse(s, p_cr):
@@ -93,7 +97,7 @@ def _g_inverse(s, p_cr):
     From ``g^4 (dp^2 + p_cr^2) = dp^4``: ``dp = s sqrt((s^2 + sqrt(s^4 + 4 p_cr^2)) / 2)``; smooth,
     odd, no branch (the inner square roots have arguments >= p_cr > 0)."""
     s2 = s * s
-    return s * jnp.sqrt(0.5 * (s2 + jnp.sqrt(s2 * s2 + 4.0 * p_cr * p_cr)))
+    return s * jnp.sqrt(0.5 * (s2 + jnp.hypot(s2, 2.0 * p_cr)))  # hypot: no overflow of s^4
 
 
 def orifice_flow(opening, pressure_drop, p: Params):
@@ -249,14 +253,28 @@ def spool_acceleration(spool_position, spool_velocity, valve_input, p: Params):
 
 def _block_solve(matvec, x_like, rhs):
     """Solve J y = rhs where ``matvec`` is linear and acts independently on each element (a block
-    of n = x_like.shape[0] unknowns per element): columns from n basis vectors, then a batched
-    dense solve of the (n, n) blocks."""
+    of n = x_like.shape[0] in (2, 3) unknowns per element): columns from n basis vectors, then
+    Cramer's rule per element (cheap to compile, and the blocks here are well conditioned)."""
     n = x_like.shape[0]
-    cols = [matvec(jnp.zeros_like(x_like).at[k].set(1.0)) for k in range(n)]
-    jac = jnp.stack(cols, axis=1)                     # (n_out, n_in, ...)
-    jac = jnp.moveaxis(jac, (0, 1), (-2, -1))          # (..., n, n)
-    b = jnp.moveaxis(rhs, 0, -1)[..., None]            # (..., n, 1)
-    return jnp.moveaxis(jnp.linalg.solve(jac, b)[..., 0], -1, 0)
+    c = [matvec(jnp.zeros_like(x_like).at[k].set(1.0)) for k in range(n)]   # columns
+    m = [[c[j][i] for j in range(n)] for i in range(n)]                     # m[row][col]
+    if n == 2:
+        det = m[0][0] * m[1][1] - m[0][1] * m[1][0]
+        y0 = (rhs[0] * m[1][1] - m[0][1] * rhs[1]) / det
+        y1 = (m[0][0] * rhs[1] - rhs[0] * m[1][0]) / det
+        return jnp.stack([y0, y1])
+    if n == 3:
+        def det3(a):
+            return (a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
+                    - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+                    + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0]))
+        det = det3(m)
+        out = []
+        for k in range(3):
+            mk = [[rhs[i] if j == k else m[i][j] for j in range(3)] for i in range(3)]
+            out.append(det3(mk) / det)
+        return jnp.stack(out)
+    raise ValueError(f"blocks of {n} unknowns are not supported")
 
 
 def _block_newton(fun, x0, iterations):
@@ -273,7 +291,8 @@ def _bracketed_root(fun, lo, hi, x0, iterations):
     """Safeguarded Newton (Newton-bisection, 'rtsafe') for an increasing scalar function, applied
     elementwise, fixed iteration count. Requires fun(lo) <= 0 <= fun(hi); the bracket shrinks every
     iteration, Newton steps that leave it are replaced by bisection, so it converges for any
-    monotone function (quadratically near a simple root). No gradient (used under custom_root)."""
+    monotone function (quadratically near a simple root). Not for differentiation: callers take
+    the root under stop_gradient and supply the implicit derivative."""
     lo, hi, x0 = (jax.lax.stop_gradient(a) for a in (lo, hi, x0))
     x0 = jnp.clip(x0, lo, hi)
 
@@ -283,7 +302,8 @@ def _bracketed_root(fun, lo, hi, x0, iterations):
         lo = jnp.where(f < 0, x, lo)
         hi = jnp.where(f > 0, x, hi)
         x_n = x - f / df
-        inside = (x_n >= lo) & (x_n <= hi) & jnp.isfinite(x_n)  # non-strict: x_n == x once converged
+        # non-strict: once converged x_n == x sits on the bracket end
+        inside = (x_n >= lo) & (x_n <= hi) & jnp.isfinite(x_n)
         x_new = jnp.where(inside, x_n, 0.5 * (lo + hi))
         x_new = jnp.where(f == 0, x, x_new)
         return x_new, lo, hi
@@ -325,6 +345,7 @@ def _smooth_clip(x, lo, hi, w_lo, w_hi):
 # Equilibrium at rest
 
 
+@functools.partial(jax.jit, static_argnames=("iterations",))
 def equilibrium_pressures_and_spool(static_force, p: Params, iterations: int = 2):
     """Hold-still operating point of each actuator (x2 = 0): (spool_position, P_A, P_B).
 
@@ -343,10 +364,12 @@ def equilibrium_pressures_and_spool(static_force, p: Params, iterations: int = 2
       P_A = (F + A2 (Ps + P0)) / (A1 + A2),  P_B = Ps + P0 - P_A,
       g_s z^2 - l z - g_t = 0  ->  z = (l + sqrt(l^2 + 4 g_s g_t)) / (2 g_s)
     with g_s = g(Ps - P_A), g_t = g(P_A - P0) (g the regularised root) and
-    l = 2 C_L (P_A - P_B) / (K_Q lap). This is the start of ``iterations`` Newton steps on the full
-    3x3 system in (log z, P_A, P_B) (a fixed count, so it jits; at the exact root they only remove
-    round-off); the gradient w.r.t. static_force and every Params leaf is implicit
-    (``jax.lax.custom_root``). Tests check the residuals.
+    l = 2 C_L (P_A - P_B) / (K_Q lap) (unique: for a given spool each chamber's balance has one
+    root, and the force grows monotonically with the spool). ``iterations`` Newton steps on the
+    full 3x3 system in (log z, P_A, P_B) follow (a fixed count, so it jits; at the exact root they
+    only remove round-off). The gradient w.r.t. static_force and every Params leaf is that of the
+    closed form, i.e. the implicit-function derivative of the residual system. Tests check the
+    residuals and the gradient against finite differences.
 
     Args:
       static_force: (3,) N (any shape broadcasting with the leaves).
@@ -367,31 +390,33 @@ def equilibrium_pressures_and_spool(static_force, p: Params, iterations: int = 2
                                  jnp.shape(lam))
     f = jnp.broadcast_to(f, shape)
 
-    def residual(x):
+    def residual(x, c):
         t, pa, pb = x[0], x[1], x[2]
+        ps_, p0_, pc_, hl, lm, a1_, a2_, f_ = c
         ep, em = jnp.exp(t), jnp.exp(-t)
-        ql = lam * (pa - pb)
-        r_a = half_lap * (ep * _g(ps - pa, p_cr) - em * _g(pa - p0, p_cr)) - ql
-        r_b = half_lap * (em * _g(ps - pb, p_cr) - ep * _g(pb - p0, p_cr)) + ql
-        r_f = (a1 * pa - a2 * pb - f) / a1
+        ql = lm * (pa - pb)
+        r_a = hl * (ep * _g(ps_ - pa, pc_) - em * _g(pa - p0_, pc_)) - ql
+        r_b = hl * (em * _g(ps_ - pb, pc_) - ep * _g(pb - p0_, pc_)) + ql
+        r_f = (a1_ * pa - a2_ * pb - f_) / a1_
         return jnp.stack([r_a, r_b, r_f])
 
     pa0 = (f + a2 * (ps + p0)) / (a1 + a2)
     pb0 = ps + p0 - pa0
     g_s, g_t = _g(ps - pa0, p_cr), _g(pa0 - p0, p_cr)
     ell = lam * (pa0 - pb0) / half_lap
-    root = jnp.sqrt(ell * ell + 4.0 * g_s * g_t)
-    # two algebraically equal forms of the positive root, each free of cancellation on its side
-    z = jnp.where(ell >= 0, (ell + root) / (2.0 * g_s), 2.0 * g_t / (root - ell))
-    x0 = jax.lax.stop_gradient(jnp.stack([jnp.log(z), pa0, pb0]))
-
-    def solve(fun, x_init):
-        return _block_newton(fun, x_init, iterations)
-
-    def tangent_solve(lin, y):
-        return _block_solve(lin, y, y)
-
-    x = jax.lax.custom_root(residual, x0, solve, tangent_solve)
+    # two algebraically equal forms of the positive root, each free of cancellation on its side;
+    # each branch gets a harmless input where it is not used (no inf/NaN in either gradient)
+    pos = ell >= 0
+    ell_p, ell_n = jnp.where(pos, ell, 0.0), jnp.where(pos, 0.0, ell)
+    z_p = (ell_p + jnp.sqrt(ell_p * ell_p + 4.0 * g_s * g_t)) / (2.0 * g_s)
+    z_n = 2.0 * g_t / (jnp.sqrt(ell_n * ell_n + 4.0 * g_s * g_t) - ell_n)
+    z = jnp.where(pos, z_p, z_n)
+    x0 = jnp.stack([jnp.log(z), pa0, pb0])
+    # Newton polish for the value (on non-differentiated copies); the derivative is that of the
+    # exact closed form, i.e. the implicit-function derivative of the residual system.
+    consts = jax.lax.stop_gradient((ps, p0, p_cr, half_lap, lam, a1, a2, f))
+    polished = _block_newton(lambda x: residual(x, consts), jax.lax.stop_gradient(x0), iterations)
+    x = x0 + jax.lax.stop_gradient(polished - x0)
     return p.spool_lap * jnp.sinh(x[0]), x[1], x[2]
 
 
@@ -416,9 +441,10 @@ def turbulent_quasi_static_pressures(velocity, spool_position, p: Params):
     return pa, pb
 
 
+@functools.partial(jax.jit, static_argnames=("bounded", "iterations", "leak_iterations"))
 def quasi_static_pressures(velocity, spool_position, p: Params, *, bounded: bool = True,
                            pressure_max=None, iterations: int = 20,
-                           leak_iterations: int = 12):
+                           leak_iterations: int = 32):
     """Quasi-static chamber pressures of the reduced model, Eq. (16-17) regularised: (P_A, P_B).
 
     The pressures at which the regularised valve flows (the SAME law as :func:`valve_flows`)
@@ -437,9 +463,14 @@ def quasi_static_pressures(velocity, spool_position, p: Params, *, bounded: bool
     0 and any x2 (converges in <= 10 steps over x_v in [-1, 1], |x2| <= 0.5 m/s). With leakage
     (C_L > 0) the outer unknown is the pressure difference d = P_A - P_B that drives the leak:
     psi(d) = P_A(C_L d) - P_B(C_L d) - d is decreasing with slope <= -1, its root lies between 0
-    and psi(0), and it is solved by the same safeguarded Newton (``leak_iterations`` steps; skipped
-    with ``lax.cond`` when every C_L is 0). The derivative (w.r.t. velocity, spool position and
-    every Params leaf) is implicit (``jax.lax.custom_root``), never through the iterations.
+    and psi(0), and it is solved by the same safeguarded Newton (``leak_iterations`` steps, stopped
+    early once converged; a single evaluation when every C_L is 0). The derivative (w.r.t.
+    velocity, spool position and every Params leaf) is implicit (one Newton step with a frozen
+    Jacobian from the non-differentiated root: value = root, derivative = -J^-1 dr/d(inputs)),
+    never through the iterations. In float32 the roots carry ~1e-7 relative error (pressure resolution
+    ~1 Pa at Ps), which near x2 = 0 is a large fraction of the tiny balanced flows; harmless.
+    The function is jitted (so that eager calls reuse one compilation); inside an outer jit it is
+    simply inlined.
 
     Physical range: when the valve is (nearly) closed while the piston moves, the flow balance
     asks for pressures far outside [P0, Ps]: the expanding chamber's root goes below P0 and even
@@ -449,8 +480,8 @@ def quasi_static_pressures(velocity, spool_position, p: Params, *, bounded: bool
     smoothly into [0, pressure_max]: a softplus floor at 0 Pa (scale cavitation_pressure / 10,
     i.e. the full model's cavitation limit; < 1e-9 Pa change at P >= P0) and a softplus ceiling at
     ``pressure_max`` (default 2 Ps; scale Ps / 100), a stand-in for port relief valves that keeps
-    the reduced plant from producing unbounded forces. There the gradient w.r.t. x2 and x_v fades
-    to zero. ``bounded=False`` returns the raw roots (leakage is evaluated on the raw roots).
+    the reduced plant from producing unbounded forces (the full model has no relief valve, so the
+    two plants differ there by design). There the gradient w.r.t. x2 and x_v fades to zero. ``bounded=False`` returns the raw roots (leakage is evaluated on the raw roots).
 
     Args:
       velocity: x2 (m/s); spool_position: x_v (-); shapes broadcast (normally (3,)).
@@ -475,64 +506,75 @@ def quasi_static_pressures(velocity, spool_position, p: Params, *, bounded: bool
         ql = leakage_flow(pa, pb, p)
         return jnp.stack([(qa - ql) / k - r_a, (qb + ql) / k - r_b])
 
-    def solve(fun, x_init):
-        del fun, x_init
+    def solve():
         sg = jax.lax.stop_gradient
         o_p_, o_m_, ra, rb, ps_, sp, pc, lm = (sg(jnp.broadcast_to(v, shape)) for v in
                                                 (o_p, o_m, r_a, r_b, ps, span, p_cr, lam))
-        zero = jnp.zeros(shape, ps_.dtype)
+        zero = jnp.zeros((2,) + tuple(shape), ps_.dtype)
+        # both chambers in one vectorised solve, stacked on a new leading axis:
+        # A: supply land o_plus, tank land o_minus, demand r_a + lam d, unknown a = Ps - P_A
+        # B: supply land o_minus, tank land o_plus, demand r_b - lam d, unknown b = Ps - P_B
+        o_s, o_t = jnp.stack([o_p_, o_m_]), jnp.stack([o_m_, o_p_])
+        demand, sign = jnp.stack([ra, rb]), jnp.stack([jnp.ones_like(ra), -jnp.ones_like(ra)])
+        eps = jnp.finfo(ps_.dtype).eps
 
         def chambers(d):
-            """Raw (P_A, P_B) for leak flow lam d, and d(P_A - P_B)/d(d)."""
-            # chamber A: supply land o_plus, tank land o_minus; a = Ps - P_A
-            a = _supply_drop_root(o_p_, o_m_, ra + lm * d, zero, zero, sp, pc, iterations)
-            # chamber B: supply land o_minus, tank land o_plus; b = Ps - P_B
-            b = _supply_drop_root(o_m_, o_p_, rb - lm * d, zero, zero, sp, pc, iterations)
-            ra_prime = o_p_ * _g_prime(a, pc) + o_m_ * _g_prime(a - sp, pc)
-            rb_prime = o_m_ * _g_prime(b, pc) + o_p_ * _g_prime(b - sp, pc)
-            return ps_ - a, ps_ - b, -lm / ra_prime - lm / rb_prime
+            """Raw (P_A, P_B) for the leak flow lam d, and d(P_A - P_B)/d(d)."""
+            ab = _supply_drop_root(o_s, o_t, demand + sign * lm * d, zero, zero, sp, pc,
+                                   iterations)
+            slope = o_s * _g_prime(ab, pc) + o_t * _g_prime(ab - sp, pc)
+            return ps_ - ab[0], ps_ - ab[1], -lm / slope[0] - lm / slope[1]
 
-        pa0, pb0, _ = chambers(zero)
-        d0 = pa0 - pb0
+        # Leak: the increasing function -psi(d) = d - (P_A - P_B)(d) has its root between 0 and
+        # d0 = (P_A - P_B)(0) (slope >= 1), so the first evaluation at d = 0 sets the bracket.
+        # It can span many decades (d0 ~ 1e13 Pa for a closed valve and a moving piston), so
+        # bisection halves it in w = asinh(d / p_cr) (decades in a few steps), and a Newton step
+        # is taken only if it stays inside the bracket and is shorter than half the step before
+        # last (as in Numerical Recipes' rtsafe). Without leakage the first evaluation is exact
+        # and the loop stops there.
+        def body(state):
+            i, d, lo, hi, step_last, step_old, _, _, _ = state
+            pa, pb, slope = chambers(d)
+            f = d - (pa - pb)
+            df = 1.0 - slope
+            first = i == 0
+            lo = jnp.where(first, jnp.minimum(d, d - f), jnp.where(f < 0, d, lo))
+            hi = jnp.where(first, jnp.maximum(d, d - f), jnp.where(f > 0, d, hi))
+            step = f / df
+            d_n = d - step
+            small = jnp.abs(step) <= 16.0 * eps * (jnp.abs(d) + pc)  # converged: stay
+            good = ((d_n >= lo) & (d_n <= hi) & jnp.isfinite(d_n)
+                    & ((2.0 * jnp.abs(step) <= jnp.abs(step_old)) | small))
+            d_b = pc * jnp.sinh(0.5 * (jnp.arcsinh(lo / pc) + jnp.arcsinh(hi / pc)))
+            d_new = jnp.where(good, d_n, d_b)
+            d_new = jnp.where(f == 0, d, d_new)
+            done = jnp.all(small | (f == 0)) | (first & jnp.all(lm == 0))
+            return (i + 1, d_new, lo, hi, jnp.where(good, step, d - d_b), step_last, done,
+                    pa, pb)
 
-        def leaky(_):
-            # increasing function -psi(d) = d - (P_A - P_B)(d), root in [min(0, d0), max(0, d0)].
-            # The bracket can span many decades (d0 ~ 1e13 Pa for a closed valve and a moving
-            # piston), so bisection halves it in w = asinh(d / p_cr) (decades in a few steps),
-            # and a Newton step is taken only if it stays inside the bracket and is shorter than
-            # half the step before last (as in Numerical Recipes' rtsafe).
-            lo, hi = jnp.minimum(zero, d0), jnp.maximum(zero, d0)
+        def keep_going(state):
+            return (state[0] < leak_iterations + 1) & jnp.logical_not(state[6])
 
-            def body(_, state):
-                d, lo, hi, step_last, step_old = state
-                pa, pb, slope = chambers(d)
-                f = d - (pa - pb)
-                df = 1.0 - slope
-                lo = jnp.where(f < 0, d, lo)
-                hi = jnp.where(f > 0, d, hi)
-                step = f / df
-                d_n = d - step
-                good = ((d_n >= lo) & (d_n <= hi) & jnp.isfinite(d_n)
-                        & (2.0 * jnp.abs(step) <= jnp.abs(step_old)))
-                w_mid = 0.5 * (jnp.arcsinh(lo / pc) + jnp.arcsinh(hi / pc))
-                d_b = pc * jnp.sinh(w_mid)
-                d_new = jnp.where(good, d_n, d_b)
-                d_new = jnp.where(f == 0, d, d_new)
-                return d_new, lo, hi, jnp.where(good, step, d - d_b), step_last
+        z, big = zero[0], jnp.full(shape, jnp.inf, ps_.dtype)
+        # while_loop (early exit, also under vmap): the solve is never differentiated (all its
+        # inputs are stop_gradient-ed); the Newton step below supplies the derivative.
+        out = jax.lax.while_loop(keep_going, body, (0, z, z, z, big, big, jnp.array(False), z, z))
+        return jnp.stack([out[7], out[8]])
 
-            big = jnp.full(shape, jnp.inf, ps_.dtype)
-            d, _, _, _, _ = jax.lax.fori_loop(0, leak_iterations, body, (d0, lo, hi, big, big))
-            pa, pb, _ = chambers(d)
-            return jnp.stack([pa, pb])
-
-        def tight(_):
-            return jnp.stack([pa0, pb0])
-
-        return jax.lax.cond(jnp.any(lm != 0), leaky, tight, None)
-
-    x0 = jnp.zeros((2,) + tuple(shape), jnp.result_type(ps, r_a))
-    x = jax.lax.custom_root(residual, x0, solve, tangent_solve=lambda lin, y: _block_solve(lin, y, y))
-    pa, pb = x[0], x[1]
+    # Implicit derivative without custom_root: one Newton step from the (non-differentiated)
+    # root, x = x* - J(x*)^-1 r(x*, inputs) with J held constant. Its value is the root (the
+    # step only removes round-off) and its derivative is exactly -J^-1 dr/d(inputs).
+    x_star = jax.lax.stop_gradient(solve())
+    pa_s, pb_s = x_star[0], x_star[1]
+    res = residual(x_star)
+    sg = jax.lax.stop_gradient
+    o_p_, o_m_, pc_, ps_, p0_, lm_ = (sg(v) for v in (o_p, o_m, p_cr, ps, p0, lam))
+    g_a = o_p_ * _g_prime(ps_ - pa_s, pc_) + o_m_ * _g_prime(pa_s - p0_, pc_) + lm_
+    g_b = o_m_ * _g_prime(ps_ - pb_s, pc_) + o_p_ * _g_prime(pb_s - p0_, pc_) + lm_
+    # J = [[-g_a, lm], [lm, -g_b]], det = g_a g_b - lm^2 > 0
+    det = g_a * g_b - lm_ * lm_
+    pa = pa_s - (-g_b * res[0] - lm_ * res[1]) / det
+    pb = pb_s - (-lm_ * res[0] - g_a * res[1]) / det
     if bounded:
         p_hi = 2.0 * ps if pressure_max is None else pressure_max
         w_lo = 0.1 * p.cavitation_pressure
