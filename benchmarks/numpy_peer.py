@@ -11,7 +11,7 @@ Model (SPEC.md sections 1-5, ``docs/hydraulics_contract.md``)
                d_i = A_i - B_i, l_i = |d_i|, s_i = d_i / l_i, ldot = J omega, J_i = (R a_i x s_i)^T
   dynamics     seven bodies (platform, 3 barrels, 3 rods), Kane's equations in omega coordinates:
                H(q) omegadot + c(q, omega) = J^T Q + tau_g(q) (+ external wrench)
-  hydraulics   per the contract (regularised orifices, tanh bulk modulus, smooth end stops,
+  hydraulics   per the contract (regularised orifices, softplus-tanh bulk modulus, smooth end stops,
                second-order spool)
   state        y (18,) = [q (3), omega (3), P_A (3), P_B (3), x_v (3), x_v' (3)]
   controller   per-actuator PID on x1 with back-calculation anti-windup and the filtered derivative
@@ -359,8 +359,11 @@ def hydraulic_rates(x1, x2, pa, pb, xv, prm):
     q_l = prm["internal_leakage"] * (pa - pb)
     v_a = prm["dead_volume_a"] + prm["_A1"] * x1
     v_b = prm["dead_volume_b"] + prm["_A2"] * (prm["stroke"] - x1)
-    e_a = prm["bulk_modulus"] * np.tanh(pa / prm["cavitation_pressure"])
-    e_b = prm["bulk_modulus"] * np.tanh(pb / prm["cavitation_pressure"])
+    width = 0.01 * prm["cavitation_pressure"]
+    e_a = prm["bulk_modulus"] * np.tanh(width * np.logaddexp(0.0, pa / width)
+                                        / prm["cavitation_pressure"])
+    e_b = prm["bulk_modulus"] * np.tanh(width * np.logaddexp(0.0, pb / width)
+                                        / prm["cavitation_pressure"])
     dpa = e_a / v_a * (q_pa - q_at - q_l - prm["_A1"] * x2)
     dpb = e_b / v_b * (q_pb - q_bt + q_l + prm["_A2"] * x2)
     return dpa, dpb

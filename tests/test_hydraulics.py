@@ -58,7 +58,10 @@ def _np_rates(x1, x2, pa, pb, xv, e=7e8):
     va = float(P.dead_volume_a) + A1 * x1
     vb = float(P.dead_volume_b) + A2 * (S - x1)
     pc = float(P.cavitation_pressure)
-    return (e * np.tanh(pa / pc) / va * (qa - A1 * x2), e * np.tanh(pb / pc) / vb * (qb + A2 * x2))
+    w = 0.01 * pc
+    ea = e * np.tanh(w * np.logaddexp(0.0, pa / w) / pc)
+    eb = e * np.tanh(w * np.logaddexp(0.0, pb / w) / pc)
+    return ea / va * (qa - A1 * x2), eb / vb * (qb + A2 * x2)
 
 
 def _np_friction(v):
@@ -483,9 +486,11 @@ def test_float32_jit_vmap():
 
 def test_expanding_chamber_with_closed_valve_stays_above_zero():
     """Piston pulled out (x2 = +0.05 m/s) with the valve centred: chamber A must be filled
-    through the lap leakage only, so its pressure collapses. E(P) = E' tanh(P / p_cav) -> 0 at
-    P = 0 makes zero absolute pressure a barrier of the ODE; the check allows -1e3 Pa for the
-    integrator (atol 1 Pa; a constant modulus would instead drop at ~1e8 Pa/s without limit)."""
+    through the lap leakage only, so its pressure collapses. E(P) -> 0 near P = 0 and decays like
+    e^(P/w) below it (w = p_cav/100 = 200 Pa), so the pressure sinks below zero only
+    logarithmically: -w ln(1 + a t / w) with a = E' w |A1 x2| / (p_cav V) ~ 3e7 Pa/s, about
+    -1.6 kPa at 0.2 s; the check allows -5e3 Pa (a constant modulus would instead drop at
+    ~1e8 Pa/s without limit)."""
     v, x10 = 0.05, 0.1
 
     def rate(t, y):
@@ -497,7 +502,7 @@ def test_expanding_chamber_with_closed_valve_stays_above_zero():
                     jac=lambda t, y: np.asarray(jac(t, y)), rtol=1e-8, atol=1.0, dense_output=True)
     assert sol.success
     p_a = sol.sol(np.linspace(0.0, 0.2, 2001))[0]
-    assert p_a.min() >= -1e3
+    assert p_a.min() >= -5e3
     assert p_a[-1] < 1e3          # it did cavitate (the flow balance root is about -5e11 Pa)
     # the same with a plain fixed-step explicit integrator (dt = 1 us, RK4)
     step = jax.jit(lambda t, y, dt: _rk4(rate, t, y, dt))
@@ -505,7 +510,7 @@ def test_expanding_chamber_with_closed_valve_stays_above_zero():
     for _ in range(20):                      # 20 x 100 us windows = 2 ms past the collapse
         y, t = _rk4_many(step, t, y, dt, 100)
         lowest = min(lowest, float(y[0]))
-    assert lowest >= -1e3 and float(y[0]) < 1e3
+    assert lowest >= -5e3 and float(y[0]) < 1e3
 
 
 def _rk4(f, t, y, dt):

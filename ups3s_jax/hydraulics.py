@@ -23,10 +23,9 @@ has a kink in x_v and an infinite slope at dp = 0. The contract replaces it by
 No ``jnp.where`` branches are used in the model itself, so values and gradients are finite
 everywhere, including x_v = 0, dp = 0, x2 = 0.
 
-Physical pressures: the effective bulk modulus ``E(P) = E' tanh(P / p_cav)`` vanishes at zero
-absolute pressure, so P = 0 is a barrier that the pressure ODE approaches but does not cross
-(entrained air / cavitation), without a clamp. Note that P = 0 is then a fixed point of the ODE:
-start chambers at a positive pressure (e.g. from :func:`equilibrium_pressures_and_spool`).
+Physical pressures: the effective bulk modulus (:func:`effective_bulk_modulus`) vanishes near zero
+absolute pressure and stays positive below it, so a cavitating chamber settles near 0 Pa
+(entrained air / cavitation) without a clamp, and recovers as soon as oil flows in.
 
 The reduced (singular-perturbation, Eq. 16-18) model :func:`quasi_static_pressures` solves the
 same regularised flow balance with dP/dt = 0, so the full model converges to it as E' grows.
@@ -165,12 +164,20 @@ def chamber_volumes(displacement, p: Params):
 
 
 def effective_bulk_modulus(pressure, p: Params):
-    """``E(P) = E' tanh(P / p_cav)`` (Pa), E' = ``bulk_modulus``, p_cav = ``cavitation_pressure``.
+    """``E(P) = E' tanh(w softplus(P / w) / p_cav)`` (Pa), E' = ``bulk_modulus``,
+    p_cav = ``cavitation_pressure``, w = p_cav / 100.
 
-    Equal to E' (to 1e-8) above ~10 p_cav = 0.2 MPa; falls linearly to zero at P = 0 (absolute):
-    oil with entrained air, which is what keeps pressures physical (P >= ~0) without a clamp.
+    Equal to E' (to 1e-8) above ~10 p_cav = 0.2 MPa and to E' tanh(P / p_cav) for P >> w; falls
+    to zero near P = 0 (absolute): oil with entrained air, which keeps pressures physical without
+    a clamp. The softplus keeps E(P) > 0 for P < 0 too (it decays like e^(P/w) there): with a
+    plain tanh, E < 0 below zero, and a chamber pushed an ulp below zero by the integrator then
+    ran away to -MPa as soon as oil flowed back in (found by the NumPy peer). Now a chamber pulled
+    with its valve closed sinks below zero only logarithmically (-w ln(1 + a t / w), about
+    -2 kPa after 0.2 s of a 0.05 m/s pull), and any inflow brings it back.
     """
-    return p.bulk_modulus * jnp.tanh(jnp.asarray(pressure) / p.cavitation_pressure)
+    width = 0.01 * p.cavitation_pressure
+    return p.bulk_modulus * jnp.tanh(
+        width * jax.nn.softplus(jnp.asarray(pressure) / width) / p.cavitation_pressure)
 
 
 def pressure_rates(displacement, velocity, pressure_a, pressure_b, spool_position, p: Params):
@@ -287,9 +294,9 @@ def _block_newton(fun, x0, iterations):
     return jax.lax.fori_loop(0, iterations, body, x0)
 
 
-def _bracketed_root(fun, lo, hi, x0, iterations):
+def _bracketed_root(fun_and_slope, lo, hi, x0, iterations):
     """Safeguarded Newton (Newton-bisection, 'rtsafe') for an increasing scalar function, applied
-    elementwise, fixed iteration count. Requires fun(lo) <= 0 <= fun(hi); the bracket shrinks every
+    elementwise, fixed iteration count; ``fun_and_slope(x)`` returns (f(x), f'(x)). Requires fun(lo) <= 0 <= fun(hi); the bracket shrinks every
     iteration, Newton steps that leave it are replaced by bisection, so it converges for any
     monotone function (quadratically near a simple root). Not for differentiation: callers take
     the root under stop_gradient and supply the implicit derivative."""
@@ -298,7 +305,7 @@ def _bracketed_root(fun, lo, hi, x0, iterations):
 
     def body(_, state):
         x, lo, hi = state
-        f, df = jax.jvp(fun, (x,), (jnp.ones_like(x),))
+        f, df = fun_and_slope(x)
         lo = jnp.where(f < 0, x, lo)
         hi = jnp.where(f > 0, x, hi)
         x_n = x - f / df
@@ -328,10 +335,12 @@ def _supply_drop_root(o_s, o_t, r, lam, b0, span, p_cr, iterations):
     hi = jnp.maximum(span + s, b0)
     guess = jnp.where(o_s >= o_t, _g_inverse(r / o_s, p_cr), span - _g_inverse(-r / o_t, p_cr))
 
-    def fun(a):
-        return o_s * _g(a, p_cr) + o_t * _g(a - span, p_cr) + lam * (a - b0) - r
+    def fun_and_slope(a):
+        f = o_s * _g(a, p_cr) + o_t * _g(a - span, p_cr) + lam * (a - b0) - r
+        df = o_s * _g_prime(a, p_cr) + o_t * _g_prime(a - span, p_cr) + lam
+        return f, df
 
-    return _bracketed_root(fun, lo, hi, guess, iterations)
+    return _bracketed_root(fun_and_slope, lo, hi, guess, iterations)
 
 
 def _smooth_clip(x, lo, hi, w_lo, w_hi):

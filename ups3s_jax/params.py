@@ -73,7 +73,7 @@ class Params:
       end_stop_damping        N s/m, damping while in contact
       end_stop_smoothing      m, length scale of the smooth contact onset
       cavitation_pressure     Pa, scale below which the effective bulk modulus falls to zero
-                              (E(P) = E' tanh(P / cavitation_pressure): keeps P >= ~0)
+                              (E(P) = E' tanh(w softplus(P/w) / cavitation_pressure), w = it/100)
     """
 
     upper_radius: Any
