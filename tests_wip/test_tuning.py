@@ -1,0 +1,315 @@
+"""Tests of the gradient-based gain tuning (tuning/).
+
+Cost: every test that runs a rollout shares ONE compiled tuner step (module fixture ``tuner``:
+PID, 0.3 s of paper motion, ideal sensors, 2 starts vmapped), so the file compiles the rollout's
+forward-mode gradient once (~25 s CPU) and then runs steps of ~0.1-0.5 s. Everything else is
+cheap (parameter maps, configs, pure loss functions). The compound-controller gradient check is
+opt-in (UPS3S_SLOW_TESTS=1): it compiles a second, bigger rollout.
+"""
+
+import json
+import math
+import os
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from ups3s_jax.control import get_controller  # noqa: E402
+from ups3s_jax.rollout import Trajectory  # noqa: E402
+
+from tuning.config import TuneConfig, config_from_dict, load_config  # noqa: E402
+from tuning.loss import LossConfig, trajectory_loss  # noqa: E402
+from tuning.optimize import OptimizerConfig, Tuner, make_optimizer  # noqa: E402
+from tuning.params import GainSpace  # noqa: E402
+from tuning.problem import aggregate_terms, make_problem  # noqa: E402
+from tuning.report import write_gains  # noqa: E402
+from tuning.robust import PlantSampler, sample_plants, validation_plants  # noqa: E402
+
+TOTAL_STEPS = 5
+
+
+@pytest.fixture(scope="module")
+def tuner():
+    # window from 0.1 s so that 200 of the 300 samples count; ideal sensors: smooth loss
+    problem = make_problem("pid", horizon=0.3, sensors="ideal", loss=LossConfig(t_start=0.1))
+    return Tuner(problem, total_steps=TOTAL_STEPS, n_starts=2, seed=0)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tuner):
+    return tuner.run()
+
+
+def _loss_and_grad(tuner, theta_row, start=0):
+    """Loss and gradient at theta_row for start ``start``, through the one compiled step."""
+    state = tuner.init_state()
+    theta = state.theta.at[start].set(jnp.asarray(theta_row))
+    _, info = tuner.step(state._replace(theta=theta))
+    return float(info.loss[start]), np.asarray(info.grad[start])
+
+
+# --------------------------------------------------------------------------- gradient
+
+
+def test_gradient_matches_central_differences(tuner):
+    # Forward-mode JVPs are exact derivatives up to rounding. Central differences with step h in
+    # log-gain units have truncation error ~ h^2/6 |f'''| (~1e-9 relative for h = 1e-4 when the
+    # third log-derivative is of the order of f) and rounding ~ eps |f| / h ~ 1e-12 relative.
+    # The PID's clip (a kink) could add an O(h) error if the valve saturates exactly during the
+    # window; a bound of 1e-6 relative leaves a factor ~1000 over the smooth estimate.
+    theta0 = np.asarray(tuner.starts[0])
+    loss0, grad = _loss_and_grad(tuner, theta0)
+    assert math.isfinite(loss0) and np.all(np.isfinite(grad))
+    h = 1e-4
+    fd = []
+    for i in range(theta0.size):
+        e = np.zeros_like(theta0)
+        e[i] = h
+        fd.append((_loss_and_grad(tuner, theta0 + e)[0] - _loss_and_grad(tuner, theta0 - e)[0])
+                  / (2 * h))
+    fd = np.asarray(fd)
+    assert np.all(np.abs(grad) > 1e-3 * abs(loss0))        # a real, non-trivial gradient
+    np.testing.assert_allclose(grad, fd, rtol=1e-6)
+
+
+@pytest.mark.skipif(os.environ.get("UPS3S_SLOW_TESTS") != "1",
+                    reason="compiles the compound rollout's gradient (~1-2 min): "
+                           "UPS3S_SLOW_TESTS=1 to run")
+def test_compound_gradient_matches_central_differences():
+    problem = make_problem("compound", horizon=0.2, sensors="ideal",
+                           loss=LossConfig(t_start=0.05))
+    theta0 = jnp.asarray(problem.space.theta0)
+    key = jax.random.PRNGKey(0)
+    loss0, grad, _ = problem.value_and_grad_fn(theta0, key)
+    h = 1e-4
+    for i in range(theta0.size):
+        e = jnp.zeros_like(theta0).at[i].set(h)
+        lp = problem.value_and_grad_fn(theta0 + e, key)[0]
+        lm = problem.value_and_grad_fn(theta0 - e, key)[0]
+        fd = float((lp - lm) / (2 * h))
+        # the smooth impedance law has no kink: same bound as the PID test, plus an absolute
+        # floor for gains that barely act in 0.2 s (v_max: its smooth min is idle)
+        assert abs(float(grad[i]) - fd) <= 1e-6 * abs(fd) + 1e-8 * abs(float(loss0)), \
+            (problem.space.names[i], float(grad[i]), fd)
+
+
+# --------------------------------------------------------------------------- optimiser
+
+
+def test_short_run_lowers_the_loss(uninterrupted):
+    # On 0.3 s the start transient dominates the loss and the hand-set PID (chosen on 6 s runs
+    # for yaw quietness) is too soft for it: 5 Adam steps at lr 0.1 (log units) raise kp, ki by
+    # ~30-40 %, which lowers this loss by ~40-50 % (deterministic: ideal sensors, float64). A
+    # margin of 20 % is far above rounding and well below the drop.
+    hist = uninterrupted.history
+    hand_set = hist["loss"][0, 0]
+    assert np.all(hist["ok"]) and np.all(uninterrupted.n_skipped == 0)
+    assert hist["best_loss"][-1, 0] < 0.8 * hand_set
+    assert uninterrupted.best_loss <= hist["best_loss"][-1, 0]
+    assert uninterrupted.steps == TOTAL_STEPS
+    # multi-start: two starts, the reported best is the lowest of the two
+    assert hist["loss"].shape == (TOTAL_STEPS, 2)
+    lo, _, hi = uninterrupted.spread["best_loss"]
+    assert lo == uninterrupted.best_loss and hi >= lo
+
+
+def test_resume_is_bit_identical(tuner, uninterrupted, tmp_path):
+    path = tmp_path / "ckpt.npz"
+    first = tuner.run(steps=2, checkpoint=path, checkpoint_every=1)
+    assert first.steps == 2
+    # continue from the file only (nothing carried over in memory)
+    resumed = tuner.resume(path)
+    assert resumed.steps == TOTAL_STEPS
+    a = jax.tree.leaves(jax.device_get(uninterrupted.state))
+    b = jax.tree.leaves(jax.device_get(resumed.state))
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        assert np.asarray(x).dtype == np.asarray(y).dtype
+        assert np.array_equal(np.asarray(x), np.asarray(y))
+    assert set(uninterrupted.history) == set(resumed.history)
+    for k in uninterrupted.history:
+        assert np.array_equal(uninterrupted.history[k], resumed.history[k], equal_nan=True), k
+    assert resumed.best_loss == uninterrupted.best_loss
+    # a fresh Tuner with the same settings reads the checkpoint; other settings are refused
+    same = Tuner(tuner.problem, total_steps=TOTAL_STEPS, n_starts=2, seed=0)
+    state, _ = same.load_checkpoint(path)
+    assert np.array_equal(np.asarray(state.theta), np.asarray(resumed.state.theta))
+    other = Tuner(tuner.problem, total_steps=TOTAL_STEPS + 1, n_starts=2, seed=0)
+    with pytest.raises(ValueError, match="total_steps"):
+        other.load_checkpoint(path)
+
+
+def test_non_finite_step_is_skipped_and_counted(tuner):
+    state = tuner.init_state()
+    # start 1 at kp = ki = exp(800) = inf (float64 overflows): its loss or gradient is not finite
+    bad = state._replace(theta=state.theta.at[1].set(800.0))
+    new, info = tuner.step(bad)
+    ok = np.asarray(info.ok)
+    assert ok.tolist() == [True, False]
+    assert not (np.isfinite(info.loss[1]) and np.all(np.isfinite(info.grad[1])))
+    assert np.asarray(new.n_skipped).tolist() == [0, 1]
+    # the skipped start keeps its parameters and optimiser state exactly
+    assert np.array_equal(np.asarray(new.theta[1]), np.asarray(bad.theta[1]))
+    for x, y in zip(jax.tree.leaves(new.opt_state), jax.tree.leaves(bad.opt_state)):
+        assert np.array_equal(np.asarray(x)[1], np.asarray(y)[1])
+    # ... and the other start moved on
+    assert not np.array_equal(np.asarray(new.theta[0]), np.asarray(bad.theta[0]))
+    assert np.isinf(float(new.best_loss[1]))
+
+
+def test_diverged_rollout_gives_nan_loss_not_an_average():
+    n = 50
+    t = jnp.arange(n) * 1e-3
+    z3 = jnp.zeros((n, 3))
+    q_ref = jnp.tile(jnp.array([0.0, 0.0, math.pi / 6]), (n, 1))
+    traj = Trajectory(t, q_ref + 1e-3, z3, q_ref, z3, z3, z3, z3, z3, z3, z3, z3, z3, z3,
+                      jnp.asarray(False), jnp.asarray(jnp.inf))
+    loss, terms = trajectory_loss(traj, LossConfig(t_start=0.0))
+    assert np.isfinite(loss) and not bool(terms.diverged)
+    loss_d, terms_d = trajectory_loss(traj._replace(diverged=jnp.asarray(True)),
+                                      LossConfig(t_start=0.0))
+    assert np.isnan(loss_d) and bool(terms_d.diverged)
+    # in a batch of plant samples one diverged sample makes the aggregate NaN (mean and CVaR)
+    both = jax.tree.map(lambda a, b: jnp.stack([a, b]), terms, terms_d)
+    for risk in ("mean", "cvar"):
+        agg, t_agg = aggregate_terms(jnp.stack([loss, loss_d]), both, risk)
+        assert np.isnan(agg) and bool(t_agg.diverged)
+    # CVaR of finite samples: the mean of the worst ceil(alpha n)
+    ok = jax.tree.map(lambda a: jnp.stack([a] * 4), terms)
+    agg, _ = aggregate_terms(jnp.array([1.0, 4.0, 2.0, 3.0]), ok, "cvar", 0.5)
+    assert float(agg) == 3.5
+
+
+# --------------------------------------------------------------------------- parameterisation
+
+
+def test_gain_space_round_trip_bounds_and_errors():
+    g0 = get_controller("compound").default_gains()
+    space = GainSpace(g0, controller_name="compound")
+    th = space.theta0
+    g = space.to_gains(jnp.asarray(th))
+    for f in g0._fields:
+        np.testing.assert_allclose(np.asarray(getattr(g, f)), np.asarray(getattr(g0, f)),
+                                   rtol=1e-12)
+    np.testing.assert_allclose(space.from_gains(g0), th, atol=1e-12)
+    # log space: +1 in theta is a factor e on a positive gain; h_v (signed) is linear
+    th2 = th.copy()
+    th2[space.names.index("K1")] += 1.0
+    assert float(space.to_gains(jnp.asarray(th2)).K1) == pytest.approx(math.e * 3e5)
+    # tied vector K keeps its zero yaw entry; K[2] can be freed with a positive start
+    assert float(space.to_gains(jnp.asarray(th2)).K[2]) == 0.0
+    s2 = GainSpace(g0, ["K[2]", "h_v"], init={"K[2]": 100.0},
+                   bounds={"K[2]": (1.0, 1e4), "h_v": (-0.01, 0.01)})
+    for t in (-50.0, 0.0, 50.0):
+        g = s2.to_gains(jnp.array([t, t]))
+        assert 1.0 <= float(g.K[2]) <= 1e4 and -0.01 <= float(g.h_v) <= 0.01
+    s3 = GainSpace(g0, ["K1"], bounds={"K1": (1e4, 1e6)}, bound_mode="clip")
+    assert float(s3.to_gains(s3.project(jnp.array([100.0]))).K1) == pytest.approx(1e6)
+    for kwargs, words in [
+        (dict(free=["kp"]), ["'kp'", "K1"]),
+        (dict(free=["F_Lmax"]), ["F_Lmax", "0.0", "> 0"]),
+        (dict(free=["K1"], bounds={"K1": (0.0, 1.0)}), ["bounds['K1']", "0 < lo < hi"]),
+        (dict(free=["K1"], bounds={"K1": (1.0, 2.0)}), ["K1", "300000", "outside"]),
+        (dict(free=["K1"], init={"K2": 1.0}), ["init['K2']", "free gains"]),
+        (dict(free=["K", "K[0]"]), ["'K[0]'", "'K'"]),
+        (dict(free=["K1"], bound_mode="box"), ["bound_mode", "'box'", "sigmoid"]),
+    ]:
+        with pytest.raises(ValueError) as err:
+            GainSpace(g0, controller_name="compound", **kwargs)
+        for w in words:
+            assert w in str(err.value), (w, str(err.value))
+    # multi-start draws: row 0 is the hand-set start, the others differ, reproducibly
+    a = space.perturb(jax.random.PRNGKey(1), 4)
+    b = space.perturb(jax.random.PRNGKey(1), 4)
+    assert np.array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(a[0]), th)
+    assert not np.allclose(np.asarray(a[1]), th)
+
+
+# --------------------------------------------------------------------------- robust samples
+
+
+def test_plant_samples_ranges_and_fixed_validation_set():
+    import ups3s_jax as ups
+
+    p = ups.default_params()
+    s = PlantSampler()
+    plants = sample_plants(jax.random.PRNGKey(3), 64, p, s)
+    ups.validate_params(plants)
+    bm = np.asarray(plants.bulk_modulus)
+    assert bm.shape == (64,) and bm.min() >= 2e8 and bm.max() <= 1.4e9
+    scale = np.asarray(plants.platform_mass) / 200.0
+    assert scale.min() >= 0.5 and scale.max() <= 2.0
+    np.testing.assert_allclose(np.asarray(plants.platform_inertia)[:, 2], 25.0 * scale)
+    assert np.all(np.abs(np.asarray(plants.external_torque)) <= 50.0)
+    assert np.array_equal(np.asarray(plants.stroke), np.full(64, 0.45))   # unvaried leaves
+    v1, v2 = validation_plants(8, p, s), validation_plants(8, p, s)
+    assert np.array_equal(np.asarray(v1.bulk_modulus), np.asarray(v2.bulk_modulus))
+    assert not np.array_equal(np.asarray(v1.bulk_modulus),
+                              np.asarray(sample_plants(jax.random.PRNGKey(0), 8, p,
+                                                       s).bulk_modulus))
+
+
+# --------------------------------------------------------------------------- configuration
+
+
+def test_config_errors_name_key_value_and_allowed(tmp_path):
+    cases = [
+        ({"optimizer": {"learning_rate": -1.0}}, ["optimizer.learning_rate", "-1", "> 0"]),
+        ({"steps": 2.5}, ["steps", "2.5", "integer"]),
+        ({"controller": "lqr"}, ["controller", "'lqr'", "compound"]),
+        ({"colour": 1}, ["colour", "allowed keys", "horizon"]),
+        ({"loss": {"w_yaw": -2}}, ["loss.w_yaw", "-2", ">= 0"]),
+        ({"robust": {"risk": "max"}}, ["robust.risk", "'max'", "cvar"]),
+        ({"robust": {"bulk_modulus": [1e9, 1e8]}}, ["robust.bulk_modulus", "lo <= hi"]),
+        ({"free": ["K1", "kp"]}, ["free", "'kp'", "K2"]),
+        ({"optimizer": {"schedule": "linear"}}, ["optimizer.schedule", "'linear'", "cosine"]),
+    ]
+    for values, words in cases:
+        with pytest.raises(ValueError) as err:
+            config_from_dict(values, "test.toml")
+        msg = str(err.value)
+        assert msg.startswith("test.toml: key ")
+        for w in words:
+            assert w in msg, (w, msg)
+    # a TOML file, and flags applied on top of it
+    path = tmp_path / "tune.toml"
+    path.write_text('steps = 7\nfree = ["K1", "k"]\n[optimizer]\nlearning_rate = 0.05\n'
+                    '[robust]\nsamples = 4\ntorque = 10\n')
+    cfg = load_config(path)
+    assert cfg.steps == 7 and cfg.free == ("K1", "k") and cfg.robust.samples == 4
+    assert cfg.optimizer.learning_rate == 0.05 and cfg.robust.sampler.torque == 10.0
+    cfg2 = config_from_dict({"optimizer": {"warmup_steps": 1}}, "command line", base=cfg)
+    assert cfg2.optimizer.learning_rate == 0.05 and cfg2.optimizer.warmup_steps == 1
+    path.write_text("horizon = 'long'\n")
+    from ups3s_jax.cli import main
+
+    with pytest.raises(SystemExit) as err:
+        main(["tune", "--config", str(path)])
+    assert "horizon" in str(err.value) and "'long'" in str(err.value)
+    with pytest.raises(SystemExit, match="steps = 0"):
+        main(["tune", "--steps", "0"])
+    assert TuneConfig().controller == "compound"
+
+
+def test_tuned_gains_json_loads_in_simulate(tmp_path):
+    from ups3s_jax.cli import load_gains
+
+    ctrl = get_controller("compound")
+    g = ctrl.default_gains()._replace(K1=jnp.asarray(1.25e5))
+    path = write_gains(tmp_path / "g.json", ctrl.name, g, {"tuning": {"loss": 1.0}})
+    data = json.loads(path.read_text())
+    assert data["controller"] == "compound"
+    back = load_gains(path, ctrl)
+    assert float(back.K1) == 1.25e5
+    np.testing.assert_array_equal(np.asarray(back.K), np.asarray(g.K))
+
+
+def test_optimizer_config_is_checked():
+    with pytest.raises(ValueError, match="clip_norm"):
+        make_optimizer(OptimizerConfig(clip_norm=0.0), 10)

@@ -1,0 +1,157 @@
+"""Differentiable tracking loss of a rollout (SPEC 5: "a tuning loss must be differentiable" and
+"must keep yaw in check").
+
+Over the window t >= ``t_start`` (default 0.2 s: the plant starts at rest while the paper motion
+starts at full speed, and the first ~0.2 s are the start transient that no gain removes; the
+reports use the SPEC window from 1 s), with z~ = ``smooth_comprehensive_error`` (eps = 1e-4 rad),
+E_yaw the yaw error, u the valve input and F the leg forces, and s = ``zc_scale`` (1e-3 rad, the
+order of the hand-set mean z_c, so that every term is O(1)):
+
+    track      = mean(z~^2) / s^2
+    yaw        = mean(E_yaw^2) / s^2                        (z_c ignores yaw; the soft mode)
+    peak       = (mean(z~^p))^(2/p) / s^2                   (smooth peak of z_c: a p-norm, p = 8)
+    effort     = mean(u^2)
+    saturation = mean(sigmoid((|u|~ - u_sat) / width))      (smooth fraction of time in saturation)
+    force      = softplus((Fmax~ - force_limit) / force_scale)
+                 Fmax~ = T logsumexp(|F|~ / T) over time and legs (smooth max, T = 25 N:
+                 max <= Fmax~ <= max + T ln(3 N))
+
+    loss = w_track track + w_yaw yaw + w_peak peak + w_effort effort + w_saturation saturation
+           + w_force force
+
+(|x|~ = sqrt(x^2 + small^2), smooth.) The force term is a smooth hinge: ~0 while the smooth peak
+leg force stays below ``force_limit`` (2 kN; the hand-set gains stay below 0.5 kN, the yaw
+oscillation of too high a gain drives ~10 kN, SPEC 5), then linear in the excess.
+
+Divergence: a rollout that diverged (``traj.diverged``: a non-finite state or one that left the
+physical envelope) or whose loss is not finite gives ``loss = NaN`` and ``diverged = True`` in the
+terms: it is never averaged in; the optimiser skips such a step and counts it.
+
+Beside the loss, the terms report the true (non-smooth) figures over the same window: mean and peak
+z_c, peak |yaw error| and peak |leg force| (over the whole run).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ups3s_jax.metrics import comprehensive_error, smooth_comprehensive_error
+
+__all__ = ["LossConfig", "LossTerms", "trajectory_loss", "smooth_max", "check_loss_config"]
+
+
+class LossConfig(NamedTuple):
+    """Weights and scales of the tuning loss (see module docstring); hashable (static)."""
+
+    t_start: float = 0.2
+    zc_scale: float = 1e-3
+    eps: float = 1e-4
+    w_track: float = 1.0
+    w_yaw: float = 1.0
+    w_peak: float = 0.1
+    peak_p: float = 8.0
+    w_effort: float = 0.0
+    w_saturation: float = 0.0
+    u_sat: float = 0.95
+    saturation_width: float = 0.02
+    w_force: float = 1.0
+    force_limit: float = 2000.0
+    force_scale: float = 100.0
+    force_temperature: float = 25.0
+
+
+_POSITIVE = ("zc_scale", "eps", "peak_p", "u_sat", "saturation_width", "force_scale",
+             "force_temperature")
+_NON_NEGATIVE = ("t_start", "w_track", "w_yaw", "w_peak", "w_effort", "w_saturation", "w_force",
+                 "force_limit")
+
+
+def check_loss_config(cfg: LossConfig, where: str = "loss") -> LossConfig:
+    """ValueError naming the key, the value and what is allowed."""
+    import math
+
+    for name, value in cfg._asdict().items():
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        if ok and name in _POSITIVE:
+            ok = value > 0
+        if ok and name in _NON_NEGATIVE:
+            ok = value >= 0
+        if ok and name == "peak_p":
+            ok = value >= 1
+        if not ok:
+            need = ("a finite number >= 1" if name == "peak_p" else
+                    "a finite number > 0" if name in _POSITIVE else "a finite number >= 0")
+            raise ValueError(f"{where}.{name} = {value!r} is not allowed: must be {need}")
+    return cfg
+
+
+class LossTerms(NamedTuple):
+    """The loss, its weighted-in terms (unweighted values) and the true figures (window t >=
+    t_start, forces over the whole run); jnp scalars."""
+
+    loss: jax.Array
+    track: jax.Array
+    yaw: jax.Array
+    peak: jax.Array
+    effort: jax.Array
+    saturation: jax.Array
+    force: jax.Array
+    zc_mean: jax.Array
+    zc_peak: jax.Array
+    yaw_peak: jax.Array
+    force_peak: jax.Array
+    diverged: jax.Array
+
+
+def smooth_max(x, temperature):
+    """temperature * logsumexp(x / temperature) over all entries: >= max(x), excess <=
+    temperature * ln(x.size)."""
+    return temperature * jax.scipy.special.logsumexp(x / temperature)
+
+
+def trajectory_loss(traj, cfg: LossConfig = LossConfig()):
+    """(loss, LossTerms) of a rollout ``traj`` (a Trajectory: t, q, q_ref, valve_input,
+    actuator_force, diverged). Differentiable; NaN loss for a diverged run."""
+    t = traj.t
+    dtype = traj.q.dtype
+    mask = (t >= cfg.t_start).astype(dtype)
+    n = jnp.maximum(jnp.sum(mask), 1.0)
+
+    def mean(x):  # over the window; x (N,) or (N, 3) (mean over the legs too)
+        x = x if x.ndim == 1 else jnp.mean(x, axis=-1)
+        return jnp.sum(mask * x) / n
+
+    s2 = cfg.zc_scale**2
+    z = smooth_comprehensive_error(traj, cfg.eps)
+    e_yaw = traj.q[:, 2] - traj.q_ref[:, 2]
+    u = traj.valve_input
+    force = traj.actuator_force
+    track = mean(z**2) / s2
+    yaw = mean(e_yaw**2) / s2
+    # p-norm of z~ / s >= 0; the tiny offset keeps the p-th root's derivative finite at z~ = 0
+    tiny = jnp.finfo(dtype).tiny
+    peak = (mean((z / cfg.zc_scale) ** cfg.peak_p) + tiny) ** (2.0 / cfg.peak_p)
+    effort = mean(u**2)
+    width = cfg.saturation_width
+    u_abs = jnp.sqrt(u**2 + width**2)
+    saturation = mean(jax.nn.sigmoid((u_abs - cfg.u_sat) / width))
+    f_abs = jnp.sqrt(force**2 + 1.0)
+    f_smax = smooth_max(f_abs, cfg.force_temperature)
+    force_term = jax.nn.softplus((f_smax - cfg.force_limit) / cfg.force_scale)
+    loss = (cfg.w_track * track + cfg.w_yaw * yaw + cfg.w_peak * peak + cfg.w_effort * effort
+            + cfg.w_saturation * saturation + cfg.w_force * force_term)
+
+    zc = comprehensive_error(traj)
+    inside = mask > 0
+    zc_mean = jnp.sum(jnp.where(inside, zc, 0.0)) / n
+    zc_peak = jnp.max(jnp.where(inside, zc, -jnp.inf))
+    yaw_peak = jnp.max(jnp.where(inside, jnp.abs(e_yaw), -jnp.inf))
+    force_peak = jnp.max(jnp.abs(force))
+    diverged = jnp.logical_or(jnp.asarray(traj.diverged, bool), ~jnp.isfinite(loss))
+    nan = jnp.asarray(jnp.nan, dtype)
+    loss = jnp.where(diverged, nan, loss)
+    stats = jax.lax.stop_gradient((zc_mean, zc_peak, yaw_peak, force_peak))
+    return loss, LossTerms(loss, track, yaw, peak, effort, saturation, force_term, *stats, diverged)

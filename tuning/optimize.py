@@ -1,0 +1,391 @@
+"""Gradient-based gain tuning with optax: one jit-compiled step, multi-start, skip of non-finite
+steps, checkpoints and bit-identical resume.
+
+The step (``Tuner.step``, compiled once per Tuner) does, for all M starts at once (vmapped):
+
+  key, sub = split(state.key)
+  loss, grad = value_and_grad(objective)(theta_m, sub)        (same sub-key for every start:
+                                                               same plant samples and noise)
+  updates, opt_state = optimizer.update(grad, opt_state, theta)
+  theta' = project(theta + updates)
+  ok = isfinite(loss) & all(isfinite(grad)) & all(isfinite(theta'))
+  theta, opt_state = where(ok, (theta', opt_state'), (theta, opt_state))   per start
+  n_skipped += ~ok;  best_theta, best_loss updated where ok & loss < best_loss
+
+so a non-finite loss (a diverged rollout) or gradient leaves that start's parameters and optimiser
+state exactly as they were (its Adam moments and step count too) and is counted. The loss of a
+step is the loss *at theta before the update*; ``best_theta`` is the best *evaluated* point (the
+final theta of a run is not evaluated unless another step runs), and it is what the results use.
+
+The default optimiser (``OptimizerConfig``): global-norm gradient clipping, then Adam with a linear
+warm-up from 10 % of the peak learning rate over ``warmup_steps`` and a cosine (or exponential)
+decay to ``final_fraction`` of it at ``total_steps``. theta is in log units for the positive gains
+(tuning/params.py), so a learning rate of 0.1 moves a gain by about 10 % per step. Any
+``optax.GradientTransformation`` can be given instead.
+
+Checkpoints (``save_checkpoint``, every ``checkpoint_every`` steps and at the end of ``run``): one
+.npz holding every leaf of the TrainState (theta, the optimiser state, step, PRNG key, counters,
+best point), the per-step history and a JSON description of the problem and optimiser; it is
+written to a temporary file and renamed, so an interrupted write never leaves a broken
+checkpoint. ``resume`` refuses a checkpoint of a different problem, optimiser or number of starts
+(ValueError naming what differs), and continues to ``total_steps``: the result is bit-identical
+to an uninterrupted run (the same compiled step applied to the same state; tested).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pathlib
+import time
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .problem import TuningProblem
+
+__all__ = ["OptimizerConfig", "make_optimizer", "check_optimizer_config", "TrainState",
+           "StepInfo", "TuneResult", "Tuner", "HISTORY_FIELDS", "SCHEDULES"]
+
+SCHEDULES = ("cosine", "exponential", "constant")
+
+
+class OptimizerConfig(NamedTuple):
+    """Default optimiser: clip_by_global_norm(clip_norm) then Adam(b1, b2) with a warm-up +
+    ``schedule`` learning rate (peak ``learning_rate``, end ``final_fraction`` of it)."""
+
+    learning_rate: float = 0.1
+    warmup_steps: int = 3
+    schedule: str = "cosine"
+    final_fraction: float = 0.1
+    clip_norm: float = 1.0
+    b1: float = 0.9
+    b2: float = 0.999
+
+
+def check_optimizer_config(cfg: OptimizerConfig, where: str = "optimizer") -> OptimizerConfig:
+    """ValueError naming the key, the value and what is allowed."""
+    def fail(name, need):
+        raise ValueError(f"{where}.{name} = {getattr(cfg, name)!r} is not allowed: must be {need}")
+
+    def number(v):
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+    if not (number(cfg.learning_rate) and cfg.learning_rate > 0):
+        fail("learning_rate", "a finite number > 0")
+    if not (isinstance(cfg.warmup_steps, int) and not isinstance(cfg.warmup_steps, bool)
+            and cfg.warmup_steps >= 0):
+        fail("warmup_steps", "an integer >= 0")
+    if cfg.schedule not in SCHEDULES:
+        fail("schedule", f"one of {list(SCHEDULES)}")
+    if not (number(cfg.final_fraction) and 0 < cfg.final_fraction <= 1):
+        fail("final_fraction", "a number in (0, 1]")
+    if not (number(cfg.clip_norm) and cfg.clip_norm > 0):
+        fail("clip_norm", "a finite number > 0")
+    for name in ("b1", "b2"):
+        if not (number(getattr(cfg, name)) and 0 <= getattr(cfg, name) < 1):
+            fail(name, "a number in [0, 1)")
+    return cfg
+
+
+def make_optimizer(cfg: OptimizerConfig, total_steps: int) -> optax.GradientTransformation:
+    """The default optimiser of ``cfg`` for a run of ``total_steps`` steps."""
+    check_optimizer_config(cfg)
+    peak = cfg.learning_rate
+    warm = min(cfg.warmup_steps, max(total_steps - 1, 0))
+    decay_steps = max(total_steps - warm, 1)
+    end = peak * cfg.final_fraction
+    if cfg.schedule == "constant":
+        sched = optax.constant_schedule(peak) if warm == 0 else optax.join_schedules(
+            [optax.linear_schedule(0.1 * peak, peak, warm), optax.constant_schedule(peak)],
+            [warm])
+    elif cfg.schedule == "cosine":
+        sched = optax.warmup_cosine_decay_schedule(0.1 * peak, peak, warm, warm + decay_steps,
+                                                   end)
+    else:
+        sched = optax.warmup_exponential_decay_schedule(0.1 * peak, peak, warm, decay_steps,
+                                                        cfg.final_fraction, end_value=end)
+    return optax.chain(optax.clip_by_global_norm(cfg.clip_norm),
+                       optax.adam(sched, b1=cfg.b1, b2=cfg.b2))
+
+
+class TrainState(NamedTuple):
+    """Everything a run needs to continue (a pytree; M starts, n free gains).
+
+    theta (M, n); opt_state: the optimiser state, batched over M; step () int32 (steps done);
+    key (2,) uint32 (PRNG key of the next step); n_skipped (M,) int32; best_theta (M, n);
+    best_loss (M,) (inf before the first finite evaluation).
+    """
+
+    theta: Any
+    opt_state: Any
+    step: Any
+    key: Any
+    n_skipped: Any
+    best_theta: Any
+    best_loss: Any
+
+
+class StepInfo(NamedTuple):
+    """What one step saw, per start (M,): loss and terms at the theta it started from, the
+    gradient's global norm, and whether the step was applied (ok) or skipped."""
+
+    theta: Any
+    loss: Any
+    grad: Any
+    grad_norm: Any
+    ok: Any
+    terms: Any
+
+
+HISTORY_FIELDS = ("loss", "grad_norm", "ok", "zc_mean", "zc_peak", "yaw_peak", "force_peak",
+                  "track", "yaw", "diverged", "best_loss", "theta")
+
+
+class TuneResult(NamedTuple):
+    """Outcome of :meth:`Tuner.run`.
+
+    state: final TrainState; history: {field: np.ndarray (steps, M[, n])} (HISTORY_FIELDS);
+    best_start: index of the start with the lowest best loss; best_loss; best_theta (n,);
+    best_gains: the gains NamedTuple of best_theta; spread: {"best_loss": (min, median, max)
+    over starts, "final_loss": ...}; n_skipped: (M,); steps: steps done; wall_s: wall time of
+    this call (compile included); gradient_evaluations: value-and-grad calls x starts (x plant
+    samples) spent so far.
+    """
+
+    state: TrainState
+    history: dict
+    best_start: int
+    best_loss: float
+    best_theta: np.ndarray
+    best_gains: Any
+    spread: dict
+    n_skipped: np.ndarray
+    steps: int
+    wall_s: float
+    gradient_evaluations: int
+
+
+def _finite_tree(tree):
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)
+              if jnp.issubdtype(jnp.asarray(x).dtype, jnp.inexact)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
+
+
+class Tuner:
+    """Multi-start gradient tuning of one :class:`TuningProblem`.
+
+    Args:
+      problem: the TuningProblem.
+      total_steps: length of the run (the learning-rate schedule needs it).
+      optimizer: an OptimizerConfig (default) or any ``optax.GradientTransformation``.
+      n_starts: M, number of starts optimised together (one vmapped step).
+      start_sigma: spread of the random starts around the hand-set gains in theta (log) space.
+      starts: explicit (M, n) start thetas (overrides n_starts / start_sigma).
+      seed: int or PRNG key: draws the starts and the key stream of the steps.
+      include_hand_set: start 0 is the hand-set gains themselves.
+    """
+
+    def __init__(self, problem: TuningProblem, total_steps: int, optimizer=None,
+                 n_starts: int = 1, start_sigma: float = 0.3, starts=None, seed=0,
+                 include_hand_set: bool = True):
+        if not (isinstance(total_steps, int) and total_steps >= 1):
+            raise ValueError(f"total_steps = {total_steps!r} is not allowed: must be an integer "
+                             ">= 1")
+        self.problem = problem
+        self.total_steps = total_steps
+        if optimizer is None:
+            optimizer = OptimizerConfig()
+        if isinstance(optimizer, OptimizerConfig):
+            self.optimizer_config = optimizer
+            self.optimizer = make_optimizer(optimizer, total_steps)
+        elif isinstance(optimizer, optax.GradientTransformation):
+            self.optimizer_config = None
+            self.optimizer = optimizer
+        else:
+            raise ValueError(f"optimizer = {optimizer!r} is not allowed: must be an "
+                             "OptimizerConfig or an optax.GradientTransformation")
+        key = jax.random.PRNGKey(seed) if isinstance(seed, int) else jnp.asarray(seed)
+        self._key_starts, self._key_steps = jax.random.split(key)
+        space = problem.space
+        if starts is not None:
+            starts = jnp.asarray(starts, problem.reference.t.dtype)
+            if starts.ndim != 2 or starts.shape[1] != space.size:
+                raise ValueError(f"starts of shape {tuple(starts.shape)} is not allowed: must be "
+                                 f"(M, {space.size}) for the free gains {space.names}")
+        else:
+            starts = space.perturb(self._key_starts, n_starts, start_sigma, include_hand_set)
+            starts = starts.astype(problem.reference.t.dtype)
+        self.starts = starts
+        self.n_starts = int(starts.shape[0])
+        self.step = jax.jit(self._step)
+
+    # ------------------------------------------------------------------ state and step
+
+    def init_state(self) -> TrainState:
+        """The state before step 0."""
+        theta = self.starts
+        opt_state = jax.vmap(self.optimizer.init)(theta)
+        m = self.n_starts
+        return TrainState(theta, opt_state, jnp.asarray(0, jnp.int32), self._key_steps,
+                          jnp.zeros((m,), jnp.int32), theta,
+                          jnp.full((m,), jnp.inf, theta.dtype))
+
+    def _step(self, state: TrainState):
+        key, sub = jax.random.split(state.key)
+        vg = jax.vmap(self.problem.value_and_grad, in_axes=(0, None))
+        loss, grad, terms = vg(state.theta, sub)
+        updates, new_opt = jax.vmap(self.optimizer.update)(grad, state.opt_state, state.theta)
+        new_theta = self.problem.space.project(optax.apply_updates(state.theta, updates))
+        ok = (jnp.isfinite(loss) & jnp.all(jnp.isfinite(grad), -1)
+              & jnp.all(jnp.isfinite(new_theta), -1))
+        ok = ok & jax.vmap(_finite_tree)(new_opt)
+
+        def pick(new, old):
+            mask = ok.reshape(ok.shape + (1,) * (new.ndim - 1))
+            return jnp.where(mask, new, old)
+
+        theta = pick(new_theta, state.theta)
+        opt_state = jax.tree.map(pick, new_opt, state.opt_state)
+        better = ok & (loss < state.best_loss)
+        best_loss = jnp.where(better, loss, state.best_loss)
+        best_theta = jnp.where(better[:, None], state.theta, state.best_theta)
+        grad_norm = jnp.sqrt(jnp.sum(grad**2, -1))
+        new_state = TrainState(theta, opt_state, state.step + 1, key,
+                               state.n_skipped + (~ok).astype(jnp.int32), best_theta, best_loss)
+        return new_state, StepInfo(state.theta, loss, grad, grad_norm, ok, terms)
+
+    # ------------------------------------------------------------------ run
+
+    def run(self, state: TrainState | None = None, steps: int | None = None,
+            history: dict | None = None, checkpoint: str | os.PathLike | None = None,
+            checkpoint_every: int = 0, progress: Callable | None = None) -> TuneResult:
+        """Run ``steps`` more steps (default: up to ``total_steps``) from ``state`` (default:
+        ``init_state()``), appending to ``history``; checkpoint every ``checkpoint_every`` steps
+        and at the end when ``checkpoint`` is a path. ``progress(step, total, info_dict)`` is
+        called after each step."""
+        t0 = time.perf_counter()
+        state = self.init_state() if state is None else state
+        history = {k: list(v) for k, v in (history or {}).items()}
+        for k in HISTORY_FIELDS:
+            history.setdefault(k, [])
+        done = int(state.step)
+        todo = self.total_steps - done if steps is None else min(steps, self.total_steps - done)
+        if checkpoint_every and not checkpoint:
+            raise ValueError("checkpoint_every is given but checkpoint (a path) is not")
+        for _ in range(max(todo, 0)):
+            state, info = self.step(state)
+            info = jax.device_get(info)
+            state_best = np.asarray(jax.device_get(state.best_loss))
+            row = dict(loss=info.loss, grad_norm=info.grad_norm, ok=info.ok,
+                       zc_mean=info.terms.zc_mean, zc_peak=info.terms.zc_peak,
+                       yaw_peak=info.terms.yaw_peak, force_peak=info.terms.force_peak,
+                       track=info.terms.track, yaw=info.terms.yaw,
+                       diverged=info.terms.diverged, best_loss=state_best, theta=info.theta)
+            for k, v in row.items():
+                history[k].append(np.asarray(v))
+            step = int(state.step)
+            if progress is not None:
+                progress(step, self.total_steps,
+                         {"loss": info.loss, "best_loss": state_best,
+                          "skipped": np.asarray(state.n_skipped), "elapsed": time.perf_counter() - t0})
+            if checkpoint and checkpoint_every and step % checkpoint_every == 0:
+                self.save_checkpoint(checkpoint, state, history)
+        if checkpoint:
+            self.save_checkpoint(checkpoint, state, history)
+        return self._result(state, history, time.perf_counter() - t0)
+
+    def resume(self, path, steps: int | None = None, checkpoint=None, checkpoint_every: int = 0,
+               progress: Callable | None = None) -> TuneResult:
+        """Load ``path`` and continue (to ``total_steps`` unless ``steps`` is given); the
+        checkpoint keeps being written to ``checkpoint`` (default: ``path``)."""
+        state, history = self.load_checkpoint(path)
+        return self.run(state, steps, history, checkpoint or path, checkpoint_every, progress)
+
+    def _result(self, state: TrainState, history: dict, wall: float) -> TuneResult:
+        best = np.asarray(jax.device_get(state.best_loss))
+        finite = np.where(np.isfinite(best), best, np.inf)
+        i = int(np.argmin(finite))
+        best_theta = np.asarray(jax.device_get(state.best_theta))[i]
+        hist = {k: np.asarray(v) for k, v in history.items() if len(v)}
+        last = hist["loss"][-1] if "loss" in hist else np.full(self.n_starts, np.nan)
+
+        def spread(x):
+            x = np.asarray(x, float)
+            return (float(np.nanmin(x)), float(np.nanmedian(x)), float(np.nanmax(x))) \
+                if np.any(np.isfinite(x)) else (math.nan,) * 3
+
+        steps = int(state.step)
+        b = max(self.problem.n_plant_samples, 1)
+        return TuneResult(state, hist, i, float(best[i]), best_theta,
+                          self.problem.space.to_gains(jnp.asarray(best_theta)),
+                          {"best_loss": spread(best), "final_loss": spread(last)},
+                          np.asarray(jax.device_get(state.n_skipped)), steps, wall,
+                          steps * self.n_starts * b)
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def fingerprint(self) -> dict:
+        opt = (self.optimizer_config._asdict() if self.optimizer_config is not None
+               else "custom optax.GradientTransformation")
+        return {"problem": self.problem.fingerprint(), "optimizer": opt,
+                "total_steps": self.total_steps, "n_starts": self.n_starts,
+                "starts": np.asarray(self.starts).tolist()}
+
+    def save_checkpoint(self, path, state: TrainState, history: dict) -> pathlib.Path:
+        """Write state + history + description to ``path`` (.npz), atomically."""
+        path = pathlib.Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        leaves = jax.tree.leaves(jax.device_get(state))
+        arrays = {f"state_{i:04d}": np.asarray(x) for i, x in enumerate(leaves)}
+        for k, v in history.items():
+            if len(v):
+                arrays[f"history__{k}"] = np.stack([np.asarray(x) for x in v])
+        meta = {"format": "ups3s-tuning-checkpoint-1", "step": int(state.step),
+                "n_leaves": len(leaves), "fingerprint": self.fingerprint()}
+        arrays["meta"] = np.asarray(json.dumps(meta))
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+        return path
+
+    def load_checkpoint(self, path) -> tuple[TrainState, dict]:
+        """(state, history) from ``path``; ValueError if it belongs to another run."""
+        path = pathlib.Path(path)
+        if not path.exists():
+            raise ValueError(f"checkpoint = {str(path)!r} is not allowed: no such file")
+        with np.load(path, allow_pickle=False) as data:
+            meta = json.loads(str(data["meta"]))
+            mine = json.loads(json.dumps(self.fingerprint()))
+            if meta.get("format") != "ups3s-tuning-checkpoint-1":
+                raise ValueError(f"checkpoint {path}: unknown format {meta.get('format')!r}")
+            theirs = meta["fingerprint"]
+            diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+            if diff:
+                detail = []
+                for k in diff:
+                    if k == "problem":
+                        sub = sorted(j for j in set(mine[k]) | set(theirs.get(k, {}))
+                                     if mine[k].get(j) != theirs.get(k, {}).get(j))
+                        detail.append(f"problem ({', '.join(sub)})")
+                    else:
+                        detail.append(f"{k} (checkpoint {theirs.get(k)!r}, this run "
+                                      f"{mine.get(k)!r})")
+                raise ValueError(f"checkpoint {path} belongs to another tuning run: it differs "
+                                 f"in {'; '.join(detail)}")
+            template = self.init_state()
+            treedef = jax.tree.structure(template)
+            leaves = [data[f"state_{i:04d}"] for i in range(meta["n_leaves"])]
+            ref = jax.tree.leaves(template)
+            if len(leaves) != len(ref):
+                raise ValueError(f"checkpoint {path}: {len(leaves)} state leaves, expected "
+                                 f"{len(ref)}")
+            leaves = [jnp.asarray(x, dtype=r.dtype) for x, r in zip(leaves, ref)]
+            state = jax.tree.unflatten(treedef, leaves)
+            history = {k[len("history__"):]: list(data[k]) for k in data.files
+                       if k.startswith("history__")}
+        return state, history

@@ -1,0 +1,184 @@
+"""Reporting: a plain-text progress bar, the before/after evaluation and table, the loss-curve
+plot, the gains JSON, and the robust (held-out plant) comparison.
+
+The evaluation (``evaluate``) is ``ups3s_jax.simulate`` on the paper motion with the prototype
+sensors and key PRNGKey(0) by default (the same run as ``ups3s simulate``), and reports the SPEC 5
+figures: mean and peak z_c from 1 s (after the start transient), peak |yaw error| from 1 s and the
+peak |leg force| over the whole run. A diverged run is reported as diverged, with NaN figures.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+import sys
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["ProgressBar", "evaluate", "format_table", "plot_loss_curves", "write_gains",
+           "robust_comparison", "format_robust_table"]
+
+
+class ProgressBar:
+    """``progress(step, total, info)`` callback printing one line updated in place with \\r:
+    label, bar, step/total, current loss (best start), best loss so far, skipped steps and
+    elapsed time. No dependency beyond the standard library."""
+
+    def __init__(self, label: str = "", width: int = 24, stream=None):
+        self.label = label
+        self.width = width
+        self.stream = stream or sys.stdout
+        self._t0 = time.perf_counter()
+
+    def __call__(self, step: int, total: int, info: dict):
+        frac = step / max(total, 1)
+        n = int(round(frac * self.width))
+        loss = np.asarray(info.get("loss", np.nan), float)
+        best = np.asarray(info.get("best_loss", np.nan), float)
+        skipped = int(np.sum(info.get("skipped", 0)))
+        cur = float(np.nanmin(loss)) if np.any(np.isfinite(loss)) else math.nan
+        bst = float(np.nanmin(np.where(np.isfinite(best), best, np.nan))) \
+            if np.any(np.isfinite(best)) else math.nan
+        elapsed = time.perf_counter() - self._t0
+        line = (f"\r{self.label} [{'#' * n}{'.' * (self.width - n)}] {step}/{total} "
+                f"loss {cur:.4g} best {bst:.4g} skipped {skipped} {elapsed:5.0f} s")
+        self.stream.write(line)
+        if step >= total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def evaluate(controller, gains, duration: float = 10.0, sensors=None, key=None, p=None,
+             t_start: float = 1.0, config=None):
+    """(trajectory, row) of ``simulate`` with these gains; row: zc_mean, zc_peak, yaw_peak (from
+    t_start), force_peak (whole run), diverged."""
+    import ups3s_jax as ups
+    from ups3s_jax.metrics import error_summary
+
+    p = ups.default_params() if p is None else p
+    traj = ups.simulate(p, controller, gains=gains, duration=duration, sensors=sensors, key=key,
+                        config=config or ups.RolloutConfig())
+    s = error_summary(traj, t_start=t_start)
+    diverged = bool(traj.diverged)
+    force = float(np.max(np.abs(np.asarray(traj.actuator_force))))
+    row = {"zc_mean": float(s.zc_mean), "zc_peak": float(s.zc_peak),
+           "yaw_peak": float(np.asarray(s.err_peak)[2]),
+           "force_peak": math.nan if diverged else force, "diverged": diverged}
+    return traj, row
+
+
+def format_table(rows: list[dict], duration: float, t_start: float = 1.0) -> str:
+    """Markdown before/after table; rows have label, gains, zc_mean, zc_peak, yaw_peak,
+    force_peak, diverged (and optional loss)."""
+    head = (f"Paper motion, {duration:g} s, nominal plant, prototype sensors; z_c and yaw from "
+            f"t = {t_start:g} s, leg force over the whole run.\n\n"
+            "| controller | gains | mean z_c (rad) | peak z_c (rad) | peak yaw error (rad) | "
+            "peak leg force (N) | tuning loss |\n|---|---|---:|---:|---:|---:|---:|")
+    lines = [head]
+    for r in rows:
+        if r.get("diverged"):
+            lines.append(f"| {r['label']} | {r['gains']} | diverged | | | | |")
+            continue
+        loss = r.get("loss")
+        loss = f"{loss:.4g}" if loss is not None and math.isfinite(loss) else ""
+        lines.append(f"| {r['label']} | {r['gains']} | {r['zc_mean']:.3e} | {r['zc_peak']:.3e} | "
+                     f"{r['yaw_peak']:.3e} | {r['force_peak']:.0f} | {loss} |")
+    return "\n".join(lines)
+
+
+def plot_loss_curves(histories: dict, path) -> pathlib.Path:
+    """Loss per step (best start, and best so far) for each {label: history}; log y."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for label, h in histories.items():
+        loss = np.asarray(h["loss"], float)
+        if loss.ndim == 2:
+            best_start = int(np.nanargmin(np.where(np.isfinite(h["best_loss"][-1]),
+                                                   h["best_loss"][-1], np.nan)))
+            loss = loss[:, best_start]
+            best = np.asarray(h["best_loss"], float)[:, best_start]
+        else:
+            best = np.minimum.accumulate(loss)
+        steps = np.arange(len(loss))
+        line, = ax.semilogy(steps, loss, "o-", ms=3, lw=1, label=f"{label}: loss at step")
+        ax.semilogy(steps, best, "--", color=line.get_color(), lw=1, label=f"{label}: best so far")
+    ax.set_xlabel("optimiser step")
+    ax.set_ylabel("tuning loss")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_gains(path, controller_name: str, gains, extra: dict | None = None) -> pathlib.Path:
+    """{"controller": name, "gains": gains_to_dict(gains), ...extra} as JSON (loadable by
+    ``ups3s simulate --gains`` and ``ups3s paper --gains``)."""
+    from ups3s_jax.control import gains_to_dict
+
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = {"controller": controller_name, "gains": gains_to_dict(gains)}
+    data.update(extra or {})
+    path.write_text(json.dumps(data, indent=2, default=float))
+    return path
+
+
+def robust_comparison(problem, gains_by_label: dict, plants, key=None,
+                      t_start: float = 1.0) -> dict:
+    """Compare gains on a fixed batch of plants (the held-out set).
+
+    For each {label: gains}, the problem's rollout (its horizon, sensors, controller built from
+    nominal parameters) on every plant sample; per sample the mean and the peak z_c from
+    ``t_start`` (pass a horizon > t_start). Returns {label: {"mean", "p95", "worst" of the
+    per-sample mean z_c, "worst_peak" of the peaks, "n_diverged", "per_sample"}}. A diverged
+    sample counts as +inf in p95 and worst and makes "mean" NaN (it is reported, never averaged
+    in)."""
+    from ups3s_jax.metrics import comprehensive_error
+
+    key = jax.random.PRNGKey(0) if key is None else key
+    b = jax.tree.leaves(plants)[0].shape[0]
+    keys = jax.random.split(key, b)
+
+    def one(gains, p, k):
+        traj = problem.rollout_gains(gains, p, k)
+        z = comprehensive_error(traj)
+        mask = traj.t >= t_start
+        n = jnp.maximum(jnp.sum(mask), 1)
+        bad = traj.diverged | ~jnp.all(jnp.isfinite(traj.q))
+        mean = jnp.where(bad, jnp.inf, jnp.sum(jnp.where(mask, z, 0.0)) / n)
+        peak = jnp.where(bad, jnp.inf, jnp.max(jnp.where(mask, z, -jnp.inf)))
+        return mean, peak, bad
+
+    batched = jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
+    out = {}
+    for label, gains in gains_by_label.items():
+        mean, peak, bad = (np.asarray(x) for x in jax.device_get(batched(gains, plants, keys)))
+        nd = int(np.sum(bad))
+        out[label] = {"mean": float(np.mean(mean)) if nd == 0 else math.nan,
+                      "p95": float(np.percentile(mean, 95)),
+                      "worst": float(np.max(mean)), "worst_peak": float(np.max(peak)),
+                      "n_diverged": nd, "n": int(b), "per_sample": mean.tolist()}
+    return out
+
+
+def format_robust_table(stats: dict, t_start: float = 1.0) -> str:
+    lines = [f"Held-out plant samples: per-sample mean z_c from t = {t_start:g} s (rad)\n",
+             "| gains | mean | 95th percentile | worst | worst peak z_c | diverged |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for label, s in stats.items():
+        lines.append(f"| {label} | {s['mean']:.3e} | {s['p95']:.3e} | {s['worst']:.3e} | "
+                     f"{s['worst_peak']:.3e} | {s['n_diverged']}/{s['n']} |")
+    return "\n".join(lines)

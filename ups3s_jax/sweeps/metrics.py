@@ -1,0 +1,82 @@
+"""Per-sample robustness metrics of one rollout (pure jnp, computed inside the compiled sweep).
+
+For a trajectory of N samples at the control period dt (s):
+
+  zc_mean, zc_peak, zc_rms   rad, z_c (Eq. 52) over the window t >= t_start (default 1 s, SPEC 5)
+  zc_mean_whole, zc_peak_whole  rad, z_c over the whole run
+  zc_smooth_mean             rad, mean of metrics.smooth_comprehensive_error over the window
+                             (the differentiable z_c of the sensitivity analysis, eps = 1e-4 rad)
+  yaw_error_peak, yaw_error_rms  rad, yaw error over the window (z_c ignores yaw, SPEC 5)
+  peak_leg_force             N, max |actuator force| over the run
+  peak_pressure, min_pressure  Pa (absolute), max / min chamber pressure (both chambers, all legs)
+  saturation_time            s, time during which at least one valve command has |u| >= 1
+  end_stop_time              s, time during which at least one actuator is outside [0, S]
+  max_overtravel             m, largest excursion beyond 0 or S (0 if none)
+  end_stop                   bool, end_stop_time > 0
+  diverged                   bool, the rollout's divergence flag (or non-finite q)
+  first_bad_time             s, first divergent sample (inf if none)
+
+A diverged run gives NaN for every z_c, yaw, force and pressure statistic (nothing is averaged
+over garbage); its saturation and end-stop times count the samples before it diverged.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from ..metrics import comprehensive_error, smooth_comprehensive_error
+
+__all__ = ["METRICS", "BOOL_METRICS", "sample_metrics"]
+
+METRICS = ("zc_mean", "zc_peak", "zc_rms", "zc_mean_whole", "zc_peak_whole", "zc_smooth_mean",
+           "yaw_error_peak", "yaw_error_rms", "peak_leg_force", "peak_pressure", "min_pressure",
+           "saturation_time", "end_stop_time", "max_overtravel", "end_stop", "diverged",
+           "first_bad_time")
+BOOL_METRICS = ("end_stop", "diverged")
+
+
+def sample_metrics(traj, stroke, t_start, dt) -> dict:
+    """The METRICS of one Trajectory (see the module docstring); ``stroke`` S in m of the true
+    plant, ``t_start`` s (may be traced), ``dt`` s. Returns {name: scalar}."""
+    t = traj.t
+    dtype = traj.q.dtype
+    nan = jnp.asarray(jnp.nan, dtype)
+    div = jnp.asarray(traj.diverged, bool) | ~jnp.all(jnp.isfinite(traj.q))
+    before = t < traj.first_bad_time  # every sample when the run did not diverge
+    win = t >= jnp.asarray(t_start, t.dtype)
+    n_win = jnp.maximum(jnp.sum(win), 1)
+
+    def g(x):
+        return jnp.where(div | (jnp.sum(win) == 0), nan, x)
+
+    z = comprehensive_error(traj)
+    zs = smooth_comprehensive_error(traj)
+    z0 = jnp.where(win, z, 0.0)
+    yaw = jnp.abs(traj.q[:, 2] - traj.q_ref[:, 2])
+    y0 = jnp.where(win, yaw, 0.0)
+    pressures = jnp.concatenate([traj.pressure_a, traj.pressure_b], -1)
+    sat = jnp.any(jnp.abs(traj.valve_input) >= 1.0, -1) & before
+    x = traj.displacement
+    s = jnp.asarray(stroke, x.dtype)
+    outside = jnp.any((x < 0) | (x > s), -1) & before
+    over = jnp.max(jnp.where(before[:, None], jnp.maximum(-x, x - s), 0.0))
+    over = jnp.maximum(jnp.where(jnp.isfinite(over), over, 0.0), 0.0)
+    return {
+        "zc_mean": g(jnp.sum(z0) / n_win),
+        "zc_peak": g(jnp.max(jnp.where(win, z, -jnp.inf))),
+        "zc_rms": g(jnp.sqrt(jnp.sum(z0**2) / n_win)),
+        "zc_mean_whole": jnp.where(div, nan, jnp.mean(z)),
+        "zc_peak_whole": jnp.where(div, nan, jnp.max(z)),
+        "zc_smooth_mean": g(jnp.sum(jnp.where(win, zs, 0.0)) / n_win),
+        "yaw_error_peak": g(jnp.max(jnp.where(win, yaw, -jnp.inf))),
+        "yaw_error_rms": g(jnp.sqrt(jnp.sum(y0**2) / n_win)),
+        "peak_leg_force": jnp.where(div, nan, jnp.max(jnp.abs(traj.actuator_force))),
+        "peak_pressure": jnp.where(div, nan, jnp.max(pressures)),
+        "min_pressure": jnp.where(div, nan, jnp.min(pressures)),
+        "saturation_time": jnp.sum(sat) * jnp.asarray(dt, dtype),
+        "end_stop_time": jnp.sum(outside) * jnp.asarray(dt, dtype),
+        "max_overtravel": over,
+        "end_stop": jnp.any(outside),
+        "diverged": div,
+        "first_bad_time": jnp.asarray(traj.first_bad_time, dtype),
+    }
