@@ -11,9 +11,9 @@ import pathlib
 import socket
 import subprocess
 import sys
+import tempfile
 
 import numpy as np
-import pytest
 
 import ups3s_jax.sweeps as sw
 
@@ -37,6 +37,15 @@ def _env():
     env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=1"
     env["JAX_PLATFORMS"] = "cpu"
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    # a persistent compilation cache for the subprocesses only (not this pytest process): their
+    # compiles take minutes on a loaded 2-core machine, a rerun of the tests loads them instead.
+    # UPS3S_TEST_JAX_CACHE="" disables it.
+    cache = os.environ.get("UPS3S_TEST_JAX_CACHE",
+                           os.path.join(tempfile.gettempdir(), "ups3s_test_jax_cache"))
+    if cache:
+        env["JAX_COMPILATION_CACHE_DIR"] = cache
+    else:
+        env.pop("JAX_COMPILATION_CACHE_DIR", None)
     return env
 
 

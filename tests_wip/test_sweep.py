@@ -18,7 +18,6 @@ import subprocess
 import sys
 import tempfile
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -63,6 +62,15 @@ def _env(devices: int):
     env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
     env["JAX_PLATFORMS"] = "cpu"
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    # a persistent compilation cache for the subprocesses only (not this pytest process): their
+    # compiles take minutes on a loaded 2-core machine, a rerun of the tests loads them instead.
+    # UPS3S_TEST_JAX_CACHE="" disables it.
+    cache = os.environ.get("UPS3S_TEST_JAX_CACHE",
+                           os.path.join(tempfile.gettempdir(), "ups3s_test_jax_cache"))
+    if cache:
+        env["JAX_COMPILATION_CACHE_DIR"] = cache
+    else:
+        env.pop("JAX_COMPILATION_CACHE_DIR", None)
     return env
 
 
