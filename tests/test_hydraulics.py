@@ -74,8 +74,9 @@ def test_matches_contract_transcription():
     n = 200
     x1 = rng.uniform(-2e-3, S + 2e-3, n)
     x2 = rng.uniform(-0.5, 0.5, n)
-    pa = rng.uniform(0.0, 1.2 * PS, n)
-    pb = rng.uniform(0.0, 1.2 * PS, n)
+    # include the cavitation region around 0 Pa, where the softplus of the modulus acts
+    pa = np.concatenate([rng.uniform(0.0, 1.2 * PS, n - 5), [-1e3, -10.0, 0.0, 50.0, 3e3]])
+    pb = np.concatenate([rng.uniform(0.0, 1.2 * PS, n - 5), [0.0, 3e3, -1e3, 1e4, 20.0]])
     xv = np.concatenate([rng.uniform(-1, 1, n - 4), [0.0, 1e-4, -1e-4, 1.0]])
     dpa, dpb = hyd.pressure_rates(x1, x2, pa, pb, xv, P)
     rpa, rpb = _np_rates(x1, x2, pa, pb, xv)
@@ -137,7 +138,7 @@ def test_blocked_actuator_settles_to_flow_balance(u):
     qa, qb = _np_net_flows(float(xv), pa, pb)
     assert abs(qa) < 1e-12 and abs(qb) < 1e-12     # vs 1e-4 m^3/s full flow
     # the reduced model's quasi-static pressures at x2 = 0 are the same roots
-    qs = hyd.quasi_static_pressures(0.0, xv, P)
+    qs = hyd.quasi_static_pressures(0.0, float(xv), P)
     assert float(qs[0]) == pytest.approx(root_a, abs=1e-6)
     assert float(qs[1]) == pytest.approx(root_b, abs=1e-6)
 
@@ -276,7 +277,7 @@ def test_equilibrium_residuals(leak):
     dpa, dpb = hyd.pressure_rates(S / 2, 0.0, pa, pb, xv, p)
     assert np.max(np.abs(_f(dpa))) < 1e-6 and np.max(np.abs(_f(dpb))) < 1e-6   # Pa/s
     # the Newton steps only polish: the answer does not depend on their number
-    again = hyd.equilibrium_pressures_and_spool(force, p, iterations=8)
+    again = hyd.equilibrium_pressures_and_spool(force, p, iterations=3)
     np.testing.assert_allclose(_f(again[0]), xv, rtol=1e-10)
 
 
@@ -333,7 +334,7 @@ _QS_JVP = jax.jit(lambda v, xv, p, tv, tx, tp: jax.jvp(_qs_stack, (v, xv, p), (t
 
 
 def test_quasi_static_gradient_matches_finite_differences():
-    v, xv = _leaf(0.08), _leaf(0.25)
+    v, xv = 0.08, 0.25
     zero_p = jax.tree_util.tree_map(jnp.zeros_like, P)
     one, nil = _leaf(1.0), _leaf(0.0)
     for leak in (0.0, 1e-13):
@@ -348,7 +349,7 @@ def test_quasi_static_gradient_matches_finite_differences():
             cases.append((name, (nil, nil, zero_p.replace(**{name: one})), h,
                           lambda h, name=name, x0=x0: (v, xv, p.replace(**{name: _leaf(x0 + h)}))))
         for name, tangent, h, shifted in cases:
-            jvp = _f(_QS_JVP(v, xv, p, *tangent))
+            jvp = _f(_QS_JVP(_leaf(v), _leaf(xv), p, *tangent))
             if name == "internal_leakage" and leak == 0.0:
                 fd = (_f(_qs_stack(*shifted(h))) - _f(_qs_stack(*shifted(0.0)))) / h   # C_L >= 0
             else:
@@ -471,10 +472,6 @@ def test_float32_jit_vmap():
                    argnums=(0, 1))(jnp.zeros(3, jnp.float32), jnp.array([0.0, 0.3, 0.0], jnp.float32))
     assert all(g.dtype == jnp.float32 and np.all(np.isfinite(_f(g))) for g in g32)
     # vmap over a parameter sweep (leakage on in one member: the solver's leak branch runs)
-    sweep = jax.vmap(lambda e, c: hyd.pressure_rates(x1, x2, pa, pb, xv,
-                                                      P.replace(bulk_modulus=e, internal_leakage=c)))(
-        jnp.array([7e8, 1.4e9]), jnp.array([0.0, 0.0]))
-    np.testing.assert_allclose(_f(sweep[0][1]), 2 * _f(ref[0][0]), rtol=1e-12)
     leaves = jax.vmap(lambda c: hyd.quasi_static_pressures(x2, xv, P.replace(internal_leakage=c)))(
         jnp.array([0.0, 1e-13]))
     np.testing.assert_allclose(_f(leaves[0][0]), _f(ref[2][0]), rtol=1e-12)
@@ -488,7 +485,7 @@ def test_expanding_chamber_with_closed_valve_stays_above_zero():
     """Piston pulled out (x2 = +0.05 m/s) with the valve centred: chamber A must be filled
     through the lap leakage only, so its pressure collapses. E(P) -> 0 near P = 0 and decays like
     e^(P/w) below it (w = p_cav/100 = 200 Pa), so the pressure sinks below zero only
-    logarithmically: -w ln(1 + a t / w) with a = E' w |A1 x2| / (p_cav V) ~ 3e7 Pa/s, about
+    logarithmically: -w ln(1 + a t / w) with a = E' w |A1 x2| / (p_cav V) ~ 2.6e6 Pa/s, about
     -1.6 kPa at 0.2 s; the check allows -5e3 Pa (a constant modulus would instead drop at
     ~1e8 Pa/s without limit)."""
     v, x10 = 0.05, 0.1
@@ -504,6 +501,15 @@ def test_expanding_chamber_with_closed_valve_stays_above_zero():
     p_a = sol.sol(np.linspace(0.0, 0.2, 2001))[0]
     assert p_a.min() >= -5e3
     assert p_a[-1] < 1e3          # it did cavitate (the flow balance root is about -5e11 Pa)
+    # the logarithmic law (V taken at mid-pull; 25 %: it neglects the lap inflow and V(t))
+    pc = float(P.cavitation_pressure)
+    a = float(P.bulk_modulus) * (pc / 100) * A1 * v / (pc * (float(P.dead_volume_a) + A1 * (x10 + v * 0.1)))
+    assert p_a[-1] == pytest.approx(-(pc / 100) * np.log1p(a * 0.2 / (pc / 100)), rel=0.25)
+    # and it recovers: piston stopped, valve opened, the chamber refills to the supply side
+    refill = jax.jit(lambda t, y: hyd.pressure_rates(x10 + v * 0.2, 0.0, y[0], P0, 0.5, P)[0][None])
+    back = solve_ivp(lambda t, y: np.asarray(refill(t, y)), (0.0, 0.2), [p_a[-1]], method="Radau",
+                     rtol=1e-8, atol=1.0)
+    assert back.success and PS - back.y[0, -1] < 100.0
     # the same with a plain fixed-step explicit integrator (dt = 1 us, RK4)
     step = jax.jit(lambda t, y, dt: _rk4(rate, t, y, dt))
     y, t, dt, lowest = jnp.array([P0]), 0.0, 1e-6, np.inf

@@ -284,16 +284,6 @@ def _block_solve(matvec, x_like, rhs):
     raise ValueError(f"blocks of {n} unknowns are not supported")
 
 
-def _block_newton(fun, x0, iterations):
-    """``iterations`` plain Newton steps on an elementwise-block system (fixed count: jit-able)."""
-
-    def body(_, x):
-        r, lin = jax.linearize(fun, x)
-        return x - _block_solve(lin, x, r)
-
-    return jax.lax.fori_loop(0, iterations, body, x0)
-
-
 def _bracketed_root(fun_and_slope, lo, hi, x0, iterations):
     """Safeguarded Newton (Newton-bisection, 'rtsafe') for an increasing scalar function, applied
     elementwise, fixed iteration count; ``fun_and_slope(x)`` returns (f(x), f'(x)). Requires fun(lo) <= 0 <= fun(hi); the bracket shrinks every
@@ -355,7 +345,7 @@ def _smooth_clip(x, lo, hi, w_lo, w_hi):
 
 
 @functools.partial(jax.jit, static_argnames=("iterations",))
-def equilibrium_pressures_and_spool(static_force, p: Params, iterations: int = 2):
+def equilibrium_pressures_and_spool(static_force, p: Params, iterations: int = 1):
     """Hold-still operating point of each actuator (x2 = 0): (spool_position, P_A, P_B).
 
     Solves, per actuator, zero net flow into both chambers and the force balance
@@ -375,8 +365,8 @@ def equilibrium_pressures_and_spool(static_force, p: Params, iterations: int = 2
     with g_s = g(Ps - P_A), g_t = g(P_A - P0) (g the regularised root) and
     l = 2 C_L (P_A - P_B) / (K_Q lap) (unique: for a given spool each chamber's balance has one
     root, and the force grows monotonically with the spool). ``iterations`` Newton steps on the
-    full 3x3 system in (log z, P_A, P_B) follow (a fixed count, so it jits; at the exact root they
-    only remove round-off). The gradient w.r.t. static_force and every Params leaf is that of the
+    full 3x3 system in (log z, P_A, P_B) follow (analytic Jacobian; a fixed count, unrolled, so it
+    jits; at the exact root they only remove round-off: they are a check, not a necessity). The gradient w.r.t. static_force and every Params leaf is that of the
     closed form, i.e. the implicit-function derivative of the residual system. Tests check the
     residuals and the gradient against finite differences.
 
@@ -399,15 +389,27 @@ def equilibrium_pressures_and_spool(static_force, p: Params, iterations: int = 2
                                  jnp.shape(lam))
     f = jnp.broadcast_to(f, shape)
 
-    def residual(x, c):
+    def newton_step(x, c):
+        """One Newton step on the 3x3 residual (analytic Jacobian, Cramer's rule)."""
         t, pa, pb = x[0], x[1], x[2]
         ps_, p0_, pc_, hl, lm, a1_, a2_, f_ = c
         ep, em = jnp.exp(t), jnp.exp(-t)
+        gsa, gta, gsb, gtb = _g(ps_ - pa, pc_), _g(pa - p0_, pc_), _g(ps_ - pb, pc_), _g(pb - p0_, pc_)
         ql = lm * (pa - pb)
-        r_a = hl * (ep * _g(ps_ - pa, pc_) - em * _g(pa - p0_, pc_)) - ql
-        r_b = hl * (em * _g(ps_ - pb, pc_) - ep * _g(pb - p0_, pc_)) + ql
-        r_f = (a1_ * pa - a2_ * pb - f_) / a1_
-        return jnp.stack([r_a, r_b, r_f])
+        r = jnp.stack([hl * (ep * gsa - em * gta) - ql,
+                       hl * (em * gsb - ep * gtb) + ql,
+                       (a1_ * pa - a2_ * pb - f_) / a1_])
+        j_at = hl * (ep * gsa + em * gta)
+        j_aa = -hl * (ep * _g_prime(ps_ - pa, pc_) + em * _g_prime(pa - p0_, pc_)) - lm
+        j_bt = -hl * (em * gsb + ep * gtb)
+        j_bb = -hl * (em * _g_prime(ps_ - pb, pc_) + ep * _g_prime(pb - p0_, pc_)) - lm
+
+        def matvec(y):
+            return jnp.stack([j_at * y[0] + j_aa * y[1] + lm * y[2],
+                              j_bt * y[0] + lm * y[1] + j_bb * y[2],
+                              y[1] - (a2_ / a1_) * y[2]])
+
+        return x - _block_solve(matvec, x, r)
 
     pa0 = (f + a2 * (ps + p0)) / (a1 + a2)
     pb0 = ps + p0 - pa0
@@ -424,7 +426,9 @@ def equilibrium_pressures_and_spool(static_force, p: Params, iterations: int = 2
     # Newton polish for the value (on non-differentiated copies); the derivative is that of the
     # exact closed form, i.e. the implicit-function derivative of the residual system.
     consts = jax.lax.stop_gradient((ps, p0, p_cr, half_lap, lam, a1, a2, f))
-    polished = _block_newton(lambda x: residual(x, consts), jax.lax.stop_gradient(x0), iterations)
+    polished = jax.lax.stop_gradient(x0)
+    for _ in range(iterations):           # unrolled: a fixed, small count
+        polished = newton_step(polished, consts)
     x = x0 + jax.lax.stop_gradient(polished - x0)
     return p.spool_lap * jnp.sinh(x[0]), x[1], x[2]
 
@@ -483,7 +487,8 @@ def quasi_static_pressures(velocity, spool_position, p: Params, *, bounded: bool
 
     Physical range: when the valve is (nearly) closed while the piston moves, the flow balance
     asks for pressures far outside [P0, Ps]: the expanding chamber's root goes below P0 and even
-    below zero absolute (in the full model that chamber cavitates: E(P) -> 0 pins it at ~0 Pa),
+    below zero absolute (in the full model that chamber cavitates: E(P) -> 0 holds it within a
+    few kPa of 0 Pa),
     and the compressed chamber's root rises without bound above Ps (in the full model the
     pressure builds until the motion stops). With ``bounded=True`` (default) the root is mapped
     smoothly into [0, pressure_max]: a softplus floor at 0 Pa (scale cavitation_pressure / 10,
