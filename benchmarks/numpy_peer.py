@@ -158,7 +158,7 @@ def prepare(prm: dict) -> dict:
     d["_prepared"] = True
     q_home = np.array([0.0, 0.0, d["home_yaw"]])
     # L_min = l_home - S/2 (leg 1 at home; the three are equal by symmetry), as ups3s_jax does
-    d["_Lmin"] = float(leg_lengths(q_home, d)[0] - d["stroke"] / 2.0)
+    d["_Lmin"] = leg_lengths(q_home, d) - d["stroke"] / 2.0   # per leg, (3,) m
     return d
 
 

@@ -85,7 +85,7 @@ def test_params_from_jax_equals_peer_defaults():
     assert set(own) == set(conv) == set(peer.FIELDS)
     for k in peer.FIELDS:
         np.testing.assert_allclose(conv[k], own[k], rtol=1e-15, atol=0, err_msg=k)
-    np.testing.assert_allclose(PRM["_Lmin"], float(ups.min_leg_length(P)), rtol=1e-15)
+    np.testing.assert_allclose(PRM["_Lmin"], np.asarray(ups.min_leg_length(P)), rtol=1e-15)
     a1, a2 = ups.piston_areas(P)
     np.testing.assert_allclose([PRM["_A1"], PRM["_A2"]], [float(a1), float(a2)], rtol=1e-15)
     # the peer's hand-set PID gains are copied by hand (no JAX import): keep them in step

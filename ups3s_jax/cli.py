@@ -37,8 +37,9 @@ def cmd_info(args) -> int:
     print("derived")
     print(f"  piston areas A1, A2          {float(a1):.5e}, {float(a2):.5e} m^2")
     print(f"  home attitude                {np.asarray(q_home)} rad")
-    print(f"  home leg length              {float(ups.home_leg_lengths(p)[0]):.6f} m "
-          f"(L_min = {float(ups.min_leg_length(p)):.6f} m, mid-stroke)")
+    print(f"  home leg lengths             {np.array2string(np.asarray(ups.home_leg_lengths(p)), precision=6)} m "
+          f"(L_min = {np.array2string(np.asarray(ups.min_leg_length(p)), precision=6)} m, "
+          "mid-stroke)")
     print(f"  static leg forces at home    {np.array2string(np.asarray(forces), precision=4)} N "
           "(positive extends)")
     print(f"  eigenvalues of H at home     {np.array2string(eig, precision=4)} kg m^2")

@@ -14,7 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .linalg import dot3, matmul, matvec, solve3
+from .linalg import (as_vec, materialize, mmatmul, msolve, solve3, stack_mat, stack_vec,
+                     vcross, vnorm, vscale)
 from .params import Params, home_attitude, lower_joints, upper_joints_platform
 
 __all__ = [
@@ -31,29 +32,124 @@ __all__ = [
     "forward_kinematics",
     "stroke_excess",
     "check_stroke",
+    "rotation_components",
+    "angular_velocity_components",
+    "attitude_rate_components",
+    "LegComponents",
+    "leg_geometry_components",
+    "leg_jacobian_components",
+    "leg_sum",
 ]
 
 
-def _rx(a):
-    c, s, o, z = jnp.cos(a), jnp.sin(a), jnp.ones_like(a), jnp.zeros_like(a)
-    return jnp.stack([jnp.stack([o, z, z]), jnp.stack([z, c, -s]), jnp.stack([z, s, c])])
+# ---------------------------------------------------------------------------------------------
+# component forms (see ``linalg``): q and every vector a tuple of three arrays (components).
+# Per-leg quantities carry the three legs on their last axis: a per-leg vector is a tuple of three
+# (..., 3 legs) arrays, a per-leg scalar one (..., 3 legs) array. Shapes: () / (3,) for one
+# attitude, (B,) / (B, 3) under ``vmap``. The public functions below stack them at their boundary.
 
 
-def _ry(a):
-    c, s, o, z = jnp.cos(a), jnp.sin(a), jnp.ones_like(a), jnp.zeros_like(a)
-    return jnp.stack([jnp.stack([c, z, s]), jnp.stack([z, o, z]), jnp.stack([-s, z, c])])
+def leg_sum(x):
+    """Sum over the leg axis (last, length 3), written as adds of slices (fused, no reduce)."""
+    return x[..., 0] + x[..., 1] + x[..., 2]
 
 
-def _rz(a):
-    c, s, o, z = jnp.cos(a), jnp.sin(a), jnp.ones_like(a), jnp.zeros_like(a)
-    return jnp.stack([jnp.stack([c, -s, z]), jnp.stack([s, c, z]), jnp.stack([z, z, o])])
+def _leg_constants(p: Params):
+    """Joint positions as per-leg vectors: (B, a), each a tuple of three (3 legs,) arrays."""
+    lower = lower_joints(p)
+    upper = upper_joints_platform(p)
+    return (tuple(lower[..., :, k] for k in range(3)), tuple(upper[..., :, k] for k in range(3)))
+
+
+def _trig(q):
+    """(cos q1, sin q1, cos q2, sin q2, cos q3, sin q3), each evaluated once per call site.
+
+    XLA's fusion pass counts sin and cos of reals as cheap and re-computes them inside every fusion
+    that uses them (about 13 copies of each in the plant right-hand side), but on CPU an f64
+    sin/cos is a scalar libm call (~20 ns per element, not vectorised). Dividing by a runtime 1.0
+    (an exact identity) routes them through a division, which XLA counts as expensive and does
+    not duplicate, so they are computed once and read from memory (see ``linalg.materialize``).
+    """
+    return materialize((jnp.cos(q[0]), jnp.sin(q[0]), jnp.cos(q[1]), jnp.sin(q[1]),
+                        jnp.cos(q[2]), jnp.sin(q[2])), q[0] + q[1] + q[2])
+
+
+def rotation_components(q):
+    """R(q) = Ry(q2) Rx(q1) Rz(q3) as a tuple of rows, q a tuple (q1, q2, q3); products written
+    out (R = [[c2 c3 + s2 s1 s3, s2 s1 c3 - c2 s3, s2 c1], [c1 s3, c1 c3, -s1],
+    [c2 s1 s3 - s2 c3, s2 s3 + c2 s1 c3, c2 c1]])."""
+    c1, s1, c2, s2, c3, s3 = _trig(q)
+    s2s1, c2s1 = s2 * s1, c2 * s1
+    return ((c2 * c3 + s2s1 * s3, s2s1 * c3 - c2 * s3, s2 * c1),
+            (c1 * s3, c1 * c3, -s1),
+            (c2s1 * s3 - s2 * c3, s2 * s3 + c2s1 * c3, c2 * c1))
+
+
+def angular_velocity_components(q):
+    """W(q) as a tuple of rows (columns Ry(q2) e1, e2, Ry(q2) Rx(q1) e3)."""
+    c1, s1, c2, s2, _, _ = _trig(q)
+    z, o = jnp.zeros_like(c1), jnp.ones_like(c1)
+    return ((c2, z, s2 * c1), (z, o, -s1), (-s2, z, c2 * c1))
+
+
+def attitude_rate_components(q, omega):
+    """qdot = W(q)^{-1} omega on components, in closed form: det W = cos(q1), and
+    qdot1 = c2 w1 - s2 w3, qdot3 = (s2 w1 + c2 w3) / c1, qdot2 = w2 + s1 qdot3."""
+    c1, s1, c2, s2, _, _ = _trig(q)
+    w1, w2, w3 = omega
+    qd3 = (s2 * w1 + c2 * w3) / c1
+    return (c2 * w1 - s2 * w3, w2 + s1 * qd3, qd3)
+
+
+class LegComponents(NamedTuple):
+    """:class:`LegGeometry` on components: per-leg vectors (tuples of three (..., 3 legs)
+    arrays) and per-leg scalars ((..., 3 legs) arrays); plus the rotation R (tuple of rows) it
+    was computed with (None when unknown)."""
+
+    rotation: tuple
+    upper_arm: tuple
+    leg_vector: tuple
+    length: jax.Array
+    direction: tuple
+
+
+def leg_geometry_components(q, p: Params) -> LegComponents:
+    """Leg geometry at q = (q1, q2, q3) (components); see :func:`leg_geometry`."""
+    rot = rotation_components(q)
+    lower, upper = _leg_constants(p)
+    # per-sample R entries against per-leg joint vectors: one (..., 3 legs) array per component
+    arm = tuple(r[0][..., None] * upper[0] + r[1][..., None] * upper[1] + r[2][..., None] * upper[2]
+                for r in rot)
+    h = jnp.asarray(p.joint_height)[..., None]
+    d = (arm[0] - lower[0], arm[1] - lower[1], (h + arm[2]) - lower[2])
+    length = vnorm(d)
+    inv_length = 1.0 / length
+    return LegComponents(rot, arm, d, length, vscale(inv_length, d))
+
+
+def leg_jacobian_components(g: LegComponents):
+    """Rows of J as a per-leg vector: J_i = R a_i x s_i."""
+    return vcross(g.upper_arm, g.direction)
+
+
+def _stack_legs(vector):
+    """Per-leg vector (three (..., 3 legs) arrays) -> (..., 3 legs, 3) array."""
+    return jnp.stack(jnp.broadcast_arrays(*vector), -1)
+
+
+def _stack_scalars(values):
+    """Per-leg scalar -> (..., 3) array (already one)."""
+    return values
+
+
+# ---------------------------------------------------------------------------------------------
+# public array forms
 
 
 def rotation_matrix(q):
     """R(q) = Ry(q2) Rx(q1) Rz(q3), (3,) rad -> (3, 3); maps {A} components to {N} (SPEC 1, Eq. 3
     transposed: the paper prints R^T in a row-vector convention)."""
-    q = jnp.asarray(q)
-    return matmul(matmul(_ry(q[1]), _rx(q[0])), _rz(q[2]))
+    return stack_mat(rotation_components(as_vec(q)))
 
 
 def angular_velocity_map(q):
@@ -61,18 +157,12 @@ def angular_velocity_map(q):
 
     Columns: Ry(q2) e1, e2, Ry(q2) Rx(q1) e3. Singular only at |roll| = pi/2.
     """
-    q = jnp.asarray(q)
-    c1, s1, c2, s2 = jnp.cos(q[0]), jnp.sin(q[0]), jnp.cos(q[1]), jnp.sin(q[1])
-    z, o = jnp.zeros_like(c1), jnp.ones_like(c1)
-    col1 = jnp.stack([c2, z, -s2])
-    col2 = jnp.stack([z, o, z])
-    col3 = jnp.stack([s2 * c1, -s1, c2 * c1])
-    return jnp.stack([col1, col2, col3], axis=1)
+    return stack_mat(angular_velocity_components(as_vec(q)))
 
 
 def attitude_rate(q, omega):
     """qdot = W(q)^{-1} omega, (3,), (3,) -> (3,) rad/s."""
-    return solve3(angular_velocity_map(q), omega)
+    return stack_vec(attitude_rate_components(as_vec(q), as_vec(omega)))
 
 
 class LegGeometry(NamedTuple):
@@ -92,18 +182,14 @@ class LegGeometry(NamedTuple):
 
 def leg_geometry(q, p: Params) -> LegGeometry:
     """Upper arms R a_i, leg vectors, lengths and unit vectors at q (SPEC 1, Eq. 5-6)."""
-    rot = rotation_matrix(q)
-    upper_arm = matvec(rot, upper_joints_platform(p))
-    centre = jnp.stack([jnp.zeros_like(p.joint_height), jnp.zeros_like(p.joint_height),
-                        p.joint_height])
-    leg_vector = centre + upper_arm - lower_joints(p)
-    length = jnp.sqrt(dot3(leg_vector, leg_vector))
-    return LegGeometry(upper_arm, leg_vector, length, leg_vector / length[:, None])
+    g = leg_geometry_components(as_vec(q), p)
+    return LegGeometry(_stack_legs(g.upper_arm), _stack_legs(g.leg_vector), g.length,
+                       _stack_legs(g.direction))
 
 
 def leg_lengths(q, p: Params):
     """Inverse kinematics l(q): (3,) rad -> (3,) m (Eq. 5)."""
-    return leg_geometry(q, p).length
+    return leg_geometry_components(as_vec(q), p).length
 
 
 def leg_jacobian(q, p: Params):
@@ -111,8 +197,7 @@ def leg_jacobian(q, p: Params):
 
     The mapping matrix of Kane's equation (Eq. 8, A4) is M = J^T.
     """
-    g = leg_geometry(q, p)
-    return jnp.cross(g.upper_arm, g.direction)
+    return _stack_legs(leg_jacobian_components(leg_geometry_components(as_vec(q), p)))
 
 
 def home_leg_lengths(p: Params):
@@ -121,9 +206,11 @@ def home_leg_lengths(p: Params):
 
 
 def min_leg_length(p: Params):
-    """L_min = l_home - S/2, scalar m (home is mid-stroke, SPEC 3). Uses leg 1 at home; the three
-    home lengths are equal by the 120 degree symmetry of the defaults."""
-    return home_leg_lengths(p)[0] - p.stroke / 2
+    """L_min = l_home - S/2 per leg, (3,) m (home is mid-stroke, SPEC 3): x1_i = l_i - L_min,i.
+
+    The three values are equal for the symmetric defaults (120 degree legs); a swept geometry may
+    make them differ, and each leg then has its own mid-stroke home."""
+    return home_leg_lengths(p) - jnp.asarray(p.stroke)[..., None] / 2
 
 
 def actuator_displacement(q, p: Params):
@@ -146,13 +233,19 @@ def forward_kinematics(lengths, p: Params, q_guess=None, iterations: int = 8):
     def residual(q):
         return leg_lengths(q, p) - lengths
 
-    def jac(q):
-        return matmul(leg_jacobian(q, p), angular_velocity_map(q))
+    def newton_step(_, q):
+        # one geometry evaluation per step: residual l(q) - lengths and dl/dq = J W
+        qc = as_vec(q)
+        g = leg_geometry_components(qc, p)
+        jac = leg_jacobian_components(g)
+        jw = mmatmul(tuple(tuple(j[..., i] for j in jac) for i in range(3)),
+                     angular_velocity_components(qc))
+        r = g.length - lengths
+        return q - stack_vec(msolve(jw, as_vec(r)))
 
     def solve(f, q_init):
-        def body(_, q):
-            return q - solve3(jac(q), f(q))
-        return jax.lax.fori_loop(0, iterations, body, q_init)
+        del f  # the residual is evaluated by newton_step, sharing the leg geometry with J W
+        return jax.lax.fori_loop(0, iterations, newton_step, q_init)
 
     def tangent_solve(g, y):
         # g is the linearisation of the residual at the solution: a (3,)->(3,) linear map.

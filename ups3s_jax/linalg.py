@@ -1,72 +1,242 @@
-"""Closed-form 3x3 linear algebra.
+"""Closed-form 3-vector and 3x3 linear algebra, on *components*.
 
-On CPU, ``jnp.linalg.solve`` lowers to a LAPACK call and ``@`` / ``einsum`` to a dot call, which
-XLA cannot fuse with the surrounding arithmetic; each costs about a microsecond of dispatch inside
-the integrator's inner loop, more than the arithmetic of a 3x3 product. Written as broadcast
-multiply-reduce (and 3x3 solves by the adjugate, Cramer's rule) they fuse into a few loops. The matrices solved here (H, J, W, J W) are well conditioned in
-the workspace (SPEC 1), where Cramer's rule is as accurate as LU.
+Why components. The mechanism works on tiny arrays ((3,), (3, 3), (3 legs, 3, 3)). On XLA:CPU
+such arrays compile to many small loops (every reduction ends a fusion; a ``dot`` or LAPACK call
+costs about a microsecond of dispatch), and under ``jax.vmap`` the batch axis is the outermost,
+so the length-3 axes are innermost and SIMD is wasted. Here a vector is a tuple of three arrays
+(its components) and a 3x3 matrix a tuple of three rows, so every operation is elementwise on
+arrays of the caller's shape: () for one state, (B,) under ``vmap`` (the batch is then the only,
+innermost axis, and XLA fuses long chains of arithmetic into few loops). The public kinematic and
+dynamic functions stack the components into ordinary arrays at their boundary; the plant and the
+rollout keep them as components inside the integrator.
+
+Naming: ``v*`` act on vector tuples, ``m*`` on matrix tuples; ``as_vec`` / ``as_mat`` split an
+array (..., 3) / (..., 3, 3) into components and ``stack_vec`` / ``stack_mat`` stack them back.
+
+The array helpers at the end (``det3``, ``inv3``, ``solve3``, ``matmul``, ``matvec``, ``vecmat``,
+``dot3``) are the same operations on arrays (..., 3) / (..., 3, 3), written through the component
+forms. 3x3 systems are solved by the adjugate (Cramer's rule): the matrices solved here (H, J, W,
+J W) are well conditioned in the workspace (SPEC 1), where it is as accurate as LU.
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
 
-__all__ = ["det3", "inv3", "solve3", "matmul", "matvec", "vecmat", "small_sum", "dot3"]
+__all__ = [
+    # components
+    "as_vec", "stack_vec", "as_mat", "stack_mat", "materialize",
+    "vadd", "vsub", "vscale", "vneg", "vdot", "vcross", "vnorm",
+    "mtranspose", "mmatvec", "mvecmat", "mmatmul", "mscale", "madd", "mskew", "mouter",
+    "mgram", "mdet", "minv", "msolve",
+    # arrays
+    "det3", "inv3", "solve3", "matmul", "matvec", "vecmat", "small_sum", "dot3",
+]
 
+
+# ---------------------------------------------------------------------------------------------
+# conversion
+
+def as_vec(a):
+    """(..., 3) array -> tuple of three (...) arrays."""
+    a = jnp.asarray(a)
+    return (a[..., 0], a[..., 1], a[..., 2])
+
+
+def stack_vec(v):
+    """Tuple of three arrays -> (..., 3) array."""
+    return jnp.stack(jnp.broadcast_arrays(*v), -1)
+
+
+def as_mat(a):
+    """(..., 3, 3) array -> tuple of three row tuples."""
+    a = jnp.asarray(a)
+    return tuple((a[..., i, 0], a[..., i, 1], a[..., i, 2]) for i in range(3))
+
+
+def stack_mat(m):
+    """Tuple of three row tuples -> (..., 3, 3) array."""
+    return jnp.stack([stack_vec(r) for r in m], -2)
+
+
+def materialize(values, ref):
+    """``values`` unchanged (an exact identity for finite ``ref``), but evaluated once.
+
+    XLA's fusion pass re-computes "cheap" producers (sin, cos, multiplies, ...) inside every
+    consumer fusion instead of storing them; for a value used by many fusions that multiplies its
+    cost (and the program size). The values are stacked into one array and divided by
+    ``1 + (ref - ref)``, a runtime 1.0 that XLA cannot fold (floating-point x - x is not
+    simplified: it is NaN for inf); a division counts as expensive, so the result is stored once
+    (one kernel: XLA:CPU has no multi-output fusion) and the consumers read slices of it.
+    Division by exactly 1.0 is exact; the derivative passes unchanged (d(ref - ref) = 0).
+
+    Shapes: leading axes are batch axes shared with ``ref``; values with fewer axes are aligned
+    at the front (a per-sample scalar of shape S packs with per-leg values of shape S + (3,)).
+    Returns a tuple of arrays of the common (broadcast) shape.
+    """
+    one = 1.0 + (ref - ref)
+    vals = [jnp.asarray(v) for v in values]
+    nd = max([v.ndim for v in vals] + [one.ndim])
+
+    def pad(x):
+        return jnp.reshape(x, x.shape + (1,) * (nd - x.ndim))
+
+    one = pad(one)
+    vals = jnp.broadcast_arrays(one, *(pad(v) for v in vals))[1:]
+    if len(vals) == 1:
+        return (vals[0] / one,)
+    packed = jnp.stack(vals, -1) / one[..., None]
+    return tuple(packed[..., i] for i in range(len(vals)))
+
+
+# ---------------------------------------------------------------------------------------------
+# vectors
+
+def vadd(a, b):
+    return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
+
+
+def vsub(a, b):
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def vscale(s, a):
+    """s a for a scalar (array) s."""
+    return (s * a[0], s * a[1], s * a[2])
+
+
+def vneg(a):
+    return (-a[0], -a[1], -a[2])
+
+
+def vdot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def vcross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def vnorm(a):
+    return jnp.sqrt(vdot(a, a))
+
+
+# ---------------------------------------------------------------------------------------------
+# matrices (tuples of rows)
+
+def mtranspose(m):
+    return tuple((m[0][j], m[1][j], m[2][j]) for j in range(3))
+
+
+def mmatvec(m, v):
+    """m v."""
+    return tuple(vdot(r, v) for r in m)
+
+
+def mvecmat(v, m):
+    """v^T m = m^T v."""
+    return tuple(v[0] * m[0][j] + v[1] * m[1][j] + v[2] * m[2][j] for j in range(3))
+
+
+def mmatmul(a, b):
+    """a b."""
+    return tuple(mvecmat(r, b) for r in a)
+
+
+def mscale(s, m):
+    return tuple(vscale(s, r) for r in m)
+
+
+def madd(a, b):
+    return tuple(vadd(r, q) for r, q in zip(a, b))
+
+
+def mskew(v):
+    """[v]x, so that mmatvec(mskew(v), w) = v x w."""
+    x, y, z = v
+    o = jnp.zeros_like(x)
+    return ((o, -z, y), (z, o, -x), (-y, x, o))
+
+
+def mouter(a, b):
+    """a b^T."""
+    return tuple(vscale(ai, b) for ai in a)
+
+
+def mgram(m):
+    """m^T m (symmetric: the upper triangle is computed, the lower one mirrors it exactly)."""
+    g = {}
+    for i in range(3):
+        for j in range(i, 3):
+            g[i, j] = m[0][i] * m[0][j] + m[1][i] * m[1][j] + m[2][i] * m[2][j]
+    return tuple(tuple(g[min(i, j), max(i, j)] for j in range(3)) for i in range(3))
+
+
+def _cofactor_rows(m):
+    """Rows of the adjugate adj(m) = cofactor(m)^T, so that m adj(m) = det(m) I."""
+    (a, b, c), (d, e, f), (g, h, i) = m
+    return ((e * i - f * h, c * h - b * i, b * f - c * e),
+            (f * g - d * i, a * i - c * g, c * d - a * f),
+            (d * h - e * g, b * g - a * h, a * e - b * d))
+
+
+def mdet(m):
+    adj = _cofactor_rows(m)
+    return m[0][0] * adj[0][0] + m[0][1] * adj[1][0] + m[0][2] * adj[2][0]
+
+
+def minv(m):
+    """m^{-1} by the adjugate."""
+    adj = _cofactor_rows(m)
+    det = m[0][0] * adj[0][0] + m[0][1] * adj[1][0] + m[0][2] * adj[2][0]
+    return tuple(tuple(x / det for x in r) for r in adj)
+
+
+def msolve(m, v):
+    """x with m x = v (Cramer's rule: adj(m) v / det(m), one division per component)."""
+    adj = _cofactor_rows(m)
+    det = m[0][0] * adj[0][0] + m[0][1] * adj[1][0] + m[0][2] * adj[2][0]
+    return tuple(vdot(r, v) / det for r in adj)
+
+
+# ---------------------------------------------------------------------------------------------
+# the same on arrays (..., 3) and (..., 3, 3)
 
 def small_sum(x, axis):
-    """Sum over short axes (length 3 here). One place to change how the hot loop reduces: unrolled
-    adds of slices were measured slower on XLA:CPU than ``jnp.sum`` (more, smaller fusions)."""
+    """Sum over short axes (length 3 here), ``jnp.sum``."""
     return jnp.sum(x, axis=axis)
 
 
 def dot3(a, b):
-    """Dot product over the last axis (length 3), fused."""
-    return small_sum(a * b, -1)
-
-
-def _cofactors(a):
-    """Cofactor matrix of a (..., 3, 3)."""
-    c00 = a[..., 1, 1] * a[..., 2, 2] - a[..., 1, 2] * a[..., 2, 1]
-    c01 = a[..., 1, 2] * a[..., 2, 0] - a[..., 1, 0] * a[..., 2, 2]
-    c02 = a[..., 1, 0] * a[..., 2, 1] - a[..., 1, 1] * a[..., 2, 0]
-    c10 = a[..., 0, 2] * a[..., 2, 1] - a[..., 0, 1] * a[..., 2, 2]
-    c11 = a[..., 0, 0] * a[..., 2, 2] - a[..., 0, 2] * a[..., 2, 0]
-    c12 = a[..., 0, 1] * a[..., 2, 0] - a[..., 0, 0] * a[..., 2, 1]
-    c20 = a[..., 0, 1] * a[..., 1, 2] - a[..., 0, 2] * a[..., 1, 1]
-    c21 = a[..., 0, 2] * a[..., 1, 0] - a[..., 0, 0] * a[..., 1, 2]
-    c22 = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
-    return jnp.stack([jnp.stack([c00, c01, c02], -1), jnp.stack([c10, c11, c12], -1),
-                      jnp.stack([c20, c21, c22], -1)], -2)
+    """Dot product over the last axis (length 3)."""
+    return vdot(as_vec(a), as_vec(b))
 
 
 def det3(a):
     """Determinant of a (..., 3, 3)."""
-    return dot3(a[..., 0, :], _cofactors(a)[..., 0, :])
+    return mdet(as_mat(a))
 
 
 def inv3(a):
     """Inverse of a (..., 3, 3) by the adjugate."""
-    cof = _cofactors(a)
-    det = dot3(a[..., 0, :], cof[..., 0, :])
-    return jnp.swapaxes(cof, -1, -2) / det[..., None, None]
+    return stack_mat(minv(as_mat(a)))
 
 
 def solve3(a, b):
-    """x with a x = b for a (3, 3), b (3,)."""
-    return matvec(inv3(a), b)
+    """x with a x = b for a (..., 3, 3), b (..., 3)."""
+    return stack_vec(msolve(as_mat(a), as_vec(b)))
 
 
 def matmul(a, b):
-    """a @ b for small (..., m, k) x (..., k, n) as a fused multiply-reduce (no dot call)."""
-    return small_sum(a[..., :, :, None] * b[..., None, :, :], -2)
+    """a @ b for (..., 3, 3) x (..., 3, 3)."""
+    return stack_mat(mmatmul(as_mat(a), as_mat(b)))
 
 
 def matvec(a, v):
-    """a @ v for small (..., m, k) x (..., k) as a fused multiply-reduce."""
-    return small_sum(a * v[..., None, :], -1)
+    """a @ v for (..., 3, 3) x (..., 3)."""
+    return stack_vec(mmatvec(as_mat(a), as_vec(v)))
 
 
 def vecmat(v, a):
-    """v @ a = a^T v for (..., k) x (..., k, n)."""
-    return small_sum(v[..., :, None] * a, -2)
+    """v @ a = a^T v for (..., 3) x (..., 3, 3)."""
+    return stack_vec(mvecmat(as_vec(v), as_mat(a)))

@@ -22,14 +22,15 @@ import jax
 import jax.numpy as jnp
 
 from . import hydraulics as hyd
-from .dynamics import bias_forces, body_jacobians, generalized_active_force, inverse_dynamics, \
-    mass_matrix
-from .kinematics import attitude_rate, min_leg_length
-from .linalg import matvec, solve3, vecmat
+from .dynamics import forward_dynamics_components, inverse_dynamics, mechanism_terms
+from .kinematics import attitude_rate_components, leg_geometry_components, min_leg_length
+from .linalg import as_vec, materialize, stack_vec, vdot
 from .params import Params
 
 __all__ = ["PlantState", "PlantConfig", "PlantOutputs", "plant_rhs", "plant_outputs",
-           "initial_state", "finalize_state", "MODELS"]
+           "initial_state", "finalize_state", "MODELS", "state_components", "state_arrays",
+           "plant_rhs_components", "finalize_state_components", "plant_outputs_components",
+           "actuator_displacement_components"]
 
 MODELS = ("full", "reduced")
 
@@ -74,16 +75,104 @@ class PlantOutputs(NamedTuple):
     pressure_b: jax.Array
 
 
-def _spool(state: PlantState, valve_input, config: PlantConfig):
+# ---------------------------------------------------------------------------------------------
+# component forms: a PlantState whose q and omega are tuples of three arrays (components) and
+# whose per-actuator fields stay (..., 3 legs) arrays, so that the arithmetic is elementwise on
+# arrays of the caller's shape (() / (3,) for one state, (B,) / (B, 3) under vmap; see ``linalg``
+# and ``dynamics``). The rollout integrates in this form; the public array functions below convert
+# at their boundary.
+
+
+def state_components(state: PlantState) -> PlantState:
+    """PlantState of (..., 3) arrays -> q and omega as component tuples."""
+    return state._replace(q=as_vec(state.q), omega=as_vec(state.omega))
+
+
+def state_arrays(state: PlantState) -> PlantState:
+    """Inverse of :func:`state_components`."""
+    return state._replace(q=stack_vec(state.q), omega=stack_vec(state.omega))
+
+
+def _spool_c(state: PlantState, valve_input, config: PlantConfig):
     if config.ideal_valve:
         return hyd.saturate_valve_input(valve_input)
     return state.spool_position
 
 
-def _pressures(state: PlantState, velocity, spool, p: Params, config: PlantConfig):
+def _pressures_c(state: PlantState, velocity, spool, p: Params, config: PlantConfig):
     if config.model == "reduced":
         return hyd.quasi_static_pressures(velocity, spool, p)
     return state.pressure_a, state.pressure_b
+
+
+def _leg_rates(terms, omega):
+    """x2 = J omega per leg, (..., 3 legs)."""
+    return vdot(terms.jacobian, tuple(jnp.asarray(w)[..., None] for w in omega))
+
+
+def plant_rhs_components(state: PlantState, valve_input, p: Params, disturbance=None,
+                         config: PlantConfig = PlantConfig()) -> PlantState:
+    """:func:`plant_rhs` on components: ``state`` from :func:`state_components`,
+    ``valve_input`` (..., 3), ``disturbance`` None or (force, torque) as component tuples.
+    Returns the rates in the same form."""
+    terms = mechanism_terms(state.q, p)
+    displacement = terms.geometry.length - min_leg_length(p)
+    velocity = _leg_rates(terms, state.omega)
+    spool = _spool_c(state, valve_input, config)
+    pressure_a, pressure_b = _pressures_c(state, velocity, spool, p, config)
+    force = hyd.actuator_force(displacement, velocity, pressure_a, pressure_b, p)
+    omegadot = forward_dynamics_components(terms, state.omega, force, p, disturbance)
+    if config.model == "reduced":
+        dpa = dpb = jnp.zeros_like(pressure_a)
+    else:
+        dpa, dpb = hyd.pressure_rates(displacement, velocity, pressure_a, pressure_b, spool, p)
+    if config.ideal_valve:
+        dspool = dspool_rate = jnp.zeros_like(spool)
+    else:
+        dspool = state.spool_velocity
+        dspool_rate = hyd.spool_acceleration(state.spool_position, state.spool_velocity,
+                                             valve_input, p)
+    # stored once each: without this boundary XLA fuses (and duplicates) the whole right-hand
+    # side into every consumer of every rate, across the RK4 stages (see linalg.materialize)
+    qdot = attitude_rate_components(state.q, state.omega)
+    per_sample = materialize(qdot + omegadot, state.q[0])
+    dpa, dpb, dspool_rate = materialize((dpa, dpb, dspool_rate), state.q[0])
+    return PlantState(per_sample[:3], per_sample[3:], dpa, dpb, dspool, dspool_rate)
+
+
+def finalize_state_components(state: PlantState, valve_input, p: Params,
+                              config: PlantConfig = PlantConfig()) -> PlantState:
+    """:func:`finalize_state` on components."""
+    if config.ideal_valve:
+        spool = hyd.saturate_valve_input(valve_input)
+        state = state._replace(spool_position=spool, spool_velocity=jnp.zeros_like(spool))
+    if config.model == "reduced":
+        velocity = _leg_rates(mechanism_terms(state.q, p), state.omega)
+        pa, pb = hyd.quasi_static_pressures(velocity, state.spool_position, p)
+        state = state._replace(pressure_a=pa, pressure_b=pb)
+    return state
+
+
+def plant_outputs_components(state: PlantState, valve_input, p: Params,
+                             config: PlantConfig = PlantConfig()) -> PlantOutputs:
+    """:func:`plant_outputs` on components (q, omega component tuples; per-leg arrays)."""
+    terms = mechanism_terms(state.q, p)
+    lengths = terms.geometry.length
+    displacement = lengths - min_leg_length(p)
+    velocity = _leg_rates(terms, state.omega)
+    spool = _spool_c(state, valve_input, config)
+    pressure_a, pressure_b = _pressures_c(state, velocity, spool, p, config)
+    force = hyd.actuator_force(displacement, velocity, pressure_a, pressure_b, p)
+    return PlantOutputs(lengths, displacement, velocity, force, pressure_a, pressure_b)
+
+
+def actuator_displacement_components(q, p: Params):
+    """x1 = l(q) - L_min, (..., 3 legs), from q as components."""
+    return leg_geometry_components(q, p).length - min_leg_length(p)
+
+
+# ---------------------------------------------------------------------------------------------
+# public array forms
 
 
 def plant_rhs(state: PlantState, valve_input, p: Params, disturbance=None,
@@ -98,54 +187,27 @@ def plant_rhs(state: PlantState, valve_input, p: Params, disturbance=None,
       config: static PlantConfig.
     Returns: a PlantState of rates (rad/s, rad/s^2, Pa/s, 1/s, 1/s^2).
     """
-    bodies = body_jacobians(state.q, p)
-    displacement = bodies.geometry.length - min_leg_length(p)
-    velocity = matvec(bodies.leg_jacobian, state.omega)
-    spool = _spool(state, valve_input, config)
-    pressure_a, pressure_b = _pressures(state, velocity, spool, p, config)
-    force = hyd.actuator_force(displacement, velocity, pressure_a, pressure_b, p)
-    rhs = (vecmat(force, bodies.leg_jacobian) + generalized_active_force(state.q, p, disturbance, bodies)
-           - bias_forces(state.q, state.omega, p, bodies))
-    omegadot = solve3(mass_matrix(state.q, p, bodies), rhs)
-    if config.model == "reduced":
-        dpa = dpb = jnp.zeros_like(pressure_a)
-    else:
-        dpa, dpb = hyd.pressure_rates(displacement, velocity, pressure_a, pressure_b, spool, p)
-    if config.ideal_valve:
-        dspool = dspool_rate = jnp.zeros_like(spool)
-    else:
-        dspool = state.spool_velocity
-        dspool_rate = hyd.spool_acceleration(state.spool_position, state.spool_velocity,
-                                             valve_input, p)
-    return PlantState(attitude_rate(state.q, state.omega), omegadot, dpa, dpb, dspool,
-                      dspool_rate)
+    wrench = None if disturbance is None else (as_vec(disturbance[0]), as_vec(disturbance[1]))
+    rates = plant_rhs_components(state_components(state), jnp.asarray(valve_input), p, wrench,
+                                 config)
+    return state_arrays(rates)
 
 
 def finalize_state(state: PlantState, valve_input, p: Params,
                    config: PlantConfig = PlantConfig()) -> PlantState:
     """Refresh the algebraic fields after a step: the quasi-static pressures of the reduced model
     and the spool of the ideal valve. Identity for the full model with a dynamic valve."""
-    if config.ideal_valve:
-        spool = hyd.saturate_valve_input(valve_input)
-        state = state._replace(spool_position=spool, spool_velocity=jnp.zeros_like(spool))
-    if config.model == "reduced":
-        velocity = matvec(body_jacobians(state.q, p).leg_jacobian, state.omega)
-        pa, pb = hyd.quasi_static_pressures(velocity, state.spool_position, p)
-        state = state._replace(pressure_a=pa, pressure_b=pb)
-    return state
+    if not config.ideal_valve and config.model != "reduced":
+        return state
+    return state_arrays(finalize_state_components(state_components(state),
+                                                  jnp.asarray(valve_input), p, config))
 
 
 def plant_outputs(state: PlantState, valve_input, p: Params,
                   config: PlantConfig = PlantConfig()) -> PlantOutputs:
-    """Leg lengths, x1, x2, actuator forces and pressures of a state (for trajectories)."""
-    bodies = body_jacobians(state.q, p)
-    lengths = bodies.geometry.length
-    displacement = lengths - min_leg_length(p)
-    velocity = matvec(bodies.leg_jacobian, state.omega)
-    spool = _spool(state, valve_input, config)
-    pressure_a, pressure_b = _pressures(state, velocity, spool, p, config)
-    force = hyd.actuator_force(displacement, velocity, pressure_a, pressure_b, p)
-    return PlantOutputs(lengths, displacement, velocity, force, pressure_a, pressure_b)
+    """Leg lengths, x1, x2, actuator forces and pressures of a state (for trajectories).
+    The state may carry leading sample axes ((..., 3) fields, e.g. a whole trajectory)."""
+    return plant_outputs_components(state_components(state), jnp.asarray(valve_input), p, config)
 
 
 def initial_state(q0, p: Params, config: PlantConfig = PlantConfig()) -> PlantState:

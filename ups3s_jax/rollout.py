@@ -2,7 +2,8 @@
 samples with fixed-step RK4, all inside one ``jax.lax.scan`` (compiled once per shape).
 
 Per control tick k (t_k = k dt):
-  1. the sensors read the plant state (explicit PRNG key per tick),
+  1. the sensors read the plant state (explicit PRNG key per tick; the noise of all ticks is
+     drawn up front in one vectorised call, ``sensor_noise``, with the same values),
   2. the controller maps (ctrl_state, measurement, reference sample k, gains) -> (ctrl_state, u_k),
   3. the plant is integrated over [t_k, t_k + dt] with u_k held, in ``substeps`` RK4 steps.
 The trajectory records the state at t_k and the input u_k applied from t_k on.
@@ -20,11 +21,15 @@ import jax.numpy as jnp
 from . import sensors as sens
 from .control.base import Controller, Measurement, ReferenceSample
 from .integrate import integrate_fixed
+from .linalg import as_vec, stack_vec
 from .params import Params
-from .plant import PlantConfig, PlantState, finalize_state, plant_outputs, plant_rhs
+from .plant import (PlantConfig, PlantState, actuator_displacement_components,
+                    finalize_state_components, plant_outputs, plant_rhs_components,
+                    state_arrays, state_components)
 from .references import Reference, leg_reference
 
-__all__ = ["RolloutConfig", "Trajectory", "reference_samples", "run_closed_loop", "divergence"]
+__all__ = ["RolloutConfig", "Trajectory", "reference_samples", "run_closed_loop", "divergence",
+           "sensor_noise"]
 
 
 class RolloutConfig(NamedTuple):
@@ -32,7 +37,11 @@ class RolloutConfig(NamedTuple):
 
     dt: s, control period (1 kHz); substeps: RK4 steps per control period (plant step dt/substeps,
     see docs/model.md for the measured choice); plant: PlantConfig; checkpoint: rematerialise the
-    substeps in reverse mode; unroll: scan unroll factor.
+    substeps in reverse mode; unroll: scan unroll factor (ticks); substep_unroll: unroll factor
+    of the substep loop (1: a loop over the RK4 steps; ``substeps``: fully inlined);
+    stage_loop: the four RK4 stages as a loop over one copy of the plant right-hand side
+    (identical arithmetic, about 4x smaller program and faster compile; see
+    ``integrate.rk4_step_looped``).
     """
 
     dt: float = 1e-3
@@ -40,6 +49,8 @@ class RolloutConfig(NamedTuple):
     plant: PlantConfig = PlantConfig()
     checkpoint: bool = True
     unroll: int = 1
+    substep_unroll: int = 1
+    stage_loop: bool = True
 
 
 class Trajectory(NamedTuple):
@@ -92,6 +103,35 @@ def divergence(t, q, pressure_a, pressure_b, p: Params):
     return diverged, first
 
 
+def sensor_noise(key, n: int, sensor_config: sens.SensorConfig, dtype):
+    """The additive sensor noise of all N ticks, drawn up front in one vectorised call.
+
+    Tick k uses key k of ``jax.random.split(key, n)``, split into a displacement and an
+    attitude key, exactly as a per-tick draw would (the values are bitwise those of calling
+    ``sensors.measure_displacement`` / ``measure_attitude`` with that key). The noise comes from
+    the sensor functions themselves (with quantisation off), so it is added before quantisation as
+    they do. Returns (displacement noise (N, 3) m, attitude noise (N, 3) rad, yaw entry 0).
+    """
+    keys = jax.random.split(key, n)
+    zero = jnp.zeros(3, dtype)
+    no_quantisation = sensor_config._replace(displacement_resolution=0.0,
+                                             inclinometer_resolution=0.0)
+
+    def one(tick_key):
+        k_disp, k_att = jax.random.split(tick_key)
+        return (sens.measure_displacement(zero, k_disp, no_quantisation),
+                sens.measure_attitude(zero, k_att, no_quantisation))
+
+    return jax.vmap(one)(keys)
+
+
+def _measure(t, q, x1, noise_displacement, noise_attitude, sensor_config) -> Measurement:
+    """Sensor readings from the true (q, x1) and this tick's pre-drawn noise (no key: the noise is
+    already in the argument, the sensor functions only quantise)."""
+    return Measurement(t, sens.measure_displacement(x1 + noise_displacement, None, sensor_config),
+                       sens.measure_attitude(q + noise_attitude, None, sensor_config))
+
+
 def run_closed_loop(p: Params, controller: Controller, gains: Any, refs: ReferenceSample,
             state0: PlantState, key, sensor_config: sens.SensorConfig,
             config: RolloutConfig = RolloutConfig(), disturbance=None) -> Trajectory:
@@ -102,49 +142,60 @@ def run_closed_loop(p: Params, controller: Controller, gains: Any, refs: Referen
       controller: a :class:`Controller`; gains: its gains pytree (differentiable leaves).
       refs: ReferenceSample with (N,)-leading arrays (see ``reference_samples``).
       state0: initial PlantState (e.g. ``plant.initial_state``).
-      key: jax PRNG key for the sensor noise (split per tick).
+      key: jax PRNG key for the sensor noise (split per tick, see ``sensor_noise``).
       sensor_config: sensors.SensorConfig (``SensorConfig.ideal()`` for none).
       config: static RolloutConfig.
       disturbance: optional (force (N,3) N, torque (N,3) N m) on the platform, held per tick.
     Returns: Trajectory.
+
+    Inside the scan the plant state is carried in component form (``plant.state_components``:
+    q and omega as three scalar arrays each, (B,) under vmap) and integrated by
+    ``plant_rhs_components``; the controller sees ordinary (3,) arrays. The per-tick record is the state and the input; the
+    derived outputs (leg lengths, x1, x2, forces, pressures) are computed after the scan for all
+    samples at once (``plant_outputs`` on (N, 3) arrays: the same function, vectorised).
     """
     plant_config = config.plant
     n = refs.t.shape[0]
     dtype = state0.q.dtype
+    noise_d, noise_a = sensor_noise(key, n, sensor_config, dtype)
     if disturbance is None:
-        zeros = jnp.zeros((n, 3), dtype)
-        disturbance = (zeros, zeros)
+        wrenches = None
+    else:
+        wrenches = (jnp.asarray(disturbance[0]), jnp.asarray(disturbance[1]))
 
-    def measure(state: PlantState, t, tick_key) -> Measurement:
-        k_disp, k_att = jax.random.split(tick_key)
-        x1 = plant_outputs(state, state.spool_position, p, plant_config).displacement
-        return Measurement(t, sens.measure_displacement(x1, k_disp, sensor_config),
-                           sens.measure_attitude(state.q, k_att, sensor_config))
+    def measure(state_c: PlantState, t, nd, na) -> Measurement:
+        x1 = actuator_displacement_components(state_c.q, p)
+        return _measure(t, stack_vec(state_c.q), x1, nd, na, sensor_config)
 
-    def advance(state: PlantState, u, wrench):
-        rhs = lambda s: plant_rhs(s, u, p, wrench, plant_config)  # noqa: E731
-        new = integrate_fixed(rhs, state, config.dt, config.substeps)
-        return finalize_state(new, u, p, plant_config)
+    def advance(state_c: PlantState, u_c, wrench_c):
+        rhs = lambda s: plant_rhs_components(s, u_c, p, wrench_c, plant_config)  # noqa: E731
+        new = integrate_fixed(rhs, state_c, config.dt, config.substeps, config.substep_unroll,
+                             config.stage_loop)
+        return finalize_state_components(new, u_c, p, plant_config)
 
     if config.checkpoint:
         advance = jax.checkpoint(advance)
 
-    keys = jax.random.split(key, n)
+    state0_c = state_components(state0)
     ref0 = jax.tree.map(lambda a: a[0], refs)
-    ctrl0 = controller.init(measure(state0, refs.t[0], keys[0]), ref0, gains)
+    ctrl0 = controller.init(measure(state0_c, refs.t[0], noise_d[0], noise_a[0]), ref0, gains)
 
     def tick(carry, inputs):
-        state, ctrl = carry
-        ref, tick_key, force, torque = inputs
-        measurement = measure(state, ref.t, tick_key)
+        state_c, ctrl = carry
+        ref, nd, na, wrench = inputs
+        measurement = measure(state_c, ref.t, nd, na)
         ctrl, u = controller.step(ctrl, measurement, ref, gains)
-        out = plant_outputs(state, u, p, plant_config)
-        record = (state.q, state.omega, out, state.spool_position, u)
-        return (advance(state, u, (force, torque)), ctrl), record
+        u = jnp.asarray(u)
+        wrench_c = None if wrench is None else (as_vec(wrench[0]), as_vec(wrench[1]))
+        new = advance(state_c, u, wrench_c)
+        return (new, ctrl), (state_c, u)
 
-    _, (q, omega, out, spool, u) = jax.lax.scan(
-        tick, (state0, ctrl0), (refs, keys, disturbance[0], disturbance[1]), unroll=config.unroll)
-    diverged, first_bad = divergence(refs.t, q, out.pressure_a, out.pressure_b, p)
-    return Trajectory(refs.t, q, omega, refs.q, refs.qdot, out.leg_lengths, out.displacement,
-                      refs.displacement, out.velocity, out.pressure_a, out.pressure_b, spool, u,
-                      out.actuator_force, diverged, first_bad)
+    _, (states_c, u) = jax.lax.scan(tick, (state0_c, ctrl0), (refs, noise_d, noise_a, wrenches),
+                                    unroll=config.unroll)
+    states = state_arrays(states_c)                       # fields (N, 3)
+    out = plant_outputs(states, u, p, plant_config)
+    diverged, first_bad = divergence(refs.t, states.q, out.pressure_a, out.pressure_b, p)
+    return Trajectory(refs.t, states.q, states.omega, refs.q, refs.qdot, out.leg_lengths,
+                      out.displacement, refs.displacement, out.velocity, out.pressure_a,
+                      out.pressure_b, states.spool_position, u, out.actuator_force, diverged,
+                      first_bad)

@@ -339,7 +339,7 @@ def nominal_model(p: Params | None = None) -> NominalModel:
     return NominalModel(a1, a2, float(np.asarray(p.supply_pressure)),
                         float(np.asarray(p.valve_flow_gain)),
                         float(np.asarray(valve_coefficient(p))),
-                        float(np.asarray(min_leg_length(p))), p)
+                        tuple(float(v) for v in np.asarray(min_leg_length(p))), p)
 
 
 def _cast_params(p: Params, dtype) -> Params:
