@@ -108,13 +108,14 @@ def main(argv=None):
     r.add_argument("--samples", type=int, default=4)
     r.add_argument("--validation", type=int, default=16)
     r.add_argument("--risk", default="mean")
+    r.add_argument("--eval-horizon", dest="eval_horizon", type=float, default=None)
     r.add_argument("--out", default="out/tuning_comparison")
     a = ap.parse_args(argv)
     if a.what == "gradient-free":
         res = gradient_free_study(a.controllers.split(","), a.horizon, a.steps, a.out)
     else:
         res = nominal_vs_robust(a.controller, a.horizon, a.steps, a.samples, a.validation,
-                                a.risk, out=a.out)
+                                a.risk, eval_horizon=a.eval_horizon, out=a.out)
     print(res["table"])
 
 

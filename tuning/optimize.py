@@ -7,15 +7,26 @@ The step (``Tuner.step``, compiled once per Tuner) does, for all M starts at onc
   loss, grad = value_and_grad(objective)(theta_m, sub)        (same sub-key for every start:
                                                                same plant samples and noise)
   updates, opt_state = optimizer.update(grad, opt_state, theta)
-  theta' = project(theta + updates)
-  ok = isfinite(loss) & all(isfinite(grad)) & all(isfinite(theta'))
+  theta' = project(theta + lr_scale * updates)
+  finite = isfinite(loss) & all(isfinite(grad)) & all(isfinite(theta', opt_state'))
+  jump = finite & (loss > max_increase * best_loss)
+  ok = finite & ~jump
   theta, opt_state = where(ok, (theta', opt_state'), (theta, opt_state))   per start
-  n_skipped += ~ok;  best_theta, best_loss updated where ok & loss < best_loss
+  on_nonfinite = "backtrack": where(~ok) theta = best_theta, lr_scale *= backtrack_shrink
+  n_skipped += ~finite;  n_backtracked += backtracked
+  best_theta, best_loss updated where ok & loss < best_loss
 
-so a non-finite loss (a diverged rollout) or gradient leaves that start's parameters and optimiser
-state exactly as they were (its Adam moments and step count too) and is counted. The loss of a
-step is the loss *at theta before the update*; ``best_theta`` is the best *evaluated* point (the
-final theta of a run is not evaluated unless another step runs), and it is what the results use.
+so a non-finite loss (a diverged rollout) or gradient is never applied: that start's optimiser
+state stays exactly as it was (its Adam moments and step count too) and the step is counted in
+``n_skipped``. With ``on_nonfinite="skip"`` theta stays too (right when the failure comes from a
+random draw - sensor noise, plant samples - that the next step replaces). With the default
+``"backtrack"`` theta also returns to the best evaluated point and that start's step-size
+multiplier ``lr_scale`` is halved, so a start that stepped into an unstable region (the yaw
+oscillation of too high a gain, SPEC 5) does not stay there re-evaluating the same diverging
+gains; a finite loss more than ``max_increase`` (default 3) times the best so far is treated the
+same way (backtracked, not counted as skipped). The loss of a step is the loss *at theta before
+the update*; ``best_theta`` is the best *evaluated* point (the final theta of a run is not
+evaluated unless another step runs), and it is what the results use.
 
 The default optimiser (``OptimizerConfig``): global-norm gradient clipping, then Adam with a linear
 warm-up from 10 % of the peak learning rate over ``warmup_steps`` and a cosine (or exponential)
@@ -118,7 +129,8 @@ class TrainState(NamedTuple):
 
     theta (M, n); opt_state: the optimiser state, batched over M; step () int32 (steps done);
     key (2,) uint32 (PRNG key of the next step); n_skipped (M,) int32; best_theta (M, n);
-    best_loss (M,) (inf before the first finite evaluation).
+    best_loss (M,) (inf before the first finite evaluation); lr_scale (M,) step-size multiplier
+    (halved at each backtrack); n_backtracked (M,) int32.
     """
 
     theta: Any
@@ -128,21 +140,26 @@ class TrainState(NamedTuple):
     n_skipped: Any
     best_theta: Any
     best_loss: Any
+    lr_scale: Any
+    n_backtracked: Any
 
 
 class StepInfo(NamedTuple):
     """What one step saw, per start (M,): loss and terms at the theta it started from, the
-    gradient's global norm, and whether the step was applied (ok) or skipped."""
+    gradient's global norm, whether the update was applied (ok), whether the loss and gradient
+    were finite, and whether the start was sent back to its best point (backtracked)."""
 
     theta: Any
     loss: Any
     grad: Any
     grad_norm: Any
     ok: Any
+    finite: Any
+    backtracked: Any
     terms: Any
 
 
-HISTORY_FIELDS = ("loss", "grad_norm", "ok", "zc_mean", "zc_peak", "yaw_peak", "force_peak",
+HISTORY_FIELDS = ("loss", "grad_norm", "ok", "finite", "backtracked", "lr_scale", "zc_mean", "zc_peak", "yaw_peak", "force_peak",
                   "track", "yaw", "diverged", "best_loss", "theta")
 
 
@@ -152,7 +169,8 @@ class TuneResult(NamedTuple):
     state: final TrainState; history: {field: np.ndarray (steps, M[, n])} (HISTORY_FIELDS);
     best_start: index of the start with the lowest best loss; best_loss; best_theta (n,);
     best_gains: the gains NamedTuple of best_theta; spread: {"best_loss": (min, median, max)
-    over starts, "final_loss": ...}; n_skipped: (M,); steps: steps done; wall_s: wall time of
+    over starts, "final_loss": ...}; n_skipped: (M,) non-finite steps; n_backtracked: (M,);
+    steps: steps done; wall_s: wall time of
     this call (compile included); gradient_evaluations: value-and-grad calls x starts (x plant
     samples) spent so far.
     """
@@ -165,6 +183,7 @@ class TuneResult(NamedTuple):
     best_gains: Any
     spread: dict
     n_skipped: np.ndarray
+    n_backtracked: np.ndarray
     steps: int
     wall_s: float
     gradient_evaluations: int
@@ -188,14 +207,30 @@ class Tuner:
       starts: explicit (M, n) start thetas (overrides n_starts / start_sigma).
       seed: int or PRNG key: draws the starts and the key stream of the steps.
       include_hand_set: start 0 is the hand-set gains themselves.
+      on_nonfinite: "backtrack" (default) or "skip" (module docstring).
+      max_increase: a finite loss above max_increase x the best so far is backtracked too
+        (inf: never); backtrack_shrink: factor on lr_scale at each backtrack.
     """
 
     def __init__(self, problem: TuningProblem, total_steps: int, optimizer=None,
                  n_starts: int = 1, start_sigma: float = 0.3, starts=None, seed=0,
-                 include_hand_set: bool = True):
+                 include_hand_set: bool = True, on_nonfinite: str = "backtrack",
+                 max_increase: float = 3.0, backtrack_shrink: float = 0.5):
         if not (isinstance(total_steps, int) and total_steps >= 1):
             raise ValueError(f"total_steps = {total_steps!r} is not allowed: must be an integer "
                              ">= 1")
+        if on_nonfinite not in ("backtrack", "skip"):
+            raise ValueError(f"on_nonfinite = {on_nonfinite!r} is not allowed: must be "
+                             "'backtrack' or 'skip'")
+        if not (isinstance(max_increase, (int, float)) and max_increase > 1):
+            raise ValueError(f"max_increase = {max_increase!r} is not allowed: must be a number "
+                             "> 1 (inf: never)")
+        if not (isinstance(backtrack_shrink, (int, float)) and 0 < backtrack_shrink <= 1):
+            raise ValueError(f"backtrack_shrink = {backtrack_shrink!r} is not allowed: must be "
+                             "in (0, 1]")
+        self.on_nonfinite = on_nonfinite
+        self.max_increase = float(max_increase)
+        self.backtrack_shrink = float(backtrack_shrink)
         self.problem = problem
         self.total_steps = total_steps
         if optimizer is None:
@@ -233,17 +268,20 @@ class Tuner:
         m = self.n_starts
         return TrainState(theta, opt_state, jnp.asarray(0, jnp.int32), self._key_steps,
                           jnp.zeros((m,), jnp.int32), theta,
-                          jnp.full((m,), jnp.inf, theta.dtype))
+                          jnp.full((m,), jnp.inf, theta.dtype), jnp.ones((m,), theta.dtype),
+                          jnp.zeros((m,), jnp.int32))
 
     def _step(self, state: TrainState):
         key, sub = jax.random.split(state.key)
         vg = jax.vmap(self.problem.value_and_grad, in_axes=(0, None))
         loss, grad, terms = vg(state.theta, sub)
         updates, new_opt = jax.vmap(self.optimizer.update)(grad, state.opt_state, state.theta)
+        updates = updates * state.lr_scale[:, None]
         new_theta = self.problem.space.project(optax.apply_updates(state.theta, updates))
-        ok = (jnp.isfinite(loss) & jnp.all(jnp.isfinite(grad), -1)
-              & jnp.all(jnp.isfinite(new_theta), -1))
-        ok = ok & jax.vmap(_finite_tree)(new_opt)
+        finite = (jnp.isfinite(loss) & jnp.all(jnp.isfinite(grad), -1)
+                  & jnp.all(jnp.isfinite(new_theta), -1) & jax.vmap(_finite_tree)(new_opt))
+        jump = finite & (loss > self.max_increase * state.best_loss)
+        ok = finite & ~jump
 
         def pick(new, old):
             mask = ok.reshape(ok.shape + (1,) * (new.ndim - 1))
@@ -251,13 +289,23 @@ class Tuner:
 
         theta = pick(new_theta, state.theta)
         opt_state = jax.tree.map(pick, new_opt, state.opt_state)
+        if self.on_nonfinite == "backtrack":
+            backtracked = ~ok
+            theta = jnp.where(backtracked[:, None], state.best_theta, theta)
+        else:
+            backtracked = jump
+            theta = jnp.where(jump[:, None], state.best_theta, theta)
+        lr_scale = jnp.where(backtracked, state.lr_scale * self.backtrack_shrink, state.lr_scale)
         better = ok & (loss < state.best_loss)
         best_loss = jnp.where(better, loss, state.best_loss)
         best_theta = jnp.where(better[:, None], state.theta, state.best_theta)
         grad_norm = jnp.sqrt(jnp.sum(grad**2, -1))
         new_state = TrainState(theta, opt_state, state.step + 1, key,
-                               state.n_skipped + (~ok).astype(jnp.int32), best_theta, best_loss)
-        return new_state, StepInfo(state.theta, loss, grad, grad_norm, ok, terms)
+                               state.n_skipped + (~finite).astype(jnp.int32), best_theta,
+                               best_loss, lr_scale,
+                               state.n_backtracked + backtracked.astype(jnp.int32))
+        return new_state, StepInfo(state.theta, loss, grad, grad_norm, ok, finite, backtracked,
+                                   terms)
 
     # ------------------------------------------------------------------ run
 
@@ -282,6 +330,8 @@ class Tuner:
             info = jax.device_get(info)
             state_best = np.asarray(jax.device_get(state.best_loss))
             row = dict(loss=info.loss, grad_norm=info.grad_norm, ok=info.ok,
+                       finite=info.finite, backtracked=info.backtracked,
+                       lr_scale=np.asarray(jax.device_get(state.lr_scale)),
                        zc_mean=info.terms.zc_mean, zc_peak=info.terms.zc_peak,
                        yaw_peak=info.terms.yaw_peak, force_peak=info.terms.force_peak,
                        track=info.terms.track, yaw=info.terms.yaw,
@@ -292,7 +342,9 @@ class Tuner:
             if progress is not None:
                 progress(step, self.total_steps,
                          {"loss": info.loss, "best_loss": state_best,
-                          "skipped": np.asarray(state.n_skipped), "elapsed": time.perf_counter() - t0})
+                          "skipped": np.asarray(state.n_skipped),
+                          "backtracked": np.asarray(state.n_backtracked),
+                          "elapsed": time.perf_counter() - t0})
             if checkpoint and checkpoint_every and step % checkpoint_every == 0:
                 self.save_checkpoint(checkpoint, state, history)
         if checkpoint:
@@ -324,7 +376,8 @@ class Tuner:
         return TuneResult(state, hist, i, float(best[i]), best_theta,
                           self.problem.space.to_gains(jnp.asarray(best_theta)),
                           {"best_loss": spread(best), "final_loss": spread(last)},
-                          np.asarray(jax.device_get(state.n_skipped)), steps, wall,
+                          np.asarray(jax.device_get(state.n_skipped)),
+                          np.asarray(jax.device_get(state.n_backtracked)), steps, wall,
                           steps * self.n_starts * b)
 
     # ------------------------------------------------------------------ checkpoints
@@ -333,6 +386,7 @@ class Tuner:
         opt = (self.optimizer_config._asdict() if self.optimizer_config is not None
                else "custom optax.GradientTransformation")
         return {"problem": self.problem.fingerprint(), "optimizer": opt,
+                "on_nonfinite": [self.on_nonfinite, self.max_increase, self.backtrack_shrink],
                 "total_steps": self.total_steps, "n_starts": self.n_starts,
                 "starts": np.asarray(self.starts).tolist()}
 

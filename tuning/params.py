@@ -289,8 +289,10 @@ class GainSpace:
         if e.lo is not None and self.bound_mode == "sigmoid":
             s = jax.nn.sigmoid(t)
             if e.kind == "log":
-                return jnp.exp(math.log(e.lo) + (math.log(e.hi) - math.log(e.lo)) * s)
-            return e.lo + (e.hi - e.lo) * s
+                g = jnp.exp(math.log(e.lo) + (math.log(e.hi) - math.log(e.lo)) * s)
+            else:
+                g = e.lo + (e.hi - e.lo) * s
+            return jnp.clip(g, e.lo, e.hi)   # removes round-off only (value inside the box)
         if e.lo is not None:  # clip mode
             t = jnp.clip(t, *self._theta_box(e))
         return jnp.exp(t) if e.kind == "log" else e.scale * t

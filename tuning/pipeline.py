@@ -103,8 +103,9 @@ def run_tune(cfg: TuneConfig, log=print, progress: bool = True) -> dict:
         files.append(ckpt)
         results[name] = res
         log(f"  {problem.controller.name}: best loss {res.best_loss:.4g} (start {res.best_start}; "
-            f"hand-set {float(res.history['loss'][0, 0]):.4g}), skipped steps "
-            f"{res.n_skipped.tolist()}, {res.wall_s:.0f} s")
+            f"hand-set {float(res.history['loss'][0, 0]):.4g}); non-finite (skipped) steps "
+            f"{res.n_skipped.tolist()}, backtracked {res.n_backtracked.tolist()}, "
+            f"{res.wall_s:.0f} s")
         if tuner.n_starts > 1:
             lo, med, hi = res.spread["best_loss"]
             log(f"  spread of the best loss over {tuner.n_starts} starts: min {lo:.4g}, median "
@@ -172,6 +173,7 @@ def run_tune(cfg: TuneConfig, log=print, progress: bool = True) -> dict:
                    "best_gains": problems[n].space.describe(results[n].best_theta),
                    "hand_set_loss": float(results[n].history["loss"][0, 0]),
                    "spread": results[n].spread, "n_skipped": results[n].n_skipped.tolist(),
+                   "n_backtracked": results[n].n_backtracked.tolist(),
                    "steps": results[n].steps, "wall_s": results[n].wall_s,
                    "gradient_evaluations": results[n].gradient_evaluations}
                    for n, _, _, _ in jobs},

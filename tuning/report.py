@@ -26,7 +26,8 @@ __all__ = ["ProgressBar", "evaluate", "format_table", "plot_loss_curves", "write
 
 class ProgressBar:
     """``progress(step, total, info)`` callback printing one line updated in place with \\r:
-    label, bar, step/total, current loss (best start), best loss so far, skipped steps and
+    label, bar, step/total, current loss (best start), best loss so far, non-finite (skipped)
+    and backtracked steps and
     elapsed time. No dependency beyond the standard library."""
 
     def __init__(self, label: str = "", width: int = 24, stream=None):
@@ -41,12 +42,14 @@ class ProgressBar:
         loss = np.asarray(info.get("loss", np.nan), float)
         best = np.asarray(info.get("best_loss", np.nan), float)
         skipped = int(np.sum(info.get("skipped", 0)))
+        back = int(np.sum(info.get("backtracked", 0)))
         cur = float(np.nanmin(loss)) if np.any(np.isfinite(loss)) else math.nan
         bst = float(np.nanmin(np.where(np.isfinite(best), best, np.nan))) \
             if np.any(np.isfinite(best)) else math.nan
         elapsed = time.perf_counter() - self._t0
         line = (f"\r{self.label} [{'#' * n}{'.' * (self.width - n)}] {step}/{total} "
-                f"loss {cur:.4g} best {bst:.4g} skipped {skipped} {elapsed:5.0f} s")
+                f"loss {cur:.4g} best {bst:.4g} non-finite {skipped} backtracked {back} "
+                f"{elapsed:5.0f} s")
         self.stream.write(line)
         if step >= total:
             self.stream.write("\n")

@@ -146,6 +146,88 @@ def cmd_paper(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from ups3s_jax.sweeps.command import run_command
+
+    return run_command(args)
+
+
+def _add_sweep_parser(sub) -> None:
+    from ups3s_jax.sweeps.command import add_arguments
+
+    add_arguments(sub.add_parser("sweep", help="Monte-Carlo / grid robustness sweep over plant "
+                                               "parameters (resumable; docs/sweeps.md)"))
+
+
+def cmd_tune(args) -> int:
+    """Gradient-based gain tuning (tuning/pipeline.py); settings from defaults < --config TOML <
+    flags, every value validated (key, value and what is allowed on error)."""
+    _enable_x64()
+    import time
+
+    from tuning.config import TuneConfig, config_from_dict, load_config
+    from tuning.pipeline import run_tune
+
+    try:
+        cfg = load_config(args.config) if args.config else TuneConfig()
+        flags = {key: getattr(args, key) for key in
+                 ("controller", "horizon", "steps", "starts", "seed", "sensors", "grad_mode",
+                  "eval_duration", "out", "checkpoint_every") if getattr(args, key) is not None}
+        if args.free is not None:
+            flags["free"] = [x.strip() for x in args.free.split(",") if x.strip()]
+        if args.no_pid:
+            flags["pid_baseline"] = False
+        if args.resume:
+            flags["resume"] = True
+        if args.lr is not None:
+            flags["optimizer"] = {"learning_rate": args.lr}
+        if args.robust is not None:
+            flags["robust"] = {"samples": args.robust}
+        cfg = config_from_dict(flags, "command line", base=cfg)
+    except ValueError as err:
+        raise SystemExit(f"ups3s tune: {err}") from None
+    t0 = time.perf_counter()
+    try:
+        result = run_tune(cfg, progress=not args.quiet)
+    except ValueError as err:       # e.g. --resume with a checkpoint of other settings
+        raise SystemExit(f"ups3s tune: {err}") from None
+    print()
+    print(result["table"])
+    print()
+    print(f"files in {cfg.out}/:")
+    for path in result["files"]:
+        print(f"  {path}")
+    print(f"ups3s tune: {time.perf_counter() - t0:.0f} s wall")
+    return 0
+
+
+def _add_tune_parser(sub) -> None:
+    tun = sub.add_parser("tune", help="gradient-based gain tuning on the paper motion; writes "
+                                      "the tuned gains JSON, loss curve and before/after plots")
+    tun.add_argument("--config", help="TOML file of settings (see tuning/config.py)")
+    tun.add_argument("--controller", help="pid, joint or compound (default compound)")
+    tun.add_argument("--horizon", type=float, help="s of paper motion per tuning rollout (4)")
+    tun.add_argument("--steps", type=int, help="optimiser steps per controller (30)")
+    tun.add_argument("--starts", type=int, help="multi-start: number of starts (1)")
+    tun.add_argument("--lr", type=float, help="peak learning rate (0.1, log-gain units)")
+    tun.add_argument("--free", help="comma-separated free gains (default: the controller's set)")
+    tun.add_argument("--sensors", help="prototype (default) or ideal")
+    tun.add_argument("--robust", type=int, metavar="N",
+                     help="robust tuning over N fresh plant samples per step (0: nominal)")
+    tun.add_argument("--grad-mode", dest="grad_mode", help="forward (default) or reverse")
+    tun.add_argument("--eval-duration", dest="eval_duration", type=float,
+                     help="s of the before/after evaluation runs (10)")
+    tun.add_argument("--no-pid", dest="no_pid", action="store_true",
+                     help="skip the PID baseline tuned the same way")
+    tun.add_argument("--seed", type=int, help="PRNG seed (0)")
+    tun.add_argument("--checkpoint-every", dest="checkpoint_every", type=int,
+                     help="steps between checkpoints (5)")
+    tun.add_argument("--resume", action="store_true",
+                     help="continue from the checkpoints in the output folder")
+    tun.add_argument("--quiet", action="store_true", help="no progress bar")
+    tun.add_argument("--out", help="output folder (out/tune)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ups3s", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -168,10 +250,14 @@ def build_parser() -> argparse.ArgumentParser:
     pap.add_argument("--gains", action="append", default=[],
                      help="tuned gains JSON for one controller (repeatable)")
     pap.add_argument("--out", default="out/paper", help="output folder")
+    _add_sweep_parser(sub)
+    _add_tune_parser(sub)
     return parser
 
 
 COMMANDS = {"info": cmd_info, "simulate": cmd_simulate, "paper": cmd_paper}
+COMMANDS["sweep"] = cmd_sweep
+COMMANDS["tune"] = cmd_tune
 
 
 def main(argv=None) -> int:

@@ -3,13 +3,12 @@
 Cost: every test that runs a rollout shares ONE compiled tuner step (module fixture ``tuner``:
 PID, 0.3 s of paper motion, ideal sensors, 2 starts vmapped), so the file compiles the rollout's
 forward-mode gradient once (~25 s CPU) and then runs steps of ~0.1-0.5 s. Everything else is
-cheap (parameter maps, configs, pure loss functions). The compound-controller gradient check is
-opt-in (UPS3S_SLOW_TESTS=1): it compiles a second, bigger rollout.
+cheap (parameter maps, configs, pure loss functions). The compound-controller gradient check
+compiles a second, bigger rollout (~20 s on this machine since the component-form plant).
 """
 
 import json
 import math
-import os
 
 import jax
 
@@ -28,7 +27,7 @@ from tuning.optimize import OptimizerConfig, Tuner, make_optimizer  # noqa: E402
 from tuning.params import GainSpace  # noqa: E402
 from tuning.problem import aggregate_terms, make_problem  # noqa: E402
 from tuning.report import write_gains  # noqa: E402
-from tuning.robust import PlantSampler, sample_plants, validation_plants  # noqa: E402
+from tuning.robust import PlantSampler, sample_plants, take_plant, validation_plants  # noqa: E402
 
 TOTAL_STEPS = 5
 
@@ -77,9 +76,6 @@ def test_gradient_matches_central_differences(tuner):
     np.testing.assert_allclose(grad, fd, rtol=1e-6)
 
 
-@pytest.mark.skipif(os.environ.get("UPS3S_SLOW_TESTS") != "1",
-                    reason="compiles the compound rollout's gradient (~1-2 min): "
-                           "UPS3S_SLOW_TESTS=1 to run")
 def test_compound_gradient_matches_central_differences():
     problem = make_problem("compound", horizon=0.2, sensors="ideal",
                            loss=LossConfig(t_start=0.05))
@@ -109,6 +105,7 @@ def test_short_run_lowers_the_loss(uninterrupted):
     hist = uninterrupted.history
     hand_set = hist["loss"][0, 0]
     assert np.all(hist["ok"]) and np.all(uninterrupted.n_skipped == 0)
+    assert np.all(uninterrupted.n_backtracked == 0)
     assert hist["best_loss"][-1, 0] < 0.8 * hand_set
     assert uninterrupted.best_loss <= hist["best_loss"][-1, 0]
     assert uninterrupted.steps == TOTAL_STEPS
@@ -153,13 +150,19 @@ def test_non_finite_step_is_skipped_and_counted(tuner):
     assert ok.tolist() == [True, False]
     assert not (np.isfinite(info.loss[1]) and np.all(np.isfinite(info.grad[1])))
     assert np.asarray(new.n_skipped).tolist() == [0, 1]
-    # the skipped start keeps its parameters and optimiser state exactly
-    assert np.array_equal(np.asarray(new.theta[1]), np.asarray(bad.theta[1]))
+    assert np.asarray(info.finite).tolist() == [True, False]
+    # the skipped update is not applied: the optimiser state (Adam moments, count) is unchanged
     for x, y in zip(jax.tree.leaves(new.opt_state), jax.tree.leaves(bad.opt_state)):
         assert np.array_equal(np.asarray(x)[1], np.asarray(y)[1])
+    # default policy "backtrack": back to the best evaluated point (here, never evaluated: its
+    # start) with the step size halved; best loss untouched
+    assert np.array_equal(np.asarray(new.theta[1]), np.asarray(bad.best_theta[1]))
+    assert np.asarray(new.lr_scale).tolist() == [1.0, 0.5]
+    assert np.asarray(new.n_backtracked).tolist() == [0, 1]
+    assert np.isinf(float(new.best_loss[1]))
     # ... and the other start moved on
     assert not np.array_equal(np.asarray(new.theta[0]), np.asarray(bad.theta[0]))
-    assert np.isinf(float(new.best_loss[1]))
+    assert np.isfinite(float(new.best_loss[0]))
 
 
 def test_diverged_rollout_gives_nan_loss_not_an_average():
@@ -240,7 +243,8 @@ def test_plant_samples_ranges_and_fixed_validation_set():
     p = ups.default_params()
     s = PlantSampler()
     plants = sample_plants(jax.random.PRNGKey(3), 64, p, s)
-    ups.validate_params(plants)
+    for i in (0, 17, 63):
+        ups.validate_params(take_plant(plants, i))
     bm = np.asarray(plants.bulk_modulus)
     assert bm.shape == (64,) and bm.min() >= 2e8 and bm.max() <= 1.4e9
     scale = np.asarray(plants.platform_mass) / 200.0
