@@ -3,7 +3,7 @@ docs/sweeps.md).
 
     python -m experiments.robustness.benchmark [--n-samples 1024] [--duration 20]
         [--controllers pid compound] [--chunk-size 64] [--sensitivity-duration 10]
-        [--out out/robustness/benchmark]
+        [--study] [--out out/robustness]
 
 For every controller: one Monte-Carlo sweep of the standard distributions (prototype sensors,
 seed 0) timed end to end (wall time including the compile) and in steady state (samples/s after
@@ -32,7 +32,10 @@ def main(argv=None):
     ap.add_argument("--sensitivity-controllers", nargs="*", default=None,
                     help="default: --controllers")
     ap.add_argument("--skip-sweeps", action="store_true")
-    ap.add_argument("--out", default="out/robustness/benchmark")
+    ap.add_argument("--study", action="store_true",
+                    help="then run experiments.robustness.run in this process (same compiled "
+                         "programs; it loads the Monte-Carlo sweeps measured here)")
+    ap.add_argument("--out", default="out/robustness")
     a = ap.parse_args(argv)
 
     import jax
@@ -55,8 +58,9 @@ def main(argv=None):
             load0 = os.getloadavg()
             bar = ProgressBar(f"{name:>9s}")
             t0 = time.perf_counter()
+            # the folder run_study uses for the same sweep: --study then loads it
             res = sw.run_sweep(spec, name, duration=a.duration, chunk_size=a.chunk_size,
-                               out_dir=out / f"mc_{name}_{a.n_samples}", progress=bar)
+                               out_dir=out / f"mc_{name}", progress=bar)
             wall = time.perf_counter() - t0
             bar.finish()
             t = res.timing
@@ -103,6 +107,15 @@ def main(argv=None):
                r["table"]]
     (out / "benchmark.md").write_text("\n".join(md) + "\n")
     print(f"wrote {res_path} and {out / 'benchmark.md'}")
+    if a.study:
+        from experiments.robustness.run import run_study
+
+        t0 = time.perf_counter()
+        r = run_study(out, a.duration, mc=a.n_samples, controllers=tuple(a.controllers),
+                      chunk_size=a.chunk_size, sensitivity=True,
+                      sensitivity_duration=a.sensitivity_duration)
+        print(r["markdown"])
+        print(f"study: {time.perf_counter() - t0:.0f} s")
     return 0
 
 

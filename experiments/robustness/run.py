@@ -19,8 +19,6 @@ import json
 import pathlib
 import time
 
-import numpy as np
-
 
 def _label(name, tuned_from=None):
     return name if tuned_from is None else f"{name}_tuned"

@@ -85,7 +85,6 @@ def _reduce_to(result, arr, x, y, reducer):
     shape = result.spec.grid_shape + (result.spec.n_samples,)
     a = np.asarray(arr, float).reshape(shape)
     ix, iy = names.index(x), names.index(y)
-    other = tuple(i for i in range(len(shape)) if i not in (ix, iy))
     a = np.moveaxis(a, (iy, ix), (0, 1))
     a = a.reshape(a.shape[0], a.shape[1], -1)
     return reducer(a)
@@ -152,7 +151,7 @@ def plot_distribution(results: dict, path, metric: str = "zc_mean", bins: int = 
     """Histogram and empirical CDF of ``metric`` over the non-diverged samples of each sweep
     (``results``: {label: SweepResult}); the legend gives n and the number diverged."""
     plt = _plt()
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
     finite = [np.asarray(r.metrics[metric])[r.ok()] for r in results.values()]
     allv = np.concatenate([f[np.isfinite(f)] for f in finite]) if finite else np.zeros(0)
     edges = np.histogram_bin_edges(allv, bins=bins) if allv.size else bins
@@ -233,7 +232,7 @@ def plot_comparison(results: dict, path, metric: str = "zc_mean", title: str | N
     import warnings
 
     plt = _plt()
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4.2))
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.2), constrained_layout=True)
     labels = list(results)
     stats = {"mean": [], "median": [], "p95": [], "max": []}
     fails = {c: [] for c in CATEGORIES[1:]}

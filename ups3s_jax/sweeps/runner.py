@@ -163,12 +163,12 @@ def chunk_program(controller: Controller, config: RolloutConfig, devices) -> Cal
         traj = run_closed_loop(p, controller, gains, refs, state0, k, s, config)
         return sample_metrics(traj, p.stroke, t_start, config.dt)
 
-    def local(params_b, sensors_b, keys_b, t_start, gains, refs):
+    def sweep_chunk(params_b, sensors_b, keys_b, t_start, gains, refs):
         return jax.vmap(one, in_axes=(0, 0, 0, None, None, None))(
             params_b, sensors_b, keys_b, t_start, gains, refs)
 
     batched, repl = P("samples"), P()
-    sharded = jax.shard_map(local, mesh=mesh,
+    sharded = jax.shard_map(sweep_chunk, mesh=mesh,
                             in_specs=(batched, batched, batched, repl, repl, repl),
                             out_specs=batched, check_vma=False)
     program = jax.jit(sharded)

@@ -36,7 +36,7 @@ from __future__ import annotations
 import dataclasses
 import re
 import zlib
-from typing import Any, Mapping
+from typing import Mapping
 
 import jax
 import jax.numpy as jnp
