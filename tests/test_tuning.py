@@ -188,6 +188,41 @@ def test_diverged_rollout_gives_nan_loss_not_an_average():
     assert float(agg) == 3.5
 
 
+def _yaw_trajectory(yaw_error, dt=1e-3):
+    n = yaw_error.shape[0]
+    t = jnp.arange(n) * dt
+    z3 = jnp.zeros((n, 3))
+    q_ref = jnp.tile(jnp.array([0.0, 0.0, math.pi / 6]), (n, 1))
+    q = q_ref.at[:, 2].add(yaw_error)
+    return Trajectory(t, q, z3, q_ref, z3, z3, z3, z3, z3, z3, z3, z3, z3, z3,
+                      jnp.asarray(False), jnp.asarray(jnp.inf))
+
+
+def test_yaw_rate_term_penalises_the_10hz_yaw_mode_not_the_slow_excursion():
+    # E_yaw = A sin(2 pi f t) over whole periods: mean((dE/dt)^2) = (2 pi f A)^2 / 2, so the term
+    # is that over r^2. The first ups3s tune runs traded the hand-set compound gains' slow yaw
+    # excursion (~8e-3 rad, ~0.25 Hz) for a 2e-3 rad oscillation at the ~10 Hz yaw mode; the
+    # yaw error term alone favours the oscillation (4e-6/2 < 6.4e-5/2), the rate term must not.
+    t = jnp.arange(4000) * 1e-3                      # 4 s: whole periods of 0.25 Hz and 10 Hz
+    cfg = LossConfig(t_start=0.0)
+    slow = trajectory_loss(_yaw_trajectory(8e-3 * jnp.sin(2 * math.pi * 0.25 * t)), cfg)[1]
+    fast = trajectory_loss(_yaw_trajectory(2e-3 * jnp.sin(2 * math.pi * 10.0 * t)), cfg)[1]
+    assert float(fast.yaw) < float(slow.yaw)
+    for amp, f, terms in ((8e-3, 0.25, slow), (2e-3, 10.0, fast)):
+        expected = (2 * math.pi * f * amp) ** 2 / 2 / cfg.yaw_rate_scale**2
+        # finite differences at 1 kHz: the 10 Hz sine's difference quotient is low by
+        # sinc(pi f dt)^2 ~ 1 - 3e-4; 1e-3 covers that and the window's end effects
+        np.testing.assert_allclose(float(terms.yaw_rate), expected, rtol=1e-3)
+        np.testing.assert_allclose(float(terms.yaw_rate_rms),
+                                   2 * math.pi * f * amp / math.sqrt(2), rtol=1e-3)
+    # (2 pi f A)^2 ratio: (10 x 2e-3)^2 / (0.25 x 8e-3)^2 = 100
+    np.testing.assert_allclose(float(fast.yaw_rate) / float(slow.yaw_rate), 100.0, rtol=2e-3)
+    # the rate scale prices a 10 Hz oscillation as the yaw term does, so with the default weights
+    # the rate term costs it w_yaw_rate / w_yaw = 10x what the yaw term alone does
+    np.testing.assert_allclose(cfg.w_yaw_rate * float(fast.yaw_rate),
+                               10.0 * cfg.w_yaw * float(fast.yaw), rtol=2e-3)
+
+
 # --------------------------------------------------------------------------- parameterisation
 
 

@@ -9,6 +9,7 @@ order of the hand-set mean z_c, so that every term is O(1)):
 
     track      = mean(z~^2) / s^2
     yaw        = mean(E_yaw^2) / s^2                        (z_c ignores yaw; the soft mode)
+    yaw_rate   = mean((dE_yaw/dt)^2) / r^2                  (the ~10 Hz yaw oscillation)
     peak       = (mean(z~^p))^(2/p) / s^2                   (smooth peak of z_c: a p-norm, p = 8)
     effort     = mean(u^2)
     saturation = mean(sigmoid((|u|~ - u_sat) / width))      (smooth fraction of time in saturation)
@@ -16,8 +17,20 @@ order of the hand-set mean z_c, so that every term is O(1)):
                  Fmax~ = T logsumexp(|F|~ / T) over time and legs (smooth max, T = 25 N:
                  max <= Fmax~ <= max + T ln(3 N))
 
-    loss = w_track track + w_yaw yaw + w_peak peak + w_effort effort + w_saturation saturation
-           + w_force force
+    loss = w_track track + w_yaw yaw + w_yaw_rate yaw_rate + w_peak peak + w_effort effort
+           + w_saturation saturation + w_force force
+
+Why a yaw-rate term: the yaw error term alone lets the tuner trade the hand-set gains' slow yaw
+excursion (~8e-3 rad at the motion's frequency) for a persistent oscillation of the soft ~10 Hz
+yaw mode of a few 1e-3 rad (seen on the first ``ups3s tune`` runs), which z_c does not see. The
+derivative weighs each frequency by (2 pi f)^2, so at equal amplitude a 10 Hz oscillation costs
+~1600x a 0.25 Hz excursion. ``yaw_rate_scale`` r = 2 pi 10 Hz x 1e-3 rad = 0.0628 rad/s makes a
+10 Hz oscillation score in the rate term what it scores in the yaw term, so the default weight
+``w_yaw_rate`` = 10 prices oscillation in the yaw mode at 11x a slow yaw error of the same
+amplitude. Measured (``ups3s tune``, compound, 10 s evaluation): with w_yaw_rate = 0 the tuned
+gains rang at ~2e-3 rad in yaw (RMS yaw-rate error 2.5x the hand-set gains'); with 10 the ringing
+is ~5e-4 rad and z_c is lower too (docs/tuning.md). dE_yaw/dt by finite differences of the true
+yaw over the control period.
 
 (|x|~ = sqrt(x^2 + small^2), smooth.) The force term is a smooth hinge: ~0 while the smooth peak
 leg force stays below ``force_limit`` (2 kN; the hand-set gains stay below 0.5 kN, the yaw
@@ -28,7 +41,7 @@ physical envelope) or whose loss is not finite gives ``loss = NaN`` and ``diverg
 terms: it is never averaged in; the optimiser skips such a step and counts it.
 
 Beside the loss, the terms report the true (non-smooth) figures over the same window: mean and peak
-z_c, peak |yaw error| and peak |leg force| (over the whole run).
+z_c, peak |yaw error|, RMS yaw-rate error and peak |leg force| (over the whole run).
 """
 
 from __future__ import annotations
@@ -51,6 +64,8 @@ class LossConfig(NamedTuple):
     eps: float = 1e-4
     w_track: float = 1.0
     w_yaw: float = 1.0
+    w_yaw_rate: float = 10.0
+    yaw_rate_scale: float = 0.0628
     w_peak: float = 0.1
     peak_p: float = 8.0
     w_effort: float = 0.0
@@ -63,9 +78,9 @@ class LossConfig(NamedTuple):
     force_temperature: float = 25.0
 
 
-_POSITIVE = ("zc_scale", "eps", "peak_p", "u_sat", "saturation_width", "force_scale",
+_POSITIVE = ("zc_scale", "yaw_rate_scale", "eps", "peak_p", "u_sat", "saturation_width", "force_scale",
              "force_temperature")
-_NON_NEGATIVE = ("t_start", "w_track", "w_yaw", "w_peak", "w_effort", "w_saturation", "w_force",
+_NON_NEGATIVE = ("t_start", "w_track", "w_yaw", "w_yaw_rate", "w_peak", "w_effort", "w_saturation", "w_force",
                  "force_limit")
 
 
@@ -95,6 +110,7 @@ class LossTerms(NamedTuple):
     loss: jax.Array
     track: jax.Array
     yaw: jax.Array
+    yaw_rate: jax.Array
     peak: jax.Array
     effort: jax.Array
     saturation: jax.Array
@@ -102,6 +118,7 @@ class LossTerms(NamedTuple):
     zc_mean: jax.Array
     zc_peak: jax.Array
     yaw_peak: jax.Array
+    yaw_rate_rms: jax.Array
     force_peak: jax.Array
     diverged: jax.Array
 
@@ -131,6 +148,11 @@ def trajectory_loss(traj, cfg: LossConfig = LossConfig()):
     force = traj.actuator_force
     track = mean(z**2) / s2
     yaw = mean(e_yaw**2) / s2
+    mask_rate = mask[1:]
+    n_rate = jnp.maximum(jnp.sum(mask_rate), 1.0)
+    e_yaw_rate = jnp.diff(e_yaw) / jnp.diff(t)
+    yaw_rate_ms = jnp.sum(mask_rate * e_yaw_rate**2) / n_rate
+    yaw_rate = yaw_rate_ms / cfg.yaw_rate_scale**2
     # p-norm of z~ / s >= 0; the tiny offset keeps the p-th root's derivative finite at z~ = 0
     tiny = jnp.finfo(dtype).tiny
     peak = (mean((z / cfg.zc_scale) ** cfg.peak_p) + tiny) ** (2.0 / cfg.peak_p)
@@ -141,7 +163,8 @@ def trajectory_loss(traj, cfg: LossConfig = LossConfig()):
     f_abs = jnp.sqrt(force**2 + 1.0)
     f_smax = smooth_max(f_abs, cfg.force_temperature)
     force_term = jax.nn.softplus((f_smax - cfg.force_limit) / cfg.force_scale)
-    loss = (cfg.w_track * track + cfg.w_yaw * yaw + cfg.w_peak * peak + cfg.w_effort * effort
+    loss = (cfg.w_track * track + cfg.w_yaw * yaw + cfg.w_yaw_rate * yaw_rate
+            + cfg.w_peak * peak + cfg.w_effort * effort
             + cfg.w_saturation * saturation + cfg.w_force * force_term)
 
     zc = comprehensive_error(traj)
@@ -153,5 +176,7 @@ def trajectory_loss(traj, cfg: LossConfig = LossConfig()):
     diverged = jnp.logical_or(jnp.asarray(traj.diverged, bool), ~jnp.isfinite(loss))
     nan = jnp.asarray(jnp.nan, dtype)
     loss = jnp.where(diverged, nan, loss)
-    stats = jax.lax.stop_gradient((zc_mean, zc_peak, yaw_peak, force_peak))
-    return loss, LossTerms(loss, track, yaw, peak, effort, saturation, force_term, *stats, diverged)
+    yaw_rate_rms = jnp.sqrt(yaw_rate_ms)
+    stats = jax.lax.stop_gradient((zc_mean, zc_peak, yaw_peak, yaw_rate_rms, force_peak))
+    return loss, LossTerms(loss, track, yaw, yaw_rate, peak, effort, saturation, force_term,
+                           *stats, diverged)

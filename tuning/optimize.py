@@ -159,8 +159,9 @@ class StepInfo(NamedTuple):
     terms: Any
 
 
-HISTORY_FIELDS = ("loss", "grad_norm", "ok", "finite", "backtracked", "lr_scale", "zc_mean", "zc_peak", "yaw_peak", "force_peak",
-                  "track", "yaw", "diverged", "best_loss", "theta")
+HISTORY_FIELDS = ("loss", "grad_norm", "ok", "finite", "backtracked", "lr_scale", "zc_mean",
+                  "zc_peak", "yaw_peak", "yaw_rate_rms", "force_peak", "track", "yaw", "yaw_rate",
+                  "diverged", "best_loss", "theta")
 
 
 class TuneResult(NamedTuple):
@@ -333,8 +334,9 @@ class Tuner:
                        finite=info.finite, backtracked=info.backtracked,
                        lr_scale=np.asarray(jax.device_get(state.lr_scale)),
                        zc_mean=info.terms.zc_mean, zc_peak=info.terms.zc_peak,
-                       yaw_peak=info.terms.yaw_peak, force_peak=info.terms.force_peak,
-                       track=info.terms.track, yaw=info.terms.yaw,
+                       yaw_peak=info.terms.yaw_peak, yaw_rate_rms=info.terms.yaw_rate_rms,
+                       force_peak=info.terms.force_peak, track=info.terms.track,
+                       yaw=info.terms.yaw, yaw_rate=info.terms.yaw_rate,
                        diverged=info.terms.diverged, best_loss=state_best, theta=info.theta)
             for k, v in row.items():
                 history[k].append(np.asarray(v))

@@ -59,10 +59,10 @@ def aggregate_terms(losses, terms: LossTerms, risk: str = "mean", cvar_alpha: fl
         agg = jnp.mean(losses)
     agg = jnp.where(diverged, jnp.asarray(jnp.nan, losses.dtype), agg)
     m = jnp.mean
-    out = LossTerms(agg, m(terms.track), m(terms.yaw), m(terms.peak), m(terms.effort),
-                    m(terms.saturation), m(terms.force), m(terms.zc_mean),
-                    jnp.max(terms.zc_peak), jnp.max(terms.yaw_peak), jnp.max(terms.force_peak),
-                    diverged)
+    out = LossTerms(agg, m(terms.track), m(terms.yaw), m(terms.yaw_rate), m(terms.peak),
+                    m(terms.effort), m(terms.saturation), m(terms.force), m(terms.zc_mean),
+                    jnp.max(terms.zc_peak), jnp.max(terms.yaw_peak),
+                    jnp.sqrt(m(terms.yaw_rate_rms**2)), jnp.max(terms.force_peak), diverged)
     return agg, out
 
 

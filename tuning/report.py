@@ -58,8 +58,9 @@ class ProgressBar:
 
 def evaluate(controller, gains, duration: float = 10.0, sensors=None, key=None, p=None,
              t_start: float = 1.0, config=None):
-    """(trajectory, row) of ``simulate`` with these gains; row: zc_mean, zc_peak, yaw_peak (from
-    t_start), force_peak (whole run), diverged."""
+    """(trajectory, row) of ``simulate`` with these gains; row: zc_mean, zc_peak, yaw_peak,
+    yaw_rate_rms (RMS yaw-rate error, rad/s: shows the ~10 Hz yaw oscillation; from t_start),
+    force_peak (whole run), diverged."""
     import ups3s_jax as ups
     from ups3s_jax.metrics import error_summary
 
@@ -69,8 +70,13 @@ def evaluate(controller, gains, duration: float = 10.0, sensors=None, key=None, 
     s = error_summary(traj, t_start=t_start)
     diverged = bool(traj.diverged)
     force = float(np.max(np.abs(np.asarray(traj.actuator_force))))
+    t = np.asarray(traj.t)
+    e_yaw = np.asarray(traj.q[:, 2] - traj.q_ref[:, 2])
+    window = t[1:] >= t_start
+    yaw_rate = np.diff(e_yaw)[window] / np.diff(t)[window]
     row = {"zc_mean": float(s.zc_mean), "zc_peak": float(s.zc_peak),
            "yaw_peak": float(np.asarray(s.err_peak)[2]),
+           "yaw_rate_rms": float(np.sqrt(np.mean(yaw_rate**2))) if yaw_rate.size else math.nan,
            "force_peak": math.nan if diverged else force, "diverged": diverged}
     return traj, row
 
@@ -81,16 +87,18 @@ def format_table(rows: list[dict], duration: float, t_start: float = 1.0) -> str
     head = (f"Paper motion, {duration:g} s, nominal plant, prototype sensors; z_c and yaw from "
             f"t = {t_start:g} s, leg force over the whole run.\n\n"
             "| controller | gains | mean z_c (rad) | peak z_c (rad) | peak yaw error (rad) | "
-            "peak leg force (N) | tuning loss |\n|---|---|---:|---:|---:|---:|---:|")
+            "RMS yaw-rate error (rad/s) | peak leg force (N) | tuning loss |\n"
+            "|---|---|---:|---:|---:|---:|---:|---:|")
     lines = [head]
     for r in rows:
         if r.get("diverged"):
-            lines.append(f"| {r['label']} | {r['gains']} | diverged | | | | |")
+            lines.append(f"| {r['label']} | {r['gains']} | diverged | | | | | |")
             continue
         loss = r.get("loss")
         loss = f"{loss:.4g}" if loss is not None and math.isfinite(loss) else ""
         lines.append(f"| {r['label']} | {r['gains']} | {r['zc_mean']:.3e} | {r['zc_peak']:.3e} | "
-                     f"{r['yaw_peak']:.3e} | {r['force_peak']:.0f} | {loss} |")
+                     f"{r['yaw_peak']:.3e} | {r.get('yaw_rate_rms', math.nan):.3e} | "
+                     f"{r['force_peak']:.0f} | {loss} |")
     return "\n".join(lines)
 
 
