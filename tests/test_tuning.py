@@ -223,6 +223,34 @@ def test_yaw_rate_term_penalises_the_10hz_yaw_mode_not_the_slow_excursion():
                                10.0 * cfg.w_yaw * float(fast.yaw), rtol=2e-3)
 
 
+def test_robust_comparison_counts_diverged_samples_and_excludes_them():
+    # a stand-in problem whose "rollout" on plant sample (level, bad) has z_c = level from 1 s on
+    # and is flagged diverged when bad: statistics over the good samples, the bad ones counted
+    from tuning.report import robust_comparison
+
+    class FakeProblem:
+        @staticmethod
+        def rollout_gains(gains, plant, key):
+            level, bad = plant
+            n = 2000
+            t = jnp.arange(n) * 1e-3
+            z3 = jnp.zeros((n, 3))
+            q_ref = jnp.tile(jnp.array([0.0, 0.0, math.pi / 6]), (n, 1))
+            q = q_ref.at[:, 0].add(gains * level / math.sqrt(2)).at[:, 1].add(
+                gains * level / math.sqrt(2))
+            return Trajectory(t, q, z3, q_ref, z3, z3, z3, z3, z3, z3, z3, z3, z3, z3,
+                              bad, jnp.where(bad, 0.5, jnp.inf))
+
+    levels = jnp.array([1e-3, 2e-3, 3e-3, 4e-3, 50e-3])
+    bad = jnp.array([False, False, False, False, True])
+    stats = robust_comparison(FakeProblem(), {"g": 1.0}, (levels, bad))["g"]
+    assert stats["n_diverged"] == 1 and stats["diverged"] == [4] and stats["n"] == 5
+    np.testing.assert_allclose(stats["mean"], 2.5e-3, rtol=1e-9)     # the diverged 5e-2 excluded
+    np.testing.assert_allclose(stats["worst"], 4e-3, rtol=1e-9)
+    np.testing.assert_allclose(stats["p95"], np.percentile([1e-3, 2e-3, 3e-3, 4e-3], 95), rtol=1e-9)
+    assert stats["per_sample"][4] == math.inf
+
+
 # --------------------------------------------------------------------------- parameterisation
 
 

@@ -26,7 +26,8 @@ __all__ = ["gradient_free_study", "nominal_vs_robust", "main"]
 
 
 def gradient_free_study(controllers=("compound", "pid"), horizon: float = 2.0, steps: int = 20,
-                        out="out/tuning_comparison", sensors: str = "ideal", log=print) -> dict:
+                        out="out/tuning_comparison", sensors: str = "ideal",
+                        grad_mode: str = "forward", log=print) -> dict:
     """Run :func:`tuning.baselines.compare_gradient_vs_gradient_free` per controller; write
     ``gradient_vs_gradient_free.md``, ``.json`` and ``.png`` in ``out``."""
     from .baselines import (compare_gradient_vs_gradient_free, format_comparison_table,
@@ -39,9 +40,9 @@ def gradient_free_study(controllers=("compound", "pid"), horizon: float = 2.0, s
     results = []
     for name in controllers:
         t0 = time.perf_counter()
-        problem = make_problem(name, horizon=horizon, sensors=sensors)
-        log(f"{name}: {horizon:g} s horizon, free {problem.space.names}; timing forward and "
-            "gradient evaluations (compiles both)")
+        problem = make_problem(name, horizon=horizon, sensors=sensors, grad_mode=grad_mode)
+        log(f"{name}: {horizon:g} s horizon, free {problem.space.names}, {grad_mode}-mode "
+            "gradients; timing forward and gradient evaluations (compiles both)")
         r = compare_gradient_vs_gradient_free(problem, steps,
                                               progress=ProgressBar(f"  {name}"))
         r["wall_s"] = time.perf_counter() - t0
@@ -100,6 +101,8 @@ def main(argv=None):
     g.add_argument("--controllers", default="compound,pid")
     g.add_argument("--horizon", type=float, default=2.0)
     g.add_argument("--steps", type=int, default=20)
+    g.add_argument("--grad-mode", dest="grad_mode", default="forward",
+                   choices=("forward", "reverse"))
     g.add_argument("--out", default="out/tuning_comparison")
     r = sub.add_parser("robust")
     r.add_argument("--controller", default="compound")
@@ -112,7 +115,8 @@ def main(argv=None):
     r.add_argument("--out", default="out/tuning_comparison")
     a = ap.parse_args(argv)
     if a.what == "gradient-free":
-        res = gradient_free_study(a.controllers.split(","), a.horizon, a.steps, a.out)
+        res = gradient_free_study(a.controllers.split(","), a.horizon, a.steps, a.out,
+                                  grad_mode=a.grad_mode)
     else:
         res = nominal_vs_robust(a.controller, a.horizon, a.steps, a.samples, a.validation,
                                 a.risk, eval_horizon=a.eval_horizon, out=a.out)

@@ -154,9 +154,10 @@ def robust_comparison(problem, gains_by_label: dict, plants, key=None,
     For each {label: gains}, the problem's rollout (its horizon, sensors, controller built from
     nominal parameters) on every plant sample; per sample the mean and the peak z_c from
     ``t_start`` (pass a horizon > t_start). Returns {label: {"mean", "p95", "worst" of the
-    per-sample mean z_c, "worst_peak" of the peaks, "n_diverged", "per_sample"}}. A diverged
-    sample counts as +inf in p95 and worst and makes "mean" NaN (it is reported, never averaged
-    in)."""
+    per-sample mean z_c, "worst_peak" of the peaks, "n_diverged", "diverged" (indices),
+    "per_sample"}}. As in the sweeps, a diverged sample is a failure: it is counted and listed,
+    and excluded from the statistics, which are over the samples that did not diverge (NaN if
+    none); its per-sample value is +inf."""
     from ups3s_jax.metrics import comprehensive_error
 
     key = jax.random.PRNGKey(0) if key is None else key
@@ -178,15 +179,20 @@ def robust_comparison(problem, gains_by_label: dict, plants, key=None,
     for label, gains in gains_by_label.items():
         mean, peak, bad = (np.asarray(x) for x in jax.device_get(batched(gains, plants, keys)))
         nd = int(np.sum(bad))
-        out[label] = {"mean": float(np.mean(mean)) if nd == 0 else math.nan,
-                      "p95": float(np.percentile(mean, 95)),
-                      "worst": float(np.max(mean)), "worst_peak": float(np.max(peak)),
-                      "n_diverged": nd, "n": int(b), "per_sample": mean.tolist()}
+        ok_mean, ok_peak = mean[~bad], peak[~bad]
+        some = ok_mean.size > 0
+        out[label] = {"mean": float(np.mean(ok_mean)) if some else math.nan,
+                      "p95": float(np.percentile(ok_mean, 95)) if some else math.nan,
+                      "worst": float(np.max(ok_mean)) if some else math.nan,
+                      "worst_peak": float(np.max(ok_peak)) if some else math.nan,
+                      "n_diverged": nd, "n": int(b), "diverged": np.flatnonzero(bad).tolist(),
+                      "per_sample": mean.tolist()}
     return out
 
 
 def format_robust_table(stats: dict, t_start: float = 1.0) -> str:
-    lines = [f"Held-out plant samples: per-sample mean z_c from t = {t_start:g} s (rad)\n",
+    lines = [f"Held-out plant samples: per-sample mean z_c from t = {t_start:g} s (rad); "
+             "statistics over the samples that did not diverge, diverged ones counted\n",
              "| gains | mean | 95th percentile | worst | worst peak z_c | diverged |",
              "|---|---:|---:|---:|---:|---:|"]
     for label, s in stats.items():

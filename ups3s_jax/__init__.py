@@ -1,5 +1,10 @@
 """ups3s_jax: differentiable JAX model of the hydraulic 3UPS/S wave-compensation platform."""
 
+# before anything can start JAX's backend: the XLA:CPU loop setting (see ups3s_jax/runtime.py)
+from .runtime import configure_xla as _configure_xla, xla_status
+
+_configure_xla()
+
 from .params import Params, default_params, validate_params, piston_areas, home_attitude
 from .kinematics import (rotation_matrix, angular_velocity_map, attitude_rate, leg_geometry,
                          leg_lengths, leg_jacobian, home_leg_lengths, min_leg_length,

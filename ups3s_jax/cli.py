@@ -20,6 +20,7 @@ def _enable_x64():
 
 def cmd_info(args) -> int:
     _enable_x64()
+    import jax
     import jax.numpy as jnp
 
     import ups3s_jax as ups
@@ -43,6 +44,9 @@ def cmd_info(args) -> int:
     print(f"  static leg forces at home    {np.array2string(np.asarray(forces), precision=4)} N "
           "(positive extends)")
     print(f"  eigenvalues of H at home     {np.array2string(eig, precision=4)} kg m^2")
+    print("runtime")
+    print(f"  jax {jax.__version__}, devices {[str(d) for d in jax.devices()]}")
+    print(f"  XLA loop setting             {ups.xla_status()}")
     return 0
 
 

@@ -245,7 +245,12 @@ def forward_kinematics(lengths, p: Params, q_guess=None, iterations: int = 8):
 
     def solve(f, q_init):
         del f  # the residual is evaluated by newton_step, sharing the leg geometry with J W
-        return jax.lax.fori_loop(0, iterations, newton_step, q_init)
+        # unrolled (a static, small count): a nested while loop per control tick would cost
+        # XLA:CPU a loop dispatch each tick and keep the steps from fusing with their neighbours
+        q = q_init
+        for i in range(iterations):
+            q = newton_step(i, q)
+        return q
 
     def tangent_solve(g, y):
         # g is the linearisation of the residual at the solution: a (3,)->(3,) linear map.

@@ -86,6 +86,7 @@ import numpy as np
 
 from .. import sensors
 from ..kinematics import forward_kinematics, leg_jacobian, min_leg_length
+from ..linalg import solve3
 from ..params import Params, default_params, home_attitude, piston_areas
 from .base import Controller, Measurement, ReferenceSample
 
@@ -445,7 +446,9 @@ def task_space_force(q_est, qdot_est, q_ref, qdot_ref, K, C, nominal_params: Par
     edot = qdot_est - qdot_ref
     torque = K * e + C * edot
     jac = leg_jacobian(q_est, nominal_params)
-    return -jnp.linalg.solve(jac.T, torque)
+    # Cramer's rule, not jnp.linalg.solve: on CPU the latter is a LAPACK call per tick that XLA
+    # cannot fuse (J is well conditioned over the workspace: |det J| >= ~0.1 of its home value)
+    return -solve3(jnp.swapaxes(jac, -1, -2), torque)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,0 +1,602 @@
+"""Performance benchmarks of the ups3s JAX rollout against the NumPy/SciPy peer, in one run.
+
+    python benchmarks/run.py [--quick] [--sections compile,single,...] [--xla-flags recommended]
+
+Every timing is the median of several runs after a warm-up (the compile call); the JSON keeps all
+runs. Sections (default: all):
+
+  peer      benchmarks/numpy_peer.py: simulate_solve_ivp (LSODA, rtol 1e-6, one call per 1 ms
+            control interval) and simulate_rk4 (h = 5e-4 s, the JAX step), PID, ideal sensors,
+            over a short horizon scaled to 10 s, each checked against the JAX rollout of the same
+            closed loop (max attitude and pressure difference).
+  compile   trace + lower and XLA compile time of the 10 s closed-loop rollout, HLO size, fusions.
+  single    one 10 s closed-loop rollout (full plant, 1 kHz, compound controller; PID too).
+  substeps  1, 2 and 8 RK4 substeps per tick: separates the per-tick from the per-substep cost.
+  batch     per-rollout time in vmapped batches of 64, 256, 1024 (bulk modulus 2e8 .. 1.4e9 Pa
+            across the batch, one noise key per rollout).
+  horizon   single rollout at 1, 10, 60 s.
+  gradient  gradient of a tuning loss (mean smooth z_c^2, w.r.t. the controller gains) through
+            the rollout: time as a multiple of the forward loss, XLA memory analysis, process
+            peak RSS (in a fresh subprocess, so that RSS is the gradient's alone).
+  float32   the same rollout in float32 (fresh subprocess, jax_enable_x64 off, ideal sensors):
+            speed and max attitude deviation from float64.
+
+``--quick`` (CI smoke test, ~2-3 min): shorter horizons (said in the output), fewer repeats,
+batches of 64 and 256 only, no substep/horizon sweeps. Results go to
+benchmarks/results/performance[_quick].json and .md.
+
+XLA flags. XLA:CPU emits each fusion of a while-loop body as a separate kernel launched by its
+thunk runtime (~0.1 us each); loops whose buffers are below 1 kB are compiled into one function
+instead. ``--xla-flags recommended`` (the default) raises that limit
+(``--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000``) so that the
+whole rollout loop is one compiled function; ``--xla-flags default`` leaves XLA as it is. A
+user-set XLA_FLAGS is never overridden. See docs/performance.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import importlib.util
+import json
+import math
+import os
+import pathlib
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+HERE = pathlib.Path(__file__).resolve().parent
+ROOT = HERE.parent
+RECOMMENDED_XLA_FLAGS = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000"
+ALL_SECTIONS = ("peer", "compile", "single", "substeps", "batch", "horizon", "gradient", "float32")
+QUICK_SECTIONS = ("peer", "compile", "single", "batch", "gradient", "float32")
+
+
+def _set_xla_flags(mode: str):
+    """Set XLA_FLAGS before JAX is imported (no-op if the user set XLA_FLAGS). "recommended" is
+    what ``import ups3s_jax`` applies by itself (ups3s_jax/runtime.py); "default" opts out of it
+    (UPS3S_XLA_DEFAULTS=0), leaving XLA as it is."""
+    if "XLA_FLAGS" in os.environ:
+        return os.environ["XLA_FLAGS"], "user"
+    if mode == "recommended":
+        os.environ["XLA_FLAGS"] = RECOMMENDED_XLA_FLAGS
+        return RECOMMENDED_XLA_FLAGS, "recommended"
+    os.environ["UPS3S_XLA_DEFAULTS"] = "0"
+    return "", "default"
+
+
+def _median(xs):
+    return statistics.median(xs) if xs else float("nan")
+
+
+def _timed(fn, repeats):
+    """Run ``fn`` (which blocks on its result) ``repeats`` times; list of wall seconds."""
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def _load_peer():
+    spec = importlib.util.spec_from_file_location("numpy_peer", HERE / "numpy_peer.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def machine_info():
+    cpu = "unknown"
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"nproc": os.cpu_count(), "cpu_model": cpu, "platform": platform.platform(),
+            "python": sys.version.split()[0], "load_average_start": os.getloadavg()}
+
+
+# ---------------------------------------------------------------------------------------------
+# JAX side (imported lazily, after XLA_FLAGS is set)
+
+
+class Bench:
+    def __init__(self, quick: bool, x64: bool = True, controller: str | None = None):
+        import jax
+        jax.config.update("jax_enable_x64", x64)
+        import jax.numpy as jnp
+        import ups3s_jax as ups
+        from ups3s_jax.simulation import compiled_rollout, control_times
+
+        self.jax, self.jnp, self.ups = jax, jnp, ups
+        self.compiled_rollout, self.control_times = compiled_rollout, control_times
+        self.quick = quick
+        self.p = ups.default_params()
+        self.controller_name, self.controller_note = self._controller()
+        if controller:
+            self.controller_name, self.controller_note = controller, f"{controller} (--controller)"
+
+    def _controller(self):
+        try:
+            from ups3s_jax.control import get_controller
+            get_controller("compound")
+            return "compound", "compound impedance (get_controller('compound'))"
+        except Exception as e:  # the compound controller is not importable (yet)
+            return "pid", f"PID: get_controller('compound') failed ({type(e).__name__}: {e})"
+
+    def controller(self, name=None):
+        from ups3s_jax.control import get_controller
+        return get_controller(name or self.controller_name)
+
+    def reference(self, duration, dtype=None):
+        return self.ups.paper_motion(self.control_times(duration, dtype=dtype))
+
+    def rollout_fn(self, name=None, sensors=None, config=None):
+        """(compiled executable, args, thunk) of one closed-loop rollout."""
+        ups, jax = self.ups, self.jax
+        ctrl = self.controller(name)
+        gains = ctrl.default_gains()
+        sensors = ups.SensorConfig() if sensors is None else sensors
+        config = ups.RolloutConfig() if config is None else config
+        key = jax.random.PRNGKey(0)
+        return ctrl, gains, sensors, config, key
+
+    def compile_rollout(self, duration, name=None, sensors=None, config=None):
+        ups, jax = self.ups, self.jax
+        ctrl, gains, sensors, config, key = self.rollout_fn(name, sensors, config)
+        ref = self.reference(duration, self.p.stroke.dtype)
+        t0 = time.perf_counter()
+        lowered = self.compiled_rollout.lower(self.p, ctrl, gains, ref, key, sensors, config)
+        t1 = time.perf_counter()
+        compiled = lowered.compile()
+        t2 = time.perf_counter()
+        run = lambda: jax.block_until_ready(compiled(self.p, gains, ref, key, sensors))  # noqa
+        return compiled, run, {"trace_lower_s": t1 - t0, "compile_s": t2 - t1}
+
+    # -- sections ---------------------------------------------------------------------------
+
+    def section_compile(self, duration, repeats):
+        out = {"duration_s": duration, "controller": self.controller_name, "runs": []}
+        for _ in range(repeats):
+            self.jax.clear_caches()
+            compiled, run, t = self.compile_rollout(duration)
+            text = compiled.as_text()
+            t.update(hlo_chars=len(text), fusions=text.count(" fusion("),
+                     while_loops=text.count(" while("))
+            out["runs"].append(t)
+        for k in ("trace_lower_s", "compile_s"):
+            out[k] = _median([r[k] for r in out["runs"]])
+        out["total_s"] = out["trace_lower_s"] + out["compile_s"]
+        out["hlo_chars"] = out["runs"][-1]["hlo_chars"]
+        out["fusions"] = out["runs"][-1]["fusions"]
+        return out
+
+    def section_single(self, duration, repeats, names):
+        out = {"duration_s": duration, "repeats": repeats}
+        for name in names:
+            compiled, run, t = self.compile_rollout(duration, name)
+            run()
+            times = _timed(run, repeats)
+            traj = run()
+            out[name] = {"median_s": _median(times), "min_s": min(times), "runs_s": times,
+                         "per_tick_us": _median(times) / round(duration * 1e3) * 1e6,
+                         "compile_s": t["compile_s"], "diverged": bool(traj.diverged),
+                         "z_c_mean": float(self.ups.comprehensive_error(traj).mean())}
+        return out
+
+    def section_substeps(self, duration, repeats, substeps_list):
+        out = {"duration_s": duration, "controller": self.controller_name, "rows": []}
+        for n in substeps_list:
+            compiled, run, t = self.compile_rollout(duration,
+                                                    config=self.ups.RolloutConfig(substeps=n))
+            run()
+            times = _timed(run, repeats)
+            out["rows"].append({"substeps": n, "median_s": _median(times), "runs_s": times,
+                                "per_tick_us": _median(times) / round(duration * 1e3) * 1e6})
+        # least squares: per-tick time = a + b * substeps
+        xs = [r["substeps"] for r in out["rows"]]
+        ys = [r["per_tick_us"] for r in out["rows"]]
+        if len(xs) >= 2:
+            mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
+            b = sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / sum((x - mx) ** 2 for x in xs)
+            out["per_tick_overhead_us"] = my - b * mx
+            out["per_substep_us"] = b
+        return out
+
+    def batch_fn(self, duration, name=None):
+        jax, jnp, ups = self.jax, self.jnp, self.ups
+        ctrl, gains, sensors, config, _ = self.rollout_fn(name)
+        ref = self.reference(duration, self.p.stroke.dtype)
+        base = self.p
+        rollout = self.compiled_rollout
+
+        @jax.jit
+        def batch(moduli, keys):
+            def one(modulus, key):
+                traj = rollout(base.replace(bulk_modulus=modulus), ctrl, gains, ref, key,
+                               sensors, config)
+                return (jnp.mean(ups.comprehensive_error(traj)), traj.q[-1], traj.diverged)
+            return jax.vmap(one)(moduli, keys)
+
+        return batch
+
+    def section_batch(self, duration, sizes, repeats):
+        jax, jnp = self.jax, self.jnp
+        out = {"duration_s": duration, "controller": self.controller_name,
+               "bulk_modulus_range_pa": [2e8, 1.4e9], "rows": []}
+        batch = self.batch_fn(duration)
+        for b in sizes:
+            moduli = jnp.linspace(2e8, 1.4e9, b, dtype=self.p.bulk_modulus.dtype)
+            keys = jax.random.split(jax.random.PRNGKey(1), b)
+            t0 = time.perf_counter()
+            compiled = batch.lower(moduli, keys).compile()
+            tc = time.perf_counter() - t0
+            run = lambda: jax.block_until_ready(compiled(moduli, keys))  # noqa: E731
+            run()
+            times = _timed(run, repeats)
+            zc, _, div = run()
+            out["rows"].append({"batch": b, "compile_s": tc, "median_s": _median(times),
+                                "runs_s": times, "per_rollout_s": _median(times) / b,
+                                "diverged": int(jnp.sum(div)),
+                                "z_c_mean_range": [float(jnp.min(zc)), float(jnp.max(zc))]})
+        return out
+
+    def section_horizon(self, durations, repeats):
+        out = {"controller": self.controller_name, "rows": []}
+        for d in durations:
+            compiled, run, t = self.compile_rollout(d)
+            run()
+            times = _timed(run, repeats)
+            out["rows"].append({"duration_s": d, "median_s": _median(times), "runs_s": times,
+                                "compile_s": t["compile_s"],
+                                "per_simulated_second_s": _median(times) / d})
+        return out
+
+    def trajectory(self, duration, name, sensors, substeps=None):
+        config = self.ups.RolloutConfig() if substeps is None else \
+            self.ups.RolloutConfig(substeps=substeps)
+        compiled, run, t = self.compile_rollout(duration, name, sensors, config)
+        run()
+        times = _timed(run, 3)
+        return run(), times
+
+
+# ---------------------------------------------------------------------------------------------
+# subprocess workers
+
+
+def worker_gradient(args):
+    """Forward loss vs value_and_grad through the rollout; memory; peak RSS (this process)."""
+    b = Bench(args.quick, controller=args.controller)
+    jax, jnp, ups = b.jax, b.jnp, b.ups
+    ctrl, gains, sensors, config, key = b.rollout_fn()
+    ref = b.reference(args.duration, b.p.stroke.dtype)
+    rollout = b.compiled_rollout
+    p = b.p
+
+    def loss(g):
+        traj = rollout(p, ctrl, g, ref, key, sensors, config)
+        return jnp.mean(ups.smooth_comprehensive_error(traj) ** 2)
+
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    fwd = jax.jit(loss).lower(gains).compile()
+    jax.block_until_ready(fwd(gains))
+    t_fwd = _timed(lambda: jax.block_until_ready(fwd(gains)), args.repeats)
+    rss_fwd = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    t0 = time.perf_counter()
+    grad = jax.jit(jax.value_and_grad(loss)).lower(gains).compile()
+    tc = time.perf_counter() - t0
+    mem = grad.memory_analysis()
+    value, g = grad(gains)
+    jax.block_until_ready(g)
+    t_grad = _timed(lambda: jax.block_until_ready(grad(gains)), args.repeats)
+    rss_grad = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    fmem = fwd.memory_analysis()
+    leaves = jax.tree.leaves(g)
+    return {"duration_s": args.duration, "controller": b.controller_name,
+            "loss": float(value), "grad_finite": all(bool(jnp.all(jnp.isfinite(x))) for x in leaves),
+            "forward_median_s": _median(t_fwd), "forward_runs_s": t_fwd,
+            "grad_median_s": _median(t_grad), "grad_runs_s": t_grad,
+            "grad_over_forward": _median(t_grad) / _median(t_fwd),
+            "grad_compile_s": tc,
+            "xla_grad_temp_mib": mem.temp_size_in_bytes / 2**20,
+            "xla_grad_total_mib": (mem.temp_size_in_bytes + mem.argument_size_in_bytes
+                                   + mem.output_size_in_bytes) / 2**20,
+            "xla_forward_temp_mib": fmem.temp_size_in_bytes / 2**20,
+            "rss_start_mib": rss0, "rss_peak_after_forward_mib": rss_fwd,
+            "rss_peak_after_grad_mib": rss_grad}
+
+
+def worker_float32(args):
+    """Single rollout in the dtype of this process (x64 off -> float32), ideal sensors; saves q."""
+    import numpy as np
+    b = Bench(args.quick, x64=args.x64, controller=args.controller)
+    ups = b.ups
+    traj, times = b.trajectory(args.duration, None, ups.SensorConfig.ideal())
+    np.save(args.save, np.asarray(traj.q))
+    return {"duration_s": args.duration, "dtype": str(traj.q.dtype), "median_s": _median(times),
+            "runs_s": times, "diverged": bool(traj.diverged)}
+
+
+def _run_worker(kind, args, extra):
+    cmd = [sys.executable, str(pathlib.Path(__file__).resolve()), "--worker", kind,
+           "--duration", str(args["duration"]), "--repeats", str(args["repeats"])] + extra
+    if args.get("controller"):
+        cmd += ["--controller", args["controller"]]
+    if args.get("quick"):
+        cmd.append("--quick")
+    env = dict(os.environ)
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=str(ROOT),
+                          timeout=3600)
+    if proc.returncode != 0:
+        raise RuntimeError(f"worker {kind} failed:\n{proc.stderr[-3000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+# ---------------------------------------------------------------------------------------------
+# the peer
+
+
+def section_peer(bench, duration, repeats):
+    import numpy as np
+    peer = _load_peer()
+    prm = peer.prepare(peer.params_from_jax(bench.p))
+    ups = bench.ups
+    jax_traj, jax_times = bench.trajectory(duration, "pid", ups.SensorConfig.ideal())
+    jq = np.asarray(jax_traj.q)
+    jpa, jpb = np.asarray(jax_traj.pressure_a), np.asarray(jax_traj.pressure_b)
+    runs = {}
+    for label, fn in (("solve_ivp LSODA rtol 1e-6", lambda: peer.simulate_solve_ivp(
+            prm, duration, method="LSODA", rtol=1e-6)),
+            ("NumPy RK4 h = 5e-4 s", lambda: peer.simulate_rk4(prm, duration, dt_plant=5e-4))):
+        times, res = [], None
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            res = fn()
+            times.append(time.perf_counter() - t0)
+        dq = float(np.max(np.abs(res["q"] - jq)))
+        dp = float(max(np.max(np.abs(res["pressure_a"] - jpa)),
+                       np.max(np.abs(res["pressure_b"] - jpb))))
+        runs[label] = {"median_s": _median(times), "runs_s": times,
+                       "per_10s_s": _median(times) * 10.0 / duration, "nfev": int(res["nfev"]),
+                       "max_attitude_diff_rad": dq, "max_pressure_diff_pa": dp}
+    return {"duration_s": duration, "scaled_to_s": 10.0, "controller": "pid (ideal sensors)",
+            "jax_same_loop_median_s": _median(jax_times), "jax_same_loop_runs_s": jax_times,
+            "jax_same_loop_per_10s_s": _median(jax_times) * 10.0 / duration,
+            "attitude_tolerance_rad": 1e-6, "runs": runs}
+
+
+# ---------------------------------------------------------------------------------------------
+# report
+
+
+def _fmt(x, unit="s"):
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "n/a"
+    if unit == "s":
+        return f"{x:.3g} s" if x >= 1e-3 else f"{x * 1e3:.3g} ms"
+    return f"{x:.3g} {unit}"
+
+
+def markdown(res) -> str:
+    m, cfg = res["machine"], res["config"]
+    lines = [f"# ups3s performance ({'quick' if cfg['quick'] else 'full'} run)", "",
+             f"- date: {res['date']}",
+             f"- machine: {m['nproc']} CPUs, {m['cpu_model']}, {m['platform']}; load average "
+             f"{', '.join(f'{x:.2f}' for x in m['load_average_start'])} (start) / "
+             f"{', '.join(f'{x:.2f}' for x in m['load_average_end'])} (end)",
+             f"- jax {res['versions']['jax']}, numpy {res['versions']['numpy']}, scipy "
+             f"{res['versions']['scipy']}, float64 unless said",
+             f"- XLA_FLAGS: `{cfg['xla_flags'] or '(none)'}` ({cfg['xla_flags_mode']})",
+             f"- command: `{cfg['command']}`",
+             f"- controller: {res.get('controller_note', '')}; full plant, 1 kHz control, "
+             "RK4 2 substeps (h = 5e-4 s), prototype sensors unless said",
+             "- every figure: median of the runs listed in the JSON, after a warm-up", ""]
+    peer = res.get("peer")
+    ref = None
+    if peer:
+        lsoda = peer["runs"]["solve_ivp LSODA rtol 1e-6"]
+        ref = lsoda["per_10s_s"]
+        lines += ["## Peer (NumPy/SciPy, benchmarks/numpy_peer.py), PID, ideal sensors", "",
+                  f"Measured over {peer['duration_s']:g} s of simulated time and scaled to 10 s "
+                  "(x 10 / duration). Same closed loop as the JAX rollout of the same duration "
+                  f"(JAX: {_fmt(peer['jax_same_loop_median_s'])} for {peer['duration_s']:g} s).",
+                  "", "| peer | wall, scaled to 10 s | rhs calls | max attitude diff to JAX | "
+                  "max pressure diff |", "|---|---|---|---|---|"]
+        for label, r in peer["runs"].items():
+            lines.append(f"| {label} | {_fmt(r['per_10s_s'])} | {r['nfev']} | "
+                         f"{r['max_attitude_diff_rad']:.2e} rad | "
+                         f"{r['max_pressure_diff_pa']:.2e} Pa |")
+        lines.append("")
+
+    def ratio(x):
+        return f"{ref / x:.0f}x faster" if (ref and x) else "n/a"
+
+    lines += ["## Results", "", "| figure | value | target | vs LSODA peer (10 s) |",
+              "|---|---|---|---|"]
+    if "compile" in res:
+        c = res["compile"]
+        lines.append(f"| compile, {c['duration_s']:g} s {c['controller']} rollout (trace+lower "
+                     f"{_fmt(c['trace_lower_s'])} + XLA {_fmt(c['compile_s'])}) | "
+                     f"{_fmt(c['total_s'])} | <= 10 s | |")
+    if "single" in res:
+        s = res["single"]
+        for name in (k for k in s if k not in ("duration_s", "repeats")):
+            r = s[name]
+            lines.append(f"| one {s['duration_s']:g} s rollout, {name} | {_fmt(r['median_s'])} "
+                         f"({r['per_tick_us']:.1f} us/tick) | <= 0.25 s (10 s) | "
+                         f"{ratio(r['median_s'] * 10.0 / s['duration_s'])} |")
+    if "batch" in res:
+        bt = res["batch"]
+        for r in bt["rows"]:
+            per10 = r["per_rollout_s"] * 10.0 / bt["duration_s"]
+            lines.append(f"| per rollout, vmapped batch of {r['batch']} ({bt['duration_s']:g} s "
+                         f"each) | {_fmt(r['per_rollout_s'])} | <= 0.025 s (10 s, B = 256) | "
+                         f"{ratio(per10)} |")
+    if "gradient" in res:
+        g = res["gradient"]
+        lines.append(f"| gradient of the tuning loss, {g['duration_s']:g} s | "
+                     f"{_fmt(g['grad_median_s'])} = {g['grad_over_forward']:.2f} x forward "
+                     f"({_fmt(g['forward_median_s'])}) | <= 4 x | "
+                     f"{ratio(g['grad_median_s'] * 10.0 / g['duration_s'])} |")
+        lines.append(f"| gradient memory, {g['duration_s']:g} s | XLA temp "
+                     f"{g['xla_grad_temp_mib']:.1f} MiB, total {g['xla_grad_total_mib']:.1f} MiB; "
+                     f"process peak RSS {g['rss_peak_after_grad_mib']:.0f} MiB (after the forward "
+                     f"alone {g['rss_peak_after_forward_mib']:.0f} MiB) | <= 300 MB | |")
+    if "float32" in res:
+        f = res["float32"]
+        lines.append(f"| float32 vs float64, {f['duration_s']:g} s, ideal sensors | "
+                     f"{_fmt(f['float32_median_s'])} vs {_fmt(f['float64_median_s'])} "
+                     f"({f['float64_median_s'] / f['float32_median_s']:.2f}x); max attitude "
+                     f"deviation {f['max_attitude_deviation_rad']:.2e} rad | within 1e-4 rad, "
+                     "faster | |")
+    lines.append("")
+    if "substeps" in res:
+        s = res["substeps"]
+        lines += [f"## Per-tick vs per-substep cost ({s['duration_s']:g} s, {s['controller']})",
+                  "", "| substeps | rollout | per tick |", "|---|---|---|"]
+        for r in s["rows"]:
+            lines.append(f"| {r['substeps']} | {_fmt(r['median_s'])} | "
+                         f"{r['per_tick_us']:.1f} us |")
+        if "per_substep_us" in s:
+            lines += ["", f"Least-squares fit: per tick {s['per_tick_overhead_us']:.1f} us + "
+                      f"{s['per_substep_us']:.1f} us per RK4 substep."]
+        lines.append("")
+    if "horizon" in res:
+        h = res["horizon"]
+        lines += ["## Growth with horizon (single rollout)", "",
+                  "| horizon | rollout | per simulated second | compile |", "|---|---|---|---|"]
+        for r in h["rows"]:
+            lines.append(f"| {r['duration_s']:g} s | {_fmt(r['median_s'])} | "
+                         f"{_fmt(r['per_simulated_second_s'])} | {_fmt(r['compile_s'])} |")
+        lines.append("")
+    if "batch" in res:
+        bt = res["batch"]
+        lines += [f"## Growth with batch size ({bt['duration_s']:g} s rollouts)", "",
+                  "| batch | whole batch | per rollout | compile | diverged |",
+                  "|---|---|---|---|---|"]
+        if "single" in res and res["single"]["duration_s"] == bt["duration_s"]:
+            r = res["single"][bt["controller"]]
+            lines.append(f"| 1 (not vmapped) | {_fmt(r['median_s'])} | {_fmt(r['median_s'])} "
+                         f"| {_fmt(r['compile_s'])} | {int(r['diverged'])} |")
+        for r in bt["rows"]:
+            lines.append(f"| {r['batch']} | {_fmt(r['median_s'])} | {_fmt(r['per_rollout_s'])} "
+                         f"| {_fmt(r['compile_s'])} | {r['diverged']} |")
+        lines.append("")
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="CI smoke test, ~2-3 minutes")
+    ap.add_argument("--sections", default=None, help=f"comma list of {','.join(ALL_SECTIONS)}")
+    ap.add_argument("--xla-flags", choices=("recommended", "default"), default="recommended")
+    ap.add_argument("--out", default=str(HERE / "results"))
+    ap.add_argument("--tag", default=None, help="suffix of the result file names")
+    # worker mode (internal)
+    ap.add_argument("--worker", default=None)
+    ap.add_argument("--duration", type=float, default=10.0)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--save", default=None)
+    ap.add_argument("--x64", type=int, default=1)
+    ap.add_argument("--controller", default=None, help="override the controller (default "
+                    "compound, pid if compound is not importable)")
+    args = ap.parse_args(argv)
+
+    if args.worker:
+        out = {"gradient": worker_gradient, "float32": worker_float32}[args.worker](args)
+        print(json.dumps(out))
+        return 0
+
+    flags, mode = _set_xla_flags(args.xla_flags)
+    quick = args.quick
+    sections = args.sections.split(",") if args.sections else list(
+        QUICK_SECTIONS if quick else ALL_SECTIONS)
+    horizon = 1.0 if quick else 10.0
+    reps = 3 if quick else 5
+    res = {"date": datetime.datetime.now().isoformat(timespec="seconds"),
+           "machine": machine_info(),
+           "config": {"quick": quick, "sections": sections, "xla_flags": flags,
+                      "xla_flags_mode": mode,
+                      "command": "python benchmarks/run.py" + (" --quick" if quick else "")
+                      + ("" if args.xla_flags == "recommended" else " --xla-flags default")
+                      + (f" --sections {args.sections}" if args.sections else "")}}
+    t_start = time.perf_counter()
+    bench = Bench(quick, controller=args.controller)
+    import jax
+    import numpy
+    import scipy
+    res["versions"] = {"jax": jax.__version__, "numpy": numpy.__version__,
+                       "scipy": scipy.__version__}
+    res["controller_note"] = bench.controller_note
+
+    def log(msg):
+        print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", flush=True)
+
+    if "peer" in sections:
+        log("peer ...")
+        res["peer"] = section_peer(bench, 0.2 if quick else 1.0, 1 if quick else 3)
+    if "compile" in sections:
+        log("compile ...")
+        res["compile"] = bench.section_compile(10.0, 1 if quick else 3)
+    if "single" in sections:
+        log("single ...")
+        names = [bench.controller_name] + (["pid"] if bench.controller_name != "pid" else [])
+        res["single"] = bench.section_single(10.0, reps, names)
+    if "substeps" in sections:
+        log("substeps ...")
+        res["substeps"] = bench.section_substeps(horizon, reps, [1, 2, 8])
+    if "batch" in sections:
+        log("batch ...")
+        sizes = [64, 256] if quick else [64, 256, 1024]
+        res["batch"] = bench.section_batch(horizon, sizes, 2 if quick else 3)
+    if "horizon" in sections:
+        log("horizon ...")
+        res["horizon"] = bench.section_horizon([1.0, 10.0, 60.0], 3)
+    if "gradient" in sections:
+        log("gradient (subprocess) ...")
+        res["gradient"] = _run_worker("gradient", {"duration": horizon, "repeats": 3,
+                                                   "quick": quick}, [])
+    if "float32" in sections:
+        log("float32 (subprocess) ...")
+        import numpy as np
+        tmp = pathlib.Path(args.out)
+        tmp.mkdir(parents=True, exist_ok=True)
+        f32 = _run_worker("float32", {"duration": horizon, "repeats": 3, "quick": quick},
+                          ["--x64", "0", "--save", str(tmp / "_q32.npy")])
+        f64 = _run_worker("float32", {"duration": horizon, "repeats": 3, "quick": quick},
+                          ["--x64", "1", "--save", str(tmp / "_q64.npy")])
+        q32, q64 = np.load(tmp / "_q32.npy"), np.load(tmp / "_q64.npy")
+        for f in ("_q32.npy", "_q64.npy"):
+            (tmp / f).unlink()
+        res["float32"] = {"duration_s": horizon, "float32_median_s": f32["median_s"],
+                          "float64_median_s": f64["median_s"], "float32_runs_s": f32["runs_s"],
+                          "float64_runs_s": f64["runs_s"], "dtypes": [f32["dtype"], f64["dtype"]],
+                          "max_attitude_deviation_rad": float(np.max(np.abs(
+                              q32.astype(np.float64) - q64))),
+                          "diverged": [f32["diverged"], f64["diverged"]]}
+    res["machine"]["load_average_end"] = os.getloadavg()
+    res["wall_s"] = time.perf_counter() - t_start
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    stem = "performance" + ("_quick" if quick else "") + (f"_{args.tag}" if args.tag else "")
+    (out / f"{stem}.json").write_text(json.dumps(res, indent=1))
+    md = markdown(res)
+    (out / f"{stem}.md").write_text(md)
+    log(f"wrote {out / stem}.json and .md")
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,68 @@
+"""The one XLA setting ups3s applies when it is imported, and how to opt out.
+
+XLA:CPU runs each fusion of a ``while`` loop body (the rollout's ``lax.scan`` over control ticks,
+the RK4 substep and stage loops) as a separate kernel dispatched by its thunk runtime, unless the
+loop's buffers are below ``xla_cpu_small_while_loop_byte_threshold`` (1 kB by default), in which
+case the whole loop is compiled into one function. The plant carries a few hundred bytes per
+rollout, but a batch or a trajectory record exceeds 1 kB, so by default every tick pays hundreds of
+dispatches. Raising the threshold compiles the rollout loop as one function: measured on the
+2-core development machine, a 10 s closed-loop rollout runs 3-5x faster and compiles faster, with
+the same arithmetic (the test suite's round-off comparisons with the NumPy peer hold unchanged);
+see docs/performance.md.
+
+The setting must be in ``XLA_FLAGS`` before JAX starts its backend (the first computation), so
+:func:`configure_xla` runs when ``ups3s_jax`` is imported. It never overrides a user's choice:
+
+* ``UPS3S_XLA_DEFAULTS=0`` in the environment: nothing is changed;
+* an ``XLA_FLAGS`` that already sets ``xla_backend_extra_options``: left as it is;
+* otherwise the option is appended to ``XLA_FLAGS`` (other flags kept).
+
+If the backend was already started (JAX computations ran before ``import ups3s_jax``), the setting
+can no longer take effect; :func:`xla_status` says so, and ``ups3s info`` prints it.
+"""
+
+from __future__ import annotations
+
+import os
+
+__all__ = ["SMALL_WHILE_LOOP_OPTION", "configure_xla", "xla_status"]
+
+SMALL_WHILE_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold=1000000000"
+_FLAG = f"--xla_backend_extra_options={SMALL_WHILE_LOOP_OPTION}"
+
+_status = "not configured"
+
+
+def _backend_started() -> bool:
+    try:
+        from jax._src import xla_bridge
+    except ImportError:          # pragma: no cover - JAX internals moved; assume not started
+        return False
+    check = getattr(xla_bridge, "backends_are_initialized", None)
+    return bool(check()) if check is not None else False
+
+
+def configure_xla(environ=None) -> str:
+    """Append the small-while-loop option to ``XLA_FLAGS`` unless the user opted out or chose
+    backend options already. Returns what happened: "applied", "opted out (UPS3S_XLA_DEFAULTS=0)",
+    "user XLA_FLAGS kept", or "too late (JAX backend already started)"."""
+    global _status
+    env = os.environ if environ is None else environ
+    flags = env.get("XLA_FLAGS", "")
+    if env.get("UPS3S_XLA_DEFAULTS", "1").strip() == "0":
+        status = "opted out (UPS3S_XLA_DEFAULTS=0)"
+    elif "xla_backend_extra_options" in flags:
+        status = "user XLA_FLAGS kept" if _FLAG not in flags else "applied"
+    elif _backend_started():
+        status = "too late (JAX backend already started)"
+    else:
+        env["XLA_FLAGS"] = f"{flags} {_FLAG}".strip()
+        status = "applied"
+    if environ is None:
+        _status = status
+    return status
+
+
+def xla_status() -> str:
+    """What :func:`configure_xla` did at import, and the XLA_FLAGS now in effect."""
+    return f"{_status}; XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
