@@ -13,7 +13,7 @@ runs. Sections (default: all):
   single    one 10 s closed-loop rollout (full plant, 1 kHz, compound controller; PID too).
   substeps  1, 2 and 8 RK4 substeps per tick: separates the per-tick from the per-substep cost.
   batch     per-rollout time in vmapped batches of 64, 256, 1024 (bulk modulus 2e8 .. 1.4e9 Pa
-            across the batch, one noise key per rollout).
+            across the batch, one noise key per rollout), 2 s rollouts scaled to 10 s.
   horizon   single rollout at 1, 10, 60 s.
   gradient  gradient of a tuning loss (mean smooth z_c^2, w.r.t. the controller gains) through
             the rollout: time as a multiple of the forward loss, XLA memory analysis, process
@@ -438,7 +438,8 @@ def markdown(res) -> str:
         for r in bt["rows"]:
             per10 = r["per_rollout_s"] * 10.0 / bt["duration_s"]
             lines.append(f"| per rollout, vmapped batch of {r['batch']} ({bt['duration_s']:g} s "
-                         f"each) | {_fmt(r['per_rollout_s'])} | <= 0.025 s (10 s, B = 256) | "
+                         f"each) | {_fmt(r['per_rollout_s'])} ({_fmt(per10)} scaled to 10 s) | "
+                         "<= 0.025 s (10 s, B = 256) | "
                          f"{ratio(per10)} |")
     if "gradient" in res:
         g = res["gradient"]
@@ -559,7 +560,9 @@ def main(argv=None):
     if "batch" in sections:
         log("batch ...")
         sizes = [64, 256] if quick else [64, 256, 1024]
-        res["batch"] = bench.section_batch(horizon, sizes, 2 if quick else 3)
+        # 2 s rollouts (1 s quick), scaled to 10 s in the report: cost is linear in the horizon
+        # (section "horizon"), and 1024 x 10 s x 4 calls would take ~15 min on 2 cores
+        res["batch"] = bench.section_batch(1.0 if quick else 2.0, sizes, 2)
     if "horizon" in sections:
         log("horizon ...")
         res["horizon"] = bench.section_horizon([1.0, 10.0, 60.0], 3)

@@ -112,8 +112,8 @@ import numpy as np, ups3s_jax as ups, ups3s_jax.sweeps as sw
 res = sw.sensitivity("pid", duration=%r, t_start=%r, sensors=ups.SensorConfig.ideal())
 fd = [sw.finite_difference(res, r["field"], r["index"], rel_step=1e-4) for r in res.rows[:3]]
 n_leaves = sum(int(np.size(getattr(res.nominal, f))) for f in sw.spec.PARAM_FIELDS)
-json.dump({"loss": res.loss, "rows": res.rows, "zero_rows": res.zero_rows, "fd": fd,
-           "n_leaves": n_leaves, "table": res.table(5)}, open(sys.argv[1], "w"))
+json.dump({**res.as_dict(), "fd": fd, "n_leaves": n_leaves, "table": res.table(5)},
+          open(sys.argv[1], "w"))     # as_dict must be JSON-serialisable (benchmark.json)
 """ % (DURATION, T_START)
 
 _SHARDED = _SENSITIVITY = None

@@ -20,8 +20,17 @@ import pathlib
 import time
 
 
-def _label(name, tuned_from=None):
-    return name if tuned_from is None else f"{name}_tuned"
+def _label(name, tuned_from=None, taken=()):
+    """Label of a run: the controller name, or for a gains JSON written by ``ups3s tune``
+    "<name>_nominal_tuned" / "<name>_robust_tuned" (from its "tuning" record), made unique."""
+    if tuned_from is None:
+        return name
+    info = json.loads(pathlib.Path(tuned_from).read_text()).get("tuning", {})
+    kind = "robust" if info.get("plant_samples", 0) else "nominal" if info else "given"
+    label, i = f"{name}_{kind}_tuned", 2
+    while label in taken:
+        label, i = f"{name}_{kind}_tuned{i}", i + 1
+    return label
 
 
 def _row(label, res, window):
@@ -72,7 +81,8 @@ def run_study(out_dir="out/robustness", duration=20.0, n_bulk=7, n_payload=7, mc
         named = json.loads(pathlib.Path(path).read_text()).get("controller")
         if named is None:
             raise SystemExit(f"{path}: the gains JSON does not name its controller")
-        runs.append((_label(named, path), named, load_gains(path, get_controller(named))))
+        runs.append((_label(named, path, [r[0] for r in runs]), named,
+                     load_gains(path, get_controller(named))))
 
     def sweep(spec, folder, name, gains, label):
         bar = ProgressBar(f"{label:>14s}") if progress else None

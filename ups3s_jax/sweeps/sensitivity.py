@@ -115,11 +115,23 @@ class SensitivityResult:
         return "\n".join(lines)
 
     def as_dict(self) -> dict:
-        return {"loss": self.loss, "rows": self.rows, "zero_rows": self.zero_rows,
-                "timing": self.timing,
-                "setup": {k: v for k, v in self.setup.items()
-                          if k in ("controller_name", "t_start", "eps", "duration_s",
-                                   "sensors_dict")}}
+        """Plain Python (JSON-serialisable) copy: arrays become floats / lists."""
+        return _plain({"loss": self.loss, "rows": self.rows, "zero_rows": self.zero_rows,
+                       "timing": self.timing,
+                       "setup": {k: v for k, v in self.setup.items()
+                                 if k in ("controller_name", "t_start", "eps", "duration_s",
+                                          "sensors_dict")}})
+
+
+def _plain(x):
+    if isinstance(x, dict):
+        return {k: _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if hasattr(x, "shape") and hasattr(x, "dtype"):        # numpy or jax array / scalar
+        a = np.asarray(x)
+        return a.item() if a.ndim == 0 else a.tolist()
+    return x
 
 
 def _component(p: Params, field: str, index):
