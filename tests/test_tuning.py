@@ -251,6 +251,28 @@ def test_robust_comparison_counts_diverged_samples_and_excludes_them():
     assert stats["per_sample"][4] == math.inf
 
 
+def test_robust_tuner_keeps_the_final_point_not_the_luckiest_batch():
+    # with fresh plant samples every step the loss depends on the draw (42 .. 2236 for the same
+    # gains was measured), so the robust defaults neither backtrack on a loss jump nor pick the
+    # lowest loss seen: the result is the final theta of the start whose last 5 losses are lowest
+    problem = make_problem("pid", horizon=0.3, sensors="ideal", n_plant_samples=2)
+    tuner = Tuner(problem, 8, n_starts=2, seed=0)        # nothing is compiled here
+    assert (tuner.on_nonfinite, tuner.max_increase, tuner.select) == ("skip", math.inf, "final")
+    nominal = Tuner(make_problem("pid", horizon=0.3, sensors="ideal"), 8)
+    assert (nominal.on_nonfinite, nominal.max_increase, nominal.select) == ("backtrack", 3.0,
+                                                                            "best")
+    state = tuner.init_state()
+    final = state.theta + jnp.array([[0.1, 0.2], [0.3, 0.4]])
+    # start 0 had the luckiest single batch (1.0) but start 1 the lower recent mean
+    losses = np.array([[1.0, 50.0], [90.0, 10.0], [90.0, 10.0], [90.0, np.nan], [90.0, 12.0],
+                       [90.0, 11.0]])
+    state = state._replace(theta=final, best_loss=jnp.array([1.0, 10.0]))
+    res = tuner._result(state, {"loss": list(losses)}, 0.0)
+    assert res.best_start == 1
+    np.testing.assert_array_equal(res.best_theta, np.asarray(final[1]))
+    np.testing.assert_allclose(res.best_loss, np.mean([10.0, 10.0, 12.0, 11.0]))
+
+
 # --------------------------------------------------------------------------- parameterisation
 
 

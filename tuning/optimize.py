@@ -28,6 +28,14 @@ same way (backtracked, not counted as skipped). The loss of a step is the loss *
 the update*; ``best_theta`` is the best *evaluated* point (the final theta of a run is not
 evaluated unless another step runs), and it is what the results use.
 
+Robust problems (fresh plant samples every step) are different: the loss of a step depends on
+the draw as much as on theta (measured: 42 to 2236 for the same hand-set gains, depending on
+whether a batch holds a soft-oil sample), so "best evaluated" picks the luckiest batch, and a
+loss jump says nothing about the step. Their defaults are therefore ``on_nonfinite="skip"``,
+no jump test (``max_increase`` = inf) and ``select="final"``: the result is the start's final
+theta (the start with the lowest mean loss over its last 5 steps). ``select="best"`` is the
+default for the nominal plant.
+
 The default optimiser (``OptimizerConfig``): global-norm gradient clipping, then Adam with a linear
 warm-up from 10 % of the peak learning rate over ``warmup_steps`` and a cosine (or exponential)
 decay to ``final_fraction`` of it at ``total_steps``. theta is in log units for the positive gains
@@ -196,6 +204,14 @@ def _finite_tree(tree):
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
 
 
+def _nanmean0(x):
+    """Mean over axis 0 ignoring NaN; +inf where a column is all NaN."""
+    x = np.asarray(x, float)
+    n = np.sum(~np.isnan(x), 0)
+    total = np.nansum(x, 0)
+    return np.where(n > 0, total / np.maximum(n, 1), np.inf)
+
+
 class Tuner:
     """Multi-start gradient tuning of one :class:`TuningProblem`.
 
@@ -208,15 +224,30 @@ class Tuner:
       starts: explicit (M, n) start thetas (overrides n_starts / start_sigma).
       seed: int or PRNG key: draws the starts and the key stream of the steps.
       include_hand_set: start 0 is the hand-set gains themselves.
-      on_nonfinite: "backtrack" (default) or "skip" (module docstring).
+      on_nonfinite: "backtrack" or "skip" (module docstring); None: "backtrack" for the
+        nominal plant, "skip" for robust problems.
       max_increase: a finite loss above max_increase x the best so far is backtracked too
-        (inf: never); backtrack_shrink: factor on lr_scale at each backtrack.
+        (inf: never); None: 3 nominal, inf robust. backtrack_shrink: factor on lr_scale at each
+        backtrack.
+      select: "best" (best evaluated point) or "final" (final theta); None: "best" nominal,
+        "final" robust (module docstring).
     """
 
     def __init__(self, problem: TuningProblem, total_steps: int, optimizer=None,
                  n_starts: int = 1, start_sigma: float = 0.3, starts=None, seed=0,
-                 include_hand_set: bool = True, on_nonfinite: str = "backtrack",
-                 max_increase: float = 3.0, backtrack_shrink: float = 0.5):
+                 include_hand_set: bool = True, on_nonfinite: str | None = None,
+                 max_increase: float | None = None, backtrack_shrink: float = 0.5,
+                 select: str | None = None):
+        stochastic = problem.n_plant_samples > 0
+        if on_nonfinite is None:
+            on_nonfinite = "skip" if stochastic else "backtrack"
+        if max_increase is None:
+            max_increase = math.inf if stochastic else 3.0
+        if select is None:
+            select = "final" if stochastic else "best"
+        if select not in ("best", "final"):
+            raise ValueError(f"select = {select!r} is not allowed: must be 'best' or 'final'")
+        self.select = select
         if not (isinstance(total_steps, int) and total_steps >= 1):
             raise ValueError(f"total_steps = {total_steps!r} is not allowed: must be an integer "
                              ">= 1")
@@ -363,9 +394,18 @@ class Tuner:
     def _result(self, state: TrainState, history: dict, wall: float) -> TuneResult:
         best = np.asarray(jax.device_get(state.best_loss))
         finite = np.where(np.isfinite(best), best, np.inf)
-        i = int(np.argmin(finite))
-        best_theta = np.asarray(jax.device_get(state.best_theta))[i]
         hist = {k: np.asarray(v) for k, v in history.items() if len(v)}
+        if self.select == "final" and "loss" in hist:
+            # the start with the lowest mean loss over its last 5 steps (non-finite ignored);
+            # "best_loss" is then that mean, a fair estimate (not the luckiest batch)
+            recent = hist["loss"][-5:]
+            score = _nanmean0(np.where(np.isfinite(recent), recent, np.nan))
+            i = int(np.argmin(score))
+            best_theta = np.asarray(jax.device_get(state.theta))[i]
+            best = np.where(np.isfinite(score), score, np.nan)
+        else:
+            i = int(np.argmin(finite))
+            best_theta = np.asarray(jax.device_get(state.best_theta))[i]
         last = hist["loss"][-1] if "loss" in hist else np.full(self.n_starts, np.nan)
 
         def spread(x):
@@ -389,6 +429,7 @@ class Tuner:
                else "custom optax.GradientTransformation")
         return {"problem": self.problem.fingerprint(), "optimizer": opt,
                 "on_nonfinite": [self.on_nonfinite, self.max_increase, self.backtrack_shrink],
+                "select": self.select,
                 "total_steps": self.total_steps, "n_starts": self.n_starts,
                 "starts": np.asarray(self.starts).tolist()}
 
