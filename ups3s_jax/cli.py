@@ -151,6 +151,12 @@ def cmd_paper(args) -> int:
 
 
 def cmd_sweep(args) -> int:
+    if not getattr(args, "distributed", False):
+        # one shard per CPU core (ups3s_jax/runtime.py); a distributed run keeps one device per
+        # process, as its launcher planned
+        from ups3s_jax.runtime import use_all_cpu_cores
+
+        use_all_cpu_cores()
     from ups3s_jax.sweeps.command import run_command
 
     return run_command(args)

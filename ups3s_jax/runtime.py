@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["SMALL_WHILE_LOOP_OPTION", "configure_xla", "xla_status"]
+__all__ = ["SMALL_WHILE_LOOP_OPTION", "configure_xla", "xla_status", "use_all_cpu_cores"]
 
 SMALL_WHILE_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold=1000000000"
 _FLAG = f"--xla_backend_extra_options={SMALL_WHILE_LOOP_OPTION}"
@@ -66,3 +66,28 @@ def configure_xla(environ=None) -> str:
 def xla_status() -> str:
     """What :func:`configure_xla` did at import, and the XLA_FLAGS now in effect."""
     return f"{_status}; XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
+
+
+def use_all_cpu_cores(environ=None) -> str:
+    """Expose every CPU core as a JAX host device (``--xla_force_host_platform_device_count``),
+    so that a sweep sharded over ``jax.local_devices()`` runs one shard per core. XLA:CPU runs a
+    while loop (a rollout) on one thread, so on one device a batch uses one core; measured on the
+    2-core development machine, a 256-sample 20 s PID sweep took 62.9 s on 1 device and 41.9 s on
+    2 (compile included). The metrics of the 246 samples that stay stable agree to 3e-10
+    (relative); the 10 soft-oil samples whose yaw runs away differ, as chaotic trajectories do
+    between any two compilations of different batch shapes (docs/sweeps.md). Used by ``ups3s sweep``; like :func:`configure_xla` it never
+    overrides a device count the user set, honours ``UPS3S_XLA_DEFAULTS=0``, and can only act
+    before the backend starts. Returns what happened."""
+    env = os.environ if environ is None else environ
+    flags = env.get("XLA_FLAGS", "")
+    if env.get("UPS3S_XLA_DEFAULTS", "1").strip() == "0":
+        return "opted out (UPS3S_XLA_DEFAULTS=0)"
+    if "xla_force_host_platform_device_count" in flags:
+        return "user device count kept"
+    if _backend_started():
+        return "too late (JAX backend already started)"
+    n = os.cpu_count() or 1
+    if n <= 1:
+        return "one core"
+    env["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+    return f"{n} host devices"
