@@ -260,7 +260,7 @@ def plot_comparison(results: dict, path, metric: str = "zc_mean", title: str | N
     for k, (name, vals) in enumerate(stats.items()):
         axes[1].bar(xs + (k - 1.5) * w, vals, w, label=name)
     axes[1].set_xticks(xs)
-    axes[1].set_xticklabels(labels, fontsize=8)
+    axes[1].set_xticklabels(labels, fontsize=8, rotation=25, ha="right")
     axes[1].set_ylabel(_LABELS.get(metric, metric))
     axes[1].legend(fontsize=7)
     axes[1].set_title("over non-diverged samples")
@@ -268,7 +268,7 @@ def plot_comparison(results: dict, path, metric: str = "zc_mean", title: str | N
     for k, (name, vals) in enumerate(fails.items()):
         axes[2].bar(xs + (k - 1) * w, vals, w, label=name, color=_CAT_COLORS[k + 1])
     axes[2].set_xticks(xs)
-    axes[2].set_xticklabels(labels, fontsize=8)
+    axes[2].set_xticklabels(labels, fontsize=8, rotation=25, ha="right")
     axes[2].set_ylabel("samples (worst outcome)")
     axes[2].legend(fontsize=7)
     fig.suptitle(title or "robustness comparison")
