@@ -105,7 +105,7 @@ _DEFAULTS = dict(
     end_stop_stiffness=1.0e7,
     end_stop_damping=2.0e4,
     end_stop_smoothing=1.0e-4,
-    cavitation_pressure=2.0e4,
+    cavitation_pressure=2.0e5,
 )
 
 #: names of the physical parameters (the fields of ``ups3s_jax.Params``)

@@ -484,9 +484,9 @@ def test_float32_jit_vmap():
 def test_expanding_chamber_with_closed_valve_stays_above_zero():
     """Piston pulled out (x2 = +0.05 m/s) with the valve centred: chamber A must be filled
     through the lap leakage only, so its pressure collapses. E(P) -> 0 near P = 0 and decays like
-    e^(P/w) below it (w = p_cav/100 = 200 Pa), so the pressure sinks below zero only
+    e^(P/w) below it (w = p_cav/100 = 2 kPa), so the pressure sinks below zero only
     logarithmically: -w ln(1 + a t / w) with a = E' w |A1 x2| / (p_cav V) ~ 2.6e6 Pa/s, about
-    -1.6 kPa at 0.2 s; the check allows -5e3 Pa (a constant modulus would instead drop at
+    -11 kPa at 0.2 s; the check allows -2e4 Pa (a constant modulus would instead drop at
     ~1e8 Pa/s without limit)."""
     v, x10 = 0.05, 0.1
 
@@ -499,7 +499,7 @@ def test_expanding_chamber_with_closed_valve_stays_above_zero():
                     jac=lambda t, y: np.asarray(jac(t, y)), rtol=1e-8, atol=1.0, dense_output=True)
     assert sol.success
     p_a = sol.sol(np.linspace(0.0, 0.2, 2001))[0]
-    assert p_a.min() >= -5e3
+    assert p_a.min() >= -2e4
     assert p_a[-1] < 1e3          # it did cavitate (the flow balance root is about -5e11 Pa)
     # the logarithmic law (V taken at mid-pull; 25 %: it neglects the lap inflow and V(t))
     pc = float(P.cavitation_pressure)
@@ -510,13 +510,16 @@ def test_expanding_chamber_with_closed_valve_stays_above_zero():
     back = solve_ivp(lambda t, y: np.asarray(refill(t, y)), (0.0, 0.2), [p_a[-1]], method="Radau",
                      rtol=1e-8, atol=1.0)
     assert back.success and PS - back.y[0, -1] < 100.0
-    # the same with a plain fixed-step explicit integrator (dt = 1 us, RK4)
+    # the same with a plain fixed-step explicit integrator (RK4, dt = 10 us: |lambda| dt ~ 0.1 at
+    # the steepest part of E(P)), through the collapse: it follows the Radau solution
     step = jax.jit(lambda t, y, dt: _rk4(rate, t, y, dt))
-    y, t, dt, lowest = jnp.array([P0]), 0.0, 1e-6, np.inf
-    for _ in range(20):                      # 20 x 100 us windows = 2 ms past the collapse
+    y, t, dt, lowest = jnp.array([P0]), 0.0, 1e-5, np.inf
+    for _ in range(20):                      # 20 x 1 ms windows
         y, t = _rk4_many(step, t, y, dt, 100)
         lowest = min(lowest, float(y[0]))
-    assert lowest >= -5e3 and float(y[0]) < 1e3
+    assert lowest >= -2e4 and float(y[0]) < 1e3
+    # 2 Pa: Radau's own tolerance (atol 1 Pa); measured difference 0.02 Pa
+    assert float(y[0]) == pytest.approx(float(sol.sol(t)[0]), abs=2.0)
 
 
 def _rk4(f, t, y, dt):

@@ -128,7 +128,7 @@ def _random_states(rng, n, q_spread):
     for k in range(n):
         q = np.array([0.0, 0.0, math.pi / 6]) + rng.uniform(-q_spread, q_spread, 3)
         w = rng.uniform(-0.5, 0.5, 3)
-        if k % 3 == 0:       # cavitation region: E(P) = E' tanh(P / 2e4) far from E'
+        if k % 3 == 0:       # cavitation region: E(P) = E' tanh(P / 2e5) far from E'
             pa, pb = rng.uniform(0.0, 6e4, 3), rng.uniform(0.0, 6e4, 3)
         elif k % 3 == 1:     # above supply / around tank (dp of both signs at every land)
             pa, pb = rng.uniform(5e4, 1.5e7, 3), rng.uniform(5e4, 1.5e7, 3)

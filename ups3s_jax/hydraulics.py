@@ -167,13 +167,16 @@ def effective_bulk_modulus(pressure, p: Params):
     """``E(P) = E' tanh(w softplus(P / w) / p_cav)`` (Pa), E' = ``bulk_modulus``,
     p_cav = ``cavitation_pressure``, w = p_cav / 100.
 
-    Equal to E' (to 1e-8) above ~10 p_cav = 0.2 MPa and to E' tanh(P / p_cav) for P >> w; falls
+    Equal to E' (to 1e-8) above ~10 p_cav = 2 MPa and to E' tanh(P / p_cav) for P >> w; falls
     to zero near P = 0 (absolute): oil with entrained air, which keeps pressures physical without
-    a clamp. The softplus keeps E(P) > 0 for P < 0 too (it decays like e^(P/w) there): with a
+    a clamp. p_cav = 2e5 Pa (0.46 E' at the tank pressure, still stiffer than oil with 0.5 %
+    air): with the earlier 2e4 Pa the collapse was so steep (dE/dP ~ E'/p_cav) that RK4 at the
+    default step went unstable in cavitating chambers and manufactured yaw runaways (docs/model.md
+    section 6). The softplus keeps E(P) > 0 for P < 0 too (it decays like e^(P/w) there): with a
     plain tanh, E < 0 below zero, and a chamber pushed an ulp below zero by the integrator then
     ran away to -MPa as soon as oil flowed back in (found by the NumPy peer). Now a chamber pulled
-    with its valve closed sinks below zero only logarithmically (-w ln(1 + a t / w), about
-    -2 kPa after 0.2 s of a 0.05 m/s pull), and any inflow brings it back.
+    with its valve closed sinks below zero only logarithmically (-w ln(1 + a t / w)), and any
+    inflow brings it back.
     """
     width = 0.01 * p.cavitation_pressure
     return p.bulk_modulus * jnp.tanh(
@@ -491,8 +494,8 @@ def quasi_static_pressures(velocity, spool_position, p: Params, *, bounded: bool
     few kPa of 0 Pa),
     and the compressed chamber's root rises without bound above Ps (in the full model the
     pressure builds until the motion stops). With ``bounded=True`` (default) the root is mapped
-    smoothly into [0, pressure_max]: a softplus floor at 0 Pa (scale cavitation_pressure / 10,
-    i.e. the full model's cavitation limit; < 1e-9 Pa change at P >= P0) and a softplus ceiling at
+    smoothly into [0, pressure_max]: a softplus floor at 0 Pa (scale cavitation_pressure / 100,
+    the width w of the full model's bulk-modulus softplus; < 1e-9 Pa change at P >= P0) and a softplus ceiling at
     ``pressure_max`` (default 2 Ps; scale Ps / 100), a stand-in for port relief valves that keeps
     the reduced plant from producing unbounded forces (the full model has no relief valve, so the
     two plants differ there by design). There the gradient w.r.t. x2 and x_v fades to zero. ``bounded=False`` returns the raw roots (leakage is evaluated on the raw roots).
@@ -591,7 +594,7 @@ def quasi_static_pressures(velocity, spool_position, p: Params, *, bounded: bool
     pb = pb_s - (-lm_ * res[0] - g_a * res[1]) / det
     if bounded:
         p_hi = 2.0 * ps if pressure_max is None else pressure_max
-        w_lo = 0.1 * p.cavitation_pressure
+        w_lo = 0.01 * p.cavitation_pressure
         w_hi = 0.01 * ps
         pa = _smooth_clip(pa, 0.0, p_hi, w_lo, w_hi)
         pb = _smooth_clip(pb, 0.0, p_hi, w_lo, w_hi)

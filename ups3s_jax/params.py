@@ -178,7 +178,7 @@ _DEFAULTS: dict[str, Any] = dict(
     end_stop_stiffness=1.0e7,
     end_stop_damping=2.0e4,
     end_stop_smoothing=1.0e-4,
-    cavitation_pressure=2.0e4,
+    cavitation_pressure=2.0e5,
 )
 
 
