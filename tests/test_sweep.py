@@ -386,3 +386,21 @@ def test_sensitivity_gradient_matches_finite_differences():
         assert r["normalized"] == pytest.approx(r["value"] * r["derivative"] / res["loss"])
     assert one.metrics["zc_smooth_mean"][0] == pytest.approx(res["loss"], rel=1e-10)
     assert "| 1 |" in res["table"]
+
+
+def test_summary_reports_samples_with_unresolved_cavitation():
+    """Samples whose chambers went far below zero absolute pressure are listed (the default step
+    may not resolve them, benchmarks/results/step_convergence.md); diverged ones are not, they
+    are failures already."""
+    from ups3s_jax.sweeps.metrics import METRICS
+    from ups3s_jax.sweeps.runner import UNRESOLVED_PRESSURE_PA, SweepResult, summarize
+    n = 5
+    metrics = {k: np.zeros(n) for k in METRICS}
+    metrics["min_pressure"] = np.array([1.6e6, -2e4, -5e3, -3e4, 2e5])
+    metrics["diverged"] = np.array([0, 0, 0, 1, 0], float)
+    res = SweepResult(spec=small_spec(), metrics=metrics, values={},
+                      grid_index=np.zeros(n, int), mc_index=np.arange(n),
+                      process_index=np.zeros(n, int), done=np.ones(n, bool), config={})
+    s = summarize(res)
+    assert UNRESOLVED_PRESSURE_PA == -1e4
+    assert s["n_cavitation_unresolved"] == 1 and s["cavitation_unresolved_samples"] == [1]

@@ -162,6 +162,11 @@ def print_summary(result, stream=sys.stdout) -> None:
       f"{s['n_done']}/{s['n_samples']} samples done" + ("" if s["complete"] else "  [PARTIAL]"))
     p(f"  failures: {s['n_failed']} ({s['n_diverged']} diverged, {s['n_end_stop']} end-stop "
       f"contact); {s['n_saturated']} with valve saturation")
+    if s.get("n_cavitation_unresolved"):
+        shown = s["cavitation_unresolved_samples"][:10]
+        p(f"  {s['n_cavitation_unresolved']} sample(s) took a chamber below -10 kPa absolute "
+          f"(cavitation the RK4 step may not resolve; rerun them with --substeps 8, docs/model.md "
+          f"section 6): {shown}" + (" ..." if s["n_cavitation_unresolved"] > 10 else ""))
     if s["diverged_samples"]:
         shown = s["diverged_samples"][:10]
         p(f"  diverged samples (excluded from the statistics): {shown}"

@@ -314,6 +314,14 @@ def _stats(x: np.ndarray) -> dict:
             "p95": float(q[2]), "max": float(x.max())}
 
 
+# min chamber pressure (Pa, absolute) below which a sample is reported as possibly under-resolved
+# by the rollout's fixed step: in benchmarks/results/step_convergence.md every sample that differed
+# from 8 substeps at the default step had gone below it, and none did at 8 substeps. A prompt to
+# check, not a verdict: a chamber pulled for 0.2 s with its valve closed reaches -11 kPa exactly
+# (tests/test_hydraulics.py)
+UNRESOLVED_PRESSURE_PA = -1e4
+
+
 def summarize(result: SweepResult, list_limit: int = 1000) -> dict:
     """Statistics over the done, non-diverged samples (diverged ones are failures, counted and
     listed, never averaged), failure counts and the worst samples."""
@@ -321,6 +329,8 @@ def summarize(result: SweepResult, list_limit: int = 1000) -> dict:
     div = result.diverged
     end = done & m["end_stop"].astype(bool)
     sat = done & (m["saturation_time"] > 0)
+    # a chamber far below zero absolute pressure: cavitation the fixed RK4 step may not resolve
+    unresolved = ok & (np.asarray(m["min_pressure"], float) < UNRESOLVED_PRESSURE_PA)
     out = {
         "n_samples": result.n,
         "n_done": int(done.sum()),
@@ -329,6 +339,8 @@ def summarize(result: SweepResult, list_limit: int = 1000) -> dict:
         "n_end_stop": int(end.sum()),
         "n_saturated": int(sat.sum()),
         "n_failed": int(result.failed.sum()),
+        "n_cavitation_unresolved": int(unresolved.sum()),
+        "cavitation_unresolved_samples": np.flatnonzero(unresolved)[:list_limit].tolist(),
         "failure_definition": "diverged or end-stop contact (displacement outside [0, S])",
         "statistics_exclude": "diverged samples (and samples not yet done)",
         "diverged_samples": np.flatnonzero(div)[:list_limit].tolist(),
