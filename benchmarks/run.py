@@ -13,7 +13,9 @@ runs. Sections (default: all):
   single    one 10 s closed-loop rollout (full plant, 1 kHz, compound controller; PID too).
   substeps  1, 2 and 8 RK4 substeps per tick: separates the per-tick from the per-substep cost.
   batch     per-rollout time in vmapped batches of 64, 256, 1024 (bulk modulus 2e8 .. 1.4e9 Pa
-            across the batch, one noise key per rollout), 2 s rollouts scaled to 10 s.
+            across the batch, one noise key per rollout), 2 s rollouts scaled to 10 s: on one
+            host device (one core: XLA:CPU runs a rollout loop on one thread) and sharded over
+            one host device per core (``shard_map``, as ``ups3s sweep`` runs a batch).
   horizon   single rollout at 1, 10, 60 s.
   gradient  gradient of a tuning loss (mean smooth z_c^2, w.r.t. the controller gains) through
             the rollout: time as a multiple of the forward loss, XLA memory analysis, process
@@ -63,10 +65,20 @@ def _set_xla_flags(mode: str):
     if "XLA_FLAGS" in os.environ:
         return os.environ["XLA_FLAGS"], "user"
     if mode == "recommended":
-        os.environ["XLA_FLAGS"] = RECOMMENDED_XLA_FLAGS
-        return RECOMMENDED_XLA_FLAGS, "recommended"
+        # plus one host device per core, as ``ups3s sweep`` sets (runtime.use_all_cpu_cores):
+        # only the sharded batch rows use more than the first device
+        flags = RECOMMENDED_XLA_FLAGS
+        if (os.cpu_count() or 1) > 1:
+            flags += f" --xla_force_host_platform_device_count={os.cpu_count()}"
+        os.environ["XLA_FLAGS"] = flags
+        return flags, "recommended"
     os.environ["UPS3S_XLA_DEFAULTS"] = "0"
     return "", "default"
+
+
+def _devices(row):
+    n = row.get("devices", 1)
+    return "1 host device (1 core)" if n == 1 else f"sharded over {n} host devices ({n} cores)"
 
 
 def _median(xs):
@@ -210,14 +222,15 @@ class Bench:
             out["per_substep_us"] = b
         return out
 
-    def batch_fn(self, duration, name=None):
+    def batch_fn(self, duration, name=None, devices=None):
+        """jit of the vmapped batch; with ``devices`` (more than one) the batch axis is sharded
+        over them by ``shard_map`` (each device runs its share as one vmapped rollout loop)."""
         jax, jnp, ups = self.jax, self.jnp, self.ups
         ctrl, gains, sensors, config, _ = self.rollout_fn(name)
         ref = self.reference(duration, self.p.stroke.dtype)
         base = self.p
         rollout = self.compiled_rollout
 
-        @jax.jit
         def batch(moduli, keys):
             def one(modulus, key):
                 traj = rollout(base.replace(bulk_modulus=modulus), ctrl, gains, ref, key,
@@ -225,27 +238,38 @@ class Bench:
                 return (jnp.mean(ups.comprehensive_error(traj)), traj.q[-1], traj.diverged)
             return jax.vmap(one)(moduli, keys)
 
-        return batch
+        if devices is None or len(devices) == 1:
+            return jax.jit(batch, device=None if devices is None else devices[0])
+        import numpy as np
+        from jax.sharding import Mesh, PartitionSpec
+        mesh = Mesh(np.array(devices), ("samples",))
+        spec = PartitionSpec("samples")
+        return jax.jit(jax.shard_map(batch, mesh=mesh, in_specs=(spec, spec), out_specs=spec,
+                                     check_vma=False))
 
     def section_batch(self, duration, sizes, repeats):
         jax, jnp = self.jax, self.jnp
+        devices = jax.local_devices()
+        layouts = [devices[:1]] + ([devices] if len(devices) > 1 else [])
         out = {"duration_s": duration, "controller": self.controller_name,
-               "bulk_modulus_range_pa": [2e8, 1.4e9], "rows": []}
-        batch = self.batch_fn(duration)
-        for b in sizes:
-            moduli = jnp.linspace(2e8, 1.4e9, b, dtype=self.p.bulk_modulus.dtype)
-            keys = jax.random.split(jax.random.PRNGKey(1), b)
-            t0 = time.perf_counter()
-            compiled = batch.lower(moduli, keys).compile()
-            tc = time.perf_counter() - t0
-            run = lambda: jax.block_until_ready(compiled(moduli, keys))  # noqa: E731
-            run()
-            times = _timed(run, repeats)
-            zc, _, div = run()
-            out["rows"].append({"batch": b, "compile_s": tc, "median_s": _median(times),
-                                "runs_s": times, "per_rollout_s": _median(times) / b,
-                                "diverged": int(jnp.sum(div)),
-                                "z_c_mean_range": [float(jnp.min(zc)), float(jnp.max(zc))]})
+               "bulk_modulus_range_pa": [2e8, 1.4e9], "host_devices": len(devices), "rows": []}
+        for layout in layouts:
+            batch = self.batch_fn(duration, devices=layout)
+            for b in sizes:
+                moduli = jnp.linspace(2e8, 1.4e9, b, dtype=self.p.bulk_modulus.dtype)
+                keys = jax.random.split(jax.random.PRNGKey(1), b)
+                t0 = time.perf_counter()
+                compiled = batch.lower(moduli, keys).compile()
+                tc = time.perf_counter() - t0
+                run = lambda: jax.block_until_ready(compiled(moduli, keys))  # noqa: E731
+                run()
+                times = _timed(run, repeats)
+                zc, _, div = run()
+                out["rows"].append({"batch": b, "devices": len(layout), "compile_s": tc,
+                                    "median_s": _median(times), "runs_s": times,
+                                    "per_rollout_s": _median(times) / b,
+                                    "diverged": int(jnp.sum(div)),
+                                    "z_c_mean_range": [float(jnp.min(zc)), float(jnp.max(zc))]})
         return out
 
     def section_horizon(self, durations, repeats):
@@ -438,7 +462,8 @@ def markdown(res) -> str:
         for r in bt["rows"]:
             per10 = r["per_rollout_s"] * 10.0 / bt["duration_s"]
             lines.append(f"| per rollout, vmapped batch of {r['batch']} ({bt['duration_s']:g} s "
-                         f"each) | {_fmt(r['per_rollout_s'])} ({_fmt(per10)} scaled to 10 s) | "
+                         f"each), {_devices(r)} | {_fmt(r['per_rollout_s'])} ({_fmt(per10)} "
+                         "scaled to 10 s) | "
                          "<= 0.025 s (10 s, B = 256) | "
                          f"{ratio(per10)} |")
     if "gradient" in res:
@@ -481,14 +506,15 @@ def markdown(res) -> str:
     if "batch" in res:
         bt = res["batch"]
         lines += [f"## Growth with batch size ({bt['duration_s']:g} s rollouts)", "",
-                  "| batch | whole batch | per rollout | compile | diverged |",
-                  "|---|---|---|---|---|"]
+                  "| batch | devices | whole batch | per rollout | compile | diverged |",
+                  "|---|---|---|---|---|---|"]
         if "single" in res and res["single"]["duration_s"] == bt["duration_s"]:
             r = res["single"][bt["controller"]]
-            lines.append(f"| 1 (not vmapped) | {_fmt(r['median_s'])} | {_fmt(r['median_s'])} "
+            lines.append(f"| 1 (not vmapped) | 1 | {_fmt(r['median_s'])} | {_fmt(r['median_s'])} "
                          f"| {_fmt(r['compile_s'])} | {int(r['diverged'])} |")
         for r in bt["rows"]:
-            lines.append(f"| {r['batch']} | {_fmt(r['median_s'])} | {_fmt(r['per_rollout_s'])} "
+            lines.append(f"| {r['batch']} | {r.get('devices', 1)} | {_fmt(r['median_s'])} "
+                         f"| {_fmt(r['per_rollout_s'])} "
                          f"| {_fmt(r['compile_s'])} | {r['diverged']} |")
         lines.append("")
     return "\n".join(lines) + "\n"
