@@ -239,7 +239,7 @@ class Bench:
             return jax.vmap(one)(moduli, keys)
 
         if devices is None or len(devices) == 1:
-            return jax.jit(batch, device=None if devices is None else devices[0])
+            return jax.jit(batch)  # the default device, jax.local_devices()[0]
         import numpy as np
         from jax.sharding import Mesh, PartitionSpec
         mesh = Mesh(np.array(devices), ("samples",))

@@ -1,0 +1,102 @@
+"""Micro-benchmarks behind docs/performance.md's batch diagnosis (float64, one host device).
+
+    python benchmarks/rhs_micro.py [--batch 256] [--steps 2000] [--bound]
+
+1. The vmapped plant right-hand side (``plant_rhs_components``, full plant, dynamic valve) on a
+   batch of states with bulk moduli 2e8..1.4e9 Pa, iterated ``--steps`` times in a ``fori_loop``
+   (state += 1e-7 rate, so nothing is hoisted): ns per sample and evaluation, median of 5.
+2. In-loop cost per element of the elementwise functions the RHS uses, on 768-element arrays (a
+   batch of 256 x 3 legs): shows which are vectorised by XLA:CPU and which are scalar libm calls.
+
+``--bound`` replaces sin, cos, tanh and softplus by a cheap odd polynomial inside the RHS before
+timing it (wrong physics; a lower bound on what faster transcendentals could give).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp  # noqa: E402
+
+import ups3s_jax as ups  # noqa: E402
+from ups3s_jax.plant import initial_state, plant_rhs_components, state_components  # noqa: E402
+
+
+def _median_time(fn, *args, repeats=5):
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def rhs_per_sample_ns(batch: int, steps: int) -> float:
+    p = ups.default_params()
+    s0 = state_components(initial_state(jnp.zeros(3), p))
+    states = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + jnp.shape(x)), s0)
+    moduli = jnp.linspace(2e8, 1.4e9, batch)
+    valve = jnp.zeros((batch, 3)) + s0.spool_position
+
+    @jax.jit
+    def loop(states, moduli):
+        def one(s, m, u):
+            return plant_rhs_components(s, u, p.replace(bulk_modulus=m))
+
+        def body(_, s):
+            rates = jax.vmap(one)(s, moduli, valve)
+            return jax.tree.map(lambda a, r: a + 1e-7 * r, s, rates)
+
+        return jax.lax.fori_loop(0, steps, body, states)
+
+    return _median_time(loop, states, moduli) / (steps * batch) * 1e9
+
+
+def elementwise_ns(steps: int = 20000) -> dict:
+    x = jnp.linspace(-3.0, 3.0, 768)
+    functions = {"add": lambda v: v + 1.0, "multiply": lambda v: v * 1.0001,
+                 "divide": lambda v: 1.0 / (2.0 + v), "sqrt": lambda v: jnp.sqrt(jnp.abs(v)),
+                 "exp": jnp.exp, "log1p": lambda v: jnp.log1p(jnp.abs(v)), "tanh": jnp.tanh,
+                 "sin": jnp.sin, "cos": jnp.cos, "softplus": jax.nn.softplus,
+                 "sigmoid": jax.nn.sigmoid}
+    out = {}
+    for name, f in functions.items():
+        @jax.jit
+        def loop(x0, f=f):
+            return jax.lax.fori_loop(0, steps, lambda i, y: f(y) * 1e-3 + x0, x0)
+        out[name] = _median_time(loop, x) / (steps * x.size) * 1e9
+    return out
+
+
+def _poly(v):
+    return v * (1.0 - 0.1 * v * v)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--bound", action="store_true",
+                    help="time the RHS with sin/cos/tanh/softplus replaced by a polynomial")
+    a = ap.parse_args(argv)
+    if a.bound:
+        for name in ("sin", "cos", "tanh"):
+            setattr(jnp, name, _poly)
+        jax.nn.softplus = lambda v: jnp.maximum(v, 0.0) + 0.5 * _poly(jnp.minimum(jnp.abs(v), 1.0))
+    ns = rhs_per_sample_ns(a.batch, a.steps)
+    print(f"vmapped plant RHS, B = {a.batch}{' (--bound: polynomial transcendentals)' if a.bound else ''}: "
+          f"{ns:.0f} ns per sample and evaluation")
+    if not a.bound:
+        print("in-loop cost per element (768-element float64 arrays):")
+        for name, t in elementwise_ns().items():
+            print(f"  {name:9s} {t:6.2f} ns")
+
+
+if __name__ == "__main__":
+    main()
