@@ -404,3 +404,27 @@ def test_summary_reports_samples_with_unresolved_cavitation():
     s = summarize(res)
     assert UNRESOLVED_PRESSURE_PA == -1e4
     assert s["n_cavitation_unresolved"] == 1 and s["cavitation_unresolved_samples"] == [1]
+
+
+def test_suspect_samples_are_rerun_with_more_substeps_and_resumed(tmp_path):
+    """The diverged sample of small_spec is rerun at 8 substeps once the sweep is done; the
+    others keep the sweep's step. The rerun's metrics replace the sample's (here it diverges at
+    8 substeps too: the valve gain is physically too high), they are saved and loaded on
+    resume instead of recomputed."""
+    res = run(small_spec(), out_dir=tmp_path, refine_substeps=8)
+    ref = res.metrics["refined_substeps"]
+    assert ref.tolist() == [0, 0, 8, 0, 0]
+    assert res.metrics["diverged"].tolist() == [False, False, True, False, False]
+    assert res.timing["refinement"]["samples"] == 1
+    s = res.summary()
+    assert s["n_refined"] == 1 and s["refined_samples"] == [2] and s["refine_substeps"] == 8
+    saved = (tmp_path / "refined.npz").stat().st_mtime_ns
+    again = run(small_spec(), out_dir=tmp_path, refine_substeps=8)
+    assert again.timing["chunks_computed"] == 0
+    assert (tmp_path / "refined.npz").stat().st_mtime_ns == saved   # loaded, not recomputed
+    np.testing.assert_array_equal(again.metrics["first_bad_time"], res.metrics["first_bad_time"])
+    loaded = sw.load_sweep(tmp_path)
+    assert loaded.metrics["refined_substeps"].tolist() == [0, 0, 8, 0, 0]
+    # off: nothing rerun, no refined_substeps metric
+    plain = run(small_spec(), out_dir=tmp_path / "plain", refine_substeps=0)
+    assert "refined_substeps" not in plain.metrics

@@ -48,6 +48,9 @@ def add_arguments(sw) -> None:
     sw.add_argument("--model", default="full", help="plant model: full or reduced")
     sw.add_argument("--ideal-valve", action="store_true", help="spool follows u instantly")
     sw.add_argument("--substeps", type=int, default=None, help="RK4 steps per control period")
+    sw.add_argument("--refine-substeps", dest="refine_substeps", type=int, default=8,
+                    help="rerun diverged samples and samples with a chamber below -10 kPa with "
+                         "this many substeps once the sweep is done (default 8; 0: off)")
     sw.add_argument("--chunk-size", type=int, default=64, help="samples per compiled call")
     sw.add_argument("--max-chunks", type=int, default=None,
                     help="stop after this many new chunks (a rerun resumes)")
@@ -162,11 +165,19 @@ def print_summary(result, stream=sys.stdout) -> None:
       f"{s['n_done']}/{s['n_samples']} samples done" + ("" if s["complete"] else "  [PARTIAL]"))
     p(f"  failures: {s['n_failed']} ({s['n_diverged']} diverged, {s['n_end_stop']} end-stop "
       f"contact); {s['n_saturated']} with valve saturation")
+    if s.get("n_refined"):
+        shown = s["refined_samples"][:10]
+        p(f"  {s['n_refined']} sample(s) rerun with {s['refine_substeps']} substeps (diverged or "
+          f"a chamber below -10 kPa at the sweep's step; their results are the rerun's): {shown}"
+          + (" ..." if s["n_refined"] > 10 else ""))
     if s.get("n_cavitation_unresolved"):
         shown = s["cavitation_unresolved_samples"][:10]
         p(f"  {s['n_cavitation_unresolved']} sample(s) took a chamber below -10 kPa absolute "
-          f"(cavitation the RK4 step may not resolve; rerun them with --substeps 8, docs/model.md "
-          f"section 6): {shown}" + (" ..." if s["n_cavitation_unresolved"] > 10 else ""))
+          f"(cavitation the RK4 step may not resolve; rerun them with more --substeps, "
+          f"docs/model.md section 6): {shown}"
+          + (" ..." if s["n_cavitation_unresolved"] > 10 else ""))
+    if isinstance(result.timing.get("refinement"), str):
+        p(f"  refinement {result.timing['refinement']}")
     if s["diverged_samples"]:
         shown = s["diverged_samples"][:10]
         p(f"  diverged samples (excluded from the statistics): {shown}"
@@ -221,6 +232,9 @@ def run_command(args) -> int:
             if args.substeps < 1:
                 raise ValueError(f"--substeps = {args.substeps} is not allowed: must be >= 1")
             config = config._replace(substeps=args.substeps)
+        if args.refine_substeps < 0:
+            raise ValueError(f"--refine-substeps = {args.refine_substeps} is not allowed: must "
+                             f"be >= 0 (0: no refinement)")
         sensors = ups.SensorConfig.ideal() if args.ideal_sensors else ups.SensorConfig()
         if rank == 0:
             print(f"ups3s sweep: {controller.name}, paper motion {args.duration:g} s, "
@@ -233,7 +247,7 @@ def run_command(args) -> int:
         result = run_sweep(spec, controller, gains, duration=args.duration, t_start=args.t_start,
                            sensors=sensors, config=config, chunk_size=args.chunk_size,
                            out_dir=args.out, resume=not args.restart, max_chunks=args.max_chunks,
-                           progress=bar)
+                           progress=bar, refine_substeps=args.refine_substeps)
         if bar is not None:
             bar.finish()
     except ValueError as err:

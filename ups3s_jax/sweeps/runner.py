@@ -31,6 +31,7 @@ Files (``out_dir``)
                      parameters, sensors, reference, window, chunk size, dtype) + fingerprint,
                      code version and git commit
   chunks/chunk_NNNNNN.npz   one per finished chunk (written atomically: temp file + rename)
+  refined.npz        the samples rerun with ``refine_substeps`` (see :func:`run_sweep`)
   results.npz        all samples (when the sweep is complete)
   summary.json       config + the summary statistics + timing
   On a rerun with the same definition the finished chunks are loaded and only the missing ones
@@ -190,7 +191,8 @@ def _place(tree, mesh, spec):
 class SweepResult:
     """The samples of a sweep (all arrays (n, ...), in sample order).
 
-    metrics:  {name: (n,)} (see :mod:`ups3s_jax.sweeps.metrics`; NaN where not done)
+    metrics:  {name: (n,)} (see :mod:`ups3s_jax.sweeps.metrics`; NaN where not done), plus
+              "refined_substeps" (n,) when the sweep refined samples (0: the sweep's step)
     values:   {target: (n,) or (n, 3)} the varied values (absolute)
     grid_index, mc_index: (n,) ints; process_index: (n,) the process that computed each sample
     (-1 where not done); done: (n,) bool; config: the definition (as in config.json);
@@ -331,6 +333,7 @@ def summarize(result: SweepResult, list_limit: int = 1000) -> dict:
     sat = done & (m["saturation_time"] > 0)
     # a chamber far below zero absolute pressure: cavitation the fixed RK4 step may not resolve
     unresolved = ok & (np.asarray(m["min_pressure"], float) < UNRESOLVED_PRESSURE_PA)
+    refined = done & (np.asarray(m.get("refined_substeps", np.zeros(result.n))) > 0)
     out = {
         "n_samples": result.n,
         "n_done": int(done.sum()),
@@ -340,6 +343,9 @@ def summarize(result: SweepResult, list_limit: int = 1000) -> dict:
         "n_saturated": int(sat.sum()),
         "n_failed": int(result.failed.sum()),
         "n_cavitation_unresolved": int(unresolved.sum()),
+        "n_refined": int(refined.sum()),
+        "refined_samples": np.flatnonzero(refined)[:list_limit].tolist(),
+        "refine_substeps": int(np.max(m["refined_substeps"])) if refined.any() else 0,
         "cavitation_unresolved_samples": np.flatnonzero(unresolved)[:list_limit].tolist(),
         "failure_definition": "diverged or end-stop contact (displacement outside [0, S])",
         "statistics_exclude": "diverged samples (and samples not yet done)",
@@ -445,7 +451,7 @@ def run_sweep(spec: SweepSpec, controller: str | Controller = "pid", gains=None,
               nominal: Params | None = None, chunk_size: int = 64, out_dir=None,
               resume: bool = True, max_chunks: int | None = None,
               progress: Callable[[dict], Any] | None = None, devices=None,
-              gather: bool = True) -> SweepResult:
+              gather: bool = True, refine_substeps: int | None = 8) -> SweepResult:
     """Run every sample of ``spec`` with ``controller`` and return a :class:`SweepResult`.
 
     Args:
@@ -469,6 +475,12 @@ def run_sweep(spec: SweepSpec, controller: str | Controller = "pid", gains=None,
       devices: the local devices to shard a chunk over (default ``jax.local_devices()``).
       gather: with several processes, gather every process's samples (process_allgather) so
         the result (and the files written by process 0) hold all of them.
+      refine_substeps: once every sample is done, rerun the samples the step may not resolve -
+        diverged, or a chamber below ``UNRESOLVED_PRESSURE_PA`` - with this many RK4 substeps
+        per tick (same plants and noise keys) and report those results instead, marked in the
+        ``refined_substeps`` metric (0: not rerun). None or 0, or no more substeps than
+        ``config``: no refinement. Single-process runs only (a multi-process run reports the
+        samples and leaves them). Saved in ``out_dir/refined.npz``, loaded again on resume.
     Raises: ValueError for a bad spec, an invalid sample (naming field and sample) or a
       different sweep already in ``out_dir``.
     """
@@ -585,6 +597,28 @@ def run_sweep(spec: SweepSpec, controller: str | Controller = "pid", gains=None,
                   "eta_s": eta, "n_diverged": n_div, "process_index": rank,
                   "process_count": n_proc})
 
+    def compute(idx, prog, size=None):
+        """(sample points, {metric: (len(idx),) array}) of the samples ``idx`` run by ``prog``
+        as one call of ``size`` rows (default: the chunk batch; a multiple of the devices)."""
+        nonlocal nominal_pad
+        size = batch if size is None else size
+        pts = sample_points(spec, idx, nominal, sensors, dtype)
+        m = len(idx)
+        pad = size - m
+        pb, sb = apply_values(pts["values"], nominal, sensors, m)
+        if pad:  # padding rows: the nominal plant (valid), dropped below
+            if nominal_pad is None:
+                nominal_pad = apply_values({}, nominal, sensors, batch)
+            pb = jax.tree.map(lambda a, b: np.concatenate([a, b[:pad]]), pb, nominal_pad[0])
+            sb = jax.tree.map(lambda a, b: np.concatenate([a, b[:pad]]), sb, nominal_pad[1])
+        keys = np.concatenate([pts["noise_keys"],
+                               np.zeros((pad, pts["noise_keys"].shape[1]), np.uint32)])
+        res = prog(_place(pb, mesh, P("samples")), _place(sb, mesh, P("samples")),
+                   _place(jnp.asarray(keys), mesh, P("samples")), t_start_arr, gains_dev,
+                   refs_dev)
+        res = jax.device_get(res)
+        return pts, {k: np.asarray(v)[:m] for k, v in res.items()}
+
     computed_samples = 0
     for c in mine:
         idx = np.arange(c * chunk_size, min(n, (c + 1) * chunk_size))
@@ -598,24 +632,11 @@ def run_sweep(spec: SweepSpec, controller: str | Controller = "pid", gains=None,
         if max_chunks is not None and computed >= max_chunks:
             break
         t_chunk = time.perf_counter()
-        pts = sample_points(spec, idx, nominal, sensors, dtype)
         m = len(idx)
-        pad = batch - m
-        pb, sb = apply_values(pts["values"], nominal, sensors, m)
-        if pad:  # padding rows: the nominal plant (valid), dropped below
-            if nominal_pad is None:
-                nominal_pad = apply_values({}, nominal, sensors, batch)
-            pb = jax.tree.map(lambda a, b: np.concatenate([a, b[:pad]]), pb, nominal_pad[0])
-            sb = jax.tree.map(lambda a, b: np.concatenate([a, b[:pad]]), sb, nominal_pad[1])
-        keys = np.concatenate([pts["noise_keys"],
-                               np.zeros((pad, pts["noise_keys"].shape[1]), np.uint32)])
-        res = program(_place(pb, mesh, P("samples")), _place(sb, mesh, P("samples")),
-                      _place(jnp.asarray(keys), mesh, P("samples")), t_start_arr, gains_dev,
-                      refs_dev)
-        res = jax.device_get(res)
+        pts, res = compute(idx, program)
         data = {"sample_index": idx, "grid_index": pts["grid_index"],
                 "mc_index": pts["mc_index"], "process_index": np.full(m, rank, np.int32)}
-        data.update({f"metric/{k}": np.asarray(res[k])[:m] for k in METRICS})
+        data.update({f"metric/{k}": res[k] for k in METRICS})
         data.update({f"value/{k}": v for k, v in pts["values"].items()})
         if out is not None:
             _atomic_savez(_chunk_path(out, c), data)
@@ -690,9 +711,65 @@ def run_sweep(spec: SweepSpec, controller: str | Controller = "pid", gains=None,
               "first_chunk_s": first_chunk_s, "devices": [str(d) for d in devices],
               "n_local_devices": n_dev, "process_count": n_proc, "batch_per_call": batch}
     result = SweepResult(spec, metrics, values, gi, mi, proc, done, meta, timing)
+    if refine_substeps and refine_substeps > config.substeps and result.complete:
+        suspect = np.flatnonzero(_needs_refinement(metrics))
+        if n_proc > 1:
+            timing["refinement"] = (f"skipped (multi-process run): {len(suspect)} sample(s) "
+                                    f"to rerun with --substeps {refine_substeps}")
+        else:
+            t_ref = time.perf_counter()
+            # one call shape: the suspects rounded up to the devices, at most a chunk batch
+            size = min(batch, math.ceil(max(len(suspect), 1) / n_dev) * n_dev)
+            refined = _refine(suspect, refine_substeps, out, resume, size,
+                              lambda idx, prog: compute(idx, prog, size)[1],
+                              lambda: chunk_program(controller,
+                                                    config._replace(substeps=refine_substeps),
+                                                    devices))
+            metrics["refined_substeps"] = np.zeros(n)
+            for k in METRICS:
+                metrics[k][suspect] = refined[k]
+            metrics["refined_substeps"][suspect] = refine_substeps
+            timing["refinement"] = {"substeps": int(refine_substeps),
+                                    "samples": int(len(suspect)),
+                                    "wall_s": time.perf_counter() - t_ref}
+            timing["wall_s"] = time.perf_counter() - t_wall
     if out is not None and rank == 0 and result.complete and (gather or n_proc == 1):
         result.save(out)
     return result
+
+
+def _needs_refinement(metrics) -> np.ndarray:
+    """Samples the rollout's fixed step may not resolve: diverged, or a chamber pressure below
+    UNRESOLVED_PRESSURE_PA (benchmarks/results/step_convergence.md)."""
+    low = np.nan_to_num(np.asarray(metrics["min_pressure"], float), nan=np.inf)
+    return metrics["diverged"].astype(bool) | (low < UNRESOLVED_PRESSURE_PA)
+
+
+def _refine(samples, substeps, out, resume, batch, compute, make_program) -> dict:
+    """Metrics of ``samples`` rerun with ``substeps``; rows already in ``out/refined.npz``
+    (same substeps) are loaded, new ones appended there after every batch."""
+    path = None if out is None else out / "refined.npz"
+    have: dict[int, dict] = {}
+    if path is not None and resume and path.exists():
+        with np.load(path) as z:
+            if int(z["substeps"]) == substeps:
+                for j, i in enumerate(z["sample_index"]):
+                    have[int(i)] = {k: z[f"metric/{k}"][j] for k in METRICS}
+    todo = [int(i) for i in samples if int(i) not in have]
+    program = make_program() if todo else None
+    for start in range(0, len(todo), batch):
+        idx = np.asarray(todo[start:start + batch], np.int64)
+        res = compute(idx, program)
+        for j, i in enumerate(idx):
+            have[int(i)] = {k: res[k][j] for k in METRICS}
+        if path is not None:
+            order = sorted(have)
+            _atomic_savez(path, {"substeps": np.asarray(substeps),
+                                 "sample_index": np.asarray(order, np.int64),
+                                 **{f"metric/{k}": np.asarray([have[i][k] for i in order])
+                                    for k in METRICS}})
+    return {k: np.asarray([have[int(i)][k] for i in samples]).reshape(len(samples))
+            for k in METRICS}
 
 
 def load_sweep(out_dir) -> SweepResult:
