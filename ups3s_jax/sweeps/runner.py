@@ -331,8 +331,7 @@ def summarize(result: SweepResult, list_limit: int = 1000) -> dict:
     div = result.diverged
     end = done & m["end_stop"].astype(bool)
     sat = done & (m["saturation_time"] > 0)
-    # a chamber far below zero absolute pressure: cavitation the fixed RK4 step may not resolve
-    unresolved = ok & (np.asarray(m["min_pressure"], float) < UNRESOLVED_PRESSURE_PA)
+    unresolved = ok & _cavitation_unresolved(m)
     refined = done & (np.asarray(m.get("refined_substeps", np.zeros(result.n))) > 0)
     out = {
         "n_samples": result.n,
@@ -738,11 +737,17 @@ def run_sweep(spec: SweepSpec, controller: str | Controller = "pid", gains=None,
     return result
 
 
+def _cavitation_unresolved(metrics) -> np.ndarray:
+    """(n,) bool: a chamber went below UNRESOLVED_PRESSURE_PA (NaN, i.e. diverged or not done:
+    False)."""
+    low = np.nan_to_num(np.asarray(metrics["min_pressure"], float), nan=np.inf)
+    return low < UNRESOLVED_PRESSURE_PA
+
+
 def _needs_refinement(metrics) -> np.ndarray:
     """Samples the rollout's fixed step may not resolve: diverged, or a chamber pressure below
     UNRESOLVED_PRESSURE_PA (benchmarks/results/step_convergence.md)."""
-    low = np.nan_to_num(np.asarray(metrics["min_pressure"], float), nan=np.inf)
-    return metrics["diverged"].astype(bool) | (low < UNRESOLVED_PRESSURE_PA)
+    return metrics["diverged"].astype(bool) | _cavitation_unresolved(metrics)
 
 
 def _refine(samples, substeps, out, resume, batch, compute, make_program) -> dict:
