@@ -22,6 +22,9 @@ import json
 import pathlib
 import time
 
+from ups3s_jax.control.base import gains_to_dict
+from ups3s_jax.rollout import RolloutConfig
+
 __all__ = ["gradient_free_study", "nominal_vs_robust", "main"]
 
 
@@ -62,8 +65,12 @@ def gradient_free_study(controllers=("compound", "pid"), horizon: float = 2.0, s
 def nominal_vs_robust(controller: str = "compound", horizon: float = 2.0, steps: int = 12,
                       samples: int = 4, validation: int = 16, risk: str = "mean",
                       eval_horizon: float | None = None, sensors: str = "ideal",
-                      out="out/tuning_comparison", log=print) -> dict:
-    """Tune nominally and robustly with the same steps; compare on the held-out set."""
+                      out="out/tuning_comparison", log=print, check_substeps: int = 8) -> dict:
+    """Tune nominally and robustly with the same steps; compare on the held-out set, at the
+    default RK4 step and again at ``check_substeps`` substeps per tick (0: not), which shows
+    whether a held-out failure is the plant's or the step's (docs/model.md section 6). Writes
+    nominal_vs_robust_<controller>.md / .json (+ _substeps<N>.md) and the tuned gains
+    (_gains.json)."""
     from .optimize import Tuner
     from .problem import make_problem
     from .report import ProgressBar, format_robust_table, robust_comparison
@@ -84,11 +91,24 @@ def nominal_vs_robust(controller: str = "compound", horizon: float = 2.0, steps:
         space = problem.space
     ev = make_problem(controller, horizon=eval_horizon or horizon, space=space, sensors=sensors)
     plants = validation_plants(validation, ev.nominal)
-    stats = robust_comparison(ev, {"hand-set": ev.controller.default_gains(), **tuned}, plants)
+    candidates = {"hand-set": ev.controller.default_gains(), **tuned}
+    stats = robust_comparison(ev, candidates, plants)
     table = format_robust_table(stats)
     (out / f"nominal_vs_robust_{controller}.md").write_text(table + "\n")
     (out / f"nominal_vs_robust_{controller}.json").write_text(json.dumps(stats, indent=2))
-    return {"table": table, "stats": stats, "gains": tuned}
+    (out / f"nominal_vs_robust_{controller}_gains.json").write_text(json.dumps(
+        {k: gains_to_dict(g) for k, g in candidates.items()}, indent=2))
+    result = {"table": table, "stats": stats, "gains": tuned}
+    if check_substeps:
+        fine = make_problem(controller, horizon=eval_horizon or horizon, space=space,
+                            sensors=sensors, config=RolloutConfig(substeps=check_substeps))
+        stats_fine = robust_comparison(fine, candidates, plants)
+        result["table_fine"] = format_robust_table(stats_fine)
+        result["stats_fine"] = stats_fine
+        (out / f"nominal_vs_robust_{controller}_substeps{check_substeps}.md").write_text(
+            f"Same gains and held-out plants, RK4 with {check_substeps} substeps per tick\n\n"
+            + result["table_fine"] + "\n")
+    return result
 
 
 def main(argv=None):
@@ -112,6 +132,8 @@ def main(argv=None):
     r.add_argument("--validation", type=int, default=16)
     r.add_argument("--risk", default="mean")
     r.add_argument("--eval-horizon", dest="eval_horizon", type=float, default=None)
+    r.add_argument("--check-substeps", dest="check_substeps", type=int, default=8,
+                   help="evaluate the held-out set again with this many RK4 substeps (0: not)")
     r.add_argument("--out", default="out/tuning_comparison")
     a = ap.parse_args(argv)
     if a.what == "gradient-free":
@@ -119,8 +141,11 @@ def main(argv=None):
                                   grad_mode=a.grad_mode)
     else:
         res = nominal_vs_robust(a.controller, a.horizon, a.steps, a.samples, a.validation,
-                                a.risk, eval_horizon=a.eval_horizon, out=a.out)
+                                a.risk, eval_horizon=a.eval_horizon, out=a.out,
+                                check_substeps=a.check_substeps)
     print(res["table"])
+    if res.get("table_fine"):
+        print(f"\nat {a.check_substeps} RK4 substeps per tick:\n{res['table_fine']}")
 
 
 if __name__ == "__main__":
