@@ -25,3 +25,24 @@ def test_benchmark_script_single_section(tmp_path):
     assert res["config"]["xla_flags_mode"] in ("recommended", "user")
     report = (tmp_path / "performance_quick_smoke.md").read_text()
     assert "one 10 s rollout, compound" in report and "one 10 s rollout, pid" in report
+
+
+def test_profile_script_attributes_the_rhs_kernels(tmp_path):
+    """benchmarks/profile_hotspots.py traces the batched right-hand side (thunk runtime) and names
+    its kernels: a real trace has one event per fusion per evaluation, and the bulk-modulus
+    softplus (exp and log1p in one fusion) is among them."""
+    out = tmp_path / "profile.md"
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "profile_hotspots.py"), "--batch", "8",
+           "--top", "40", "--out", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    summary = json.loads(proc.stdout[proc.stdout.index("\n{") + 1:])["rhs"]
+    # the right-hand side is ~750 elementwise operations in dozens of fusions (docs/performance.md)
+    assert summary["kernels"] > 20, summary
+    assert 0.0 < summary["transcendental_share"] < 1.0, summary
+    report = out.read_text()
+    rows = [line for line in report.splitlines() if line.startswith("| `")]
+    shares = [float(line.split("|")[2].strip().rstrip(" %")) for line in rows]
+    assert len(rows) == min(40, summary["kernels"]) and sum(shares) <= 100.0 + 1e-6
+    assert shares == sorted(shares, reverse=True)
+    assert any("exponential" in line and "log-plus-one" in line for line in rows), report
