@@ -8,6 +8,12 @@
 2. In-loop cost per element of the elementwise functions the RHS uses, on 768-element arrays (a
    batch of 256 x 3 legs): shows which are vectorised by XLA:CPU and which are scalar libm calls.
 
+3. The reverse mode of the same right-hand side: ``jax.vjp`` (its forward evaluation and the
+   pullback of a cotangent) in the same loop, as a multiple of the forward evaluation alone. The
+   gradient of a rollout runs the forward once, recomputes each tick's substeps and pulls back
+   through them, so its cost relative to the forward rollout is about 1 + this ratio
+   (docs/performance.md).
+
 ``--bound`` replaces sin, cos, tanh and softplus by a cheap odd polynomial inside the RHS before
 timing it (wrong physics; a lower bound on what faster transcendentals could give).
 """
@@ -37,7 +43,7 @@ def _median_time(fn, *args, repeats=5):
     return statistics.median(times)
 
 
-def rhs_per_sample_ns(batch: int, steps: int) -> float:
+def rhs_per_sample_ns(batch: int, steps: int, reverse: bool = False) -> float:
     p = ups.default_params()
     s0 = state_components(initial_state(jnp.zeros(3), p))
     states = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + jnp.shape(x)), s0)
@@ -50,8 +56,12 @@ def rhs_per_sample_ns(batch: int, steps: int) -> float:
             return plant_rhs_components(s, u, p.replace(bulk_modulus=m))
 
         def body(_, s):
-            rates = jax.vmap(one)(s, moduli, valve)
-            return jax.tree.map(lambda a, r: a + 1e-7 * r, s, rates)
+            if not reverse:
+                rates = jax.vmap(one)(s, moduli, valve)
+                return jax.tree.map(lambda a, r: a + 1e-7 * r, s, rates)
+            rates, pullback = jax.vjp(lambda st: jax.vmap(one)(st, moduli, valve), s)
+            (cotangent,) = pullback(jax.tree.map(lambda r: 1e-3 * r, rates))
+            return jax.tree.map(lambda a, r, c: a + 1e-7 * r + 1e-12 * c, s, rates, cotangent)
 
         return jax.lax.fori_loop(0, steps, body, states)
 
@@ -93,6 +103,11 @@ def main(argv=None):
     print(f"vmapped plant RHS, B = {a.batch}{' (--bound: polynomial transcendentals)' if a.bound else ''}: "
           f"{ns:.0f} ns per sample and evaluation")
     if not a.bound:
+        for b in (1, a.batch):
+            steps = a.steps if b == a.batch else 10 * a.steps
+            fwd, rev = rhs_per_sample_ns(b, steps), rhs_per_sample_ns(b, steps, reverse=True)
+            print(f"reverse mode (jax.vjp: forward + pullback), B = {b}: {rev:.0f} ns per sample "
+                  f"= {rev / fwd:.2f}x the forward evaluation ({fwd:.0f} ns)")
         print("in-loop cost per element (768-element float64 arrays):")
         for name, t in elementwise_ns().items():
             print(f"  {name:9s} {t:6.2f} ns")
