@@ -156,7 +156,7 @@ def _fmt(stats, key="mean"):
     return "--" if v is None else f"{v:.3e}"
 
 
-def print_summary(result, stream=sys.stdout) -> None:
+def print_summary(result, stream=None) -> None:
     s = result.summary()
     t = result.timing
     w = result.config["metric_window_start_s"]
