@@ -243,12 +243,61 @@ def test_robust_comparison_counts_diverged_samples_and_excludes_them():
 
     levels = jnp.array([1e-3, 2e-3, 3e-3, 4e-3, 50e-3])
     bad = jnp.array([False, False, False, False, True])
-    stats = robust_comparison(FakeProblem(), {"g": 1.0}, (levels, bad))["g"]
+    stats = robust_comparison(FakeProblem(), {"g": 1.0}, (levels, bad), refine_substeps=0)["g"]
     assert stats["n_diverged"] == 1 and stats["diverged"] == [4] and stats["n"] == 5
     np.testing.assert_allclose(stats["mean"], 2.5e-3, rtol=1e-9)     # the diverged 5e-2 excluded
     np.testing.assert_allclose(stats["worst"], 4e-3, rtol=1e-9)
     np.testing.assert_allclose(stats["p95"], np.percentile([1e-3, 2e-3, 3e-3, 4e-3], 95), rtol=1e-9)
     assert stats["per_sample"][4] == math.inf
+
+
+def test_robust_comparison_reruns_unresolved_samples_finer():
+    # a stand-in problem: plant sample (level, low) has z_c = level at the problem's step and a
+    # chamber minimum of `low` Pa; at a finer step (with_config) z_c = level / 2 and no cavitation.
+    # Samples below -10 kPa (and the diverged one) are rerun finer and reported with those values.
+    from tuning.report import format_robust_table, robust_comparison
+    from ups3s_jax.rollout import RolloutConfig
+
+    class FakeProblem:
+        def __init__(self, config=RolloutConfig()):
+            self.config = config
+
+        def with_config(self, config):
+            return FakeProblem(config)
+
+        def rollout_gains(self, gains, plant, key):
+            level, low, bad = plant
+            fine = self.config.substeps > 2
+            level = level / 2 if fine else level
+            low = jnp.where(fine, 1e5, low)
+            bad = bad & (not fine)
+            n = 2000
+            t = jnp.arange(n) * 1e-3
+            z3 = jnp.zeros((n, 3))
+            q_ref = jnp.tile(jnp.array([0.0, 0.0, math.pi / 6]), (n, 1))
+            q = q_ref.at[:, 0].add(gains * level)
+            pressure = jnp.full((n, 3), 2e6).at[5, 1].set(low)
+            return Trajectory(t, q, z3, q_ref, z3, z3, z3, z3, z3, pressure, pressure + 1e5, z3,
+                              z3, z3, bad, jnp.where(bad, 0.5, jnp.inf))
+
+    levels = jnp.array([1e-3, 2e-3, 3e-3, 4e-3])
+    lows = jnp.array([1e5, -2e4, 1e5, -9e3])          # sample 1 below -10 kPa, sample 3 above it
+    bad = jnp.array([False, False, True, False])       # sample 2 diverged at the coarse step
+    plants = (levels, lows, bad)
+    stats = robust_comparison(FakeProblem(), {"g": 1.0}, plants)["g"]
+    assert stats["refined"] == [1, 2] and stats["n_refined"] == 2 and stats["refine_substeps"] == 8
+    assert stats["n_diverged"] == 0                    # the diverged sample resolves at 8 substeps
+    np.testing.assert_allclose(stats["per_sample"], [1e-3, 1e-3, 1.5e-3, 4e-3], rtol=1e-9)
+    np.testing.assert_allclose(stats["worst"], 4e-3, rtol=1e-9)
+    assert "| 2 |" in format_robust_table({"g": stats}) and "-10 kPa" in format_robust_table(
+        {"g": stats})
+    # off: the coarse values stand, the diverged sample is counted
+    raw = robust_comparison(FakeProblem(), {"g": 1.0}, plants, refine_substeps=0)["g"]
+    assert raw["n_refined"] == 0 and raw["n_diverged"] == 1 and raw["per_sample"][2] == math.inf
+    np.testing.assert_allclose(raw["per_sample"][:2], [1e-3, 2e-3], rtol=1e-9)
+    # a problem already at 8 substeps is not rerun
+    fine = robust_comparison(FakeProblem(RolloutConfig(substeps=8)), {"g": 1.0}, plants)["g"]
+    assert fine["n_refined"] == 0
 
 
 def test_robust_tuner_keeps_the_final_point_not_the_luckiest_batch():

@@ -92,7 +92,9 @@ def nominal_vs_robust(controller: str = "compound", horizon: float = 2.0, steps:
     ev = make_problem(controller, horizon=eval_horizon or horizon, space=space, sensors=sensors)
     plants = validation_plants(validation, ev.nominal)
     candidates = {"hand-set": ev.controller.default_gains(), **tuned}
-    stats = robust_comparison(ev, candidates, plants)
+    # the raw default-step figures (no rerun of unresolved samples): the check below shows what
+    # the step does to them
+    stats = robust_comparison(ev, candidates, plants, refine_substeps=0)
     table = format_robust_table(stats)
     (out / f"nominal_vs_robust_{controller}.md").write_text(table + "\n")
     (out / f"nominal_vs_robust_{controller}.json").write_text(json.dumps(stats, indent=2))

@@ -116,6 +116,10 @@ class TuningProblem:
     def gains(self, theta):
         return self.space.to_gains(theta)
 
+    def with_config(self, config: RolloutConfig) -> "TuningProblem":
+        """The same problem with another RolloutConfig (e.g. a finer step for a check)."""
+        return dataclasses.replace(self, config=config)
+
     def rollout(self, theta, p: Params, key):
         """One closed loop with the gains of theta on the plant p (a Trajectory)."""
         state0 = initial_state(self.reference.q[0], p, self.config.plant)

@@ -148,36 +148,66 @@ def write_gains(path, controller_name: str, gains, extra: dict | None = None) ->
 
 
 def robust_comparison(problem, gains_by_label: dict, plants, key=None,
-                      t_start: float = 1.0) -> dict:
+                      t_start: float = 1.0, refine_substeps: int | None = 8,
+                      unresolved_pressure: float | None = None) -> dict:
     """Compare gains on a fixed batch of plants (the held-out set).
 
     For each {label: gains}, the problem's rollout (its horizon, sensors, controller built from
     nominal parameters) on every plant sample; per sample the mean and the peak z_c from
     ``t_start`` (pass a horizon > t_start). Returns {label: {"mean", "p95", "worst" of the
     per-sample mean z_c, "worst_peak" of the peaks, "n_diverged", "diverged" (indices),
-    "per_sample"}}. As in the sweeps, a diverged sample is a failure: it is counted and listed,
-    and excluded from the statistics, which are over the samples that did not diverge (NaN if
-    none); its per-sample value is +inf."""
+    "n_refined", "refined" (indices), "refine_substeps", "per_sample"}}. As in the sweeps, a
+    diverged sample is a failure: it is counted and listed, and excluded from the statistics,
+    which are over the samples that did not diverge (NaN if none); its per-sample value is +inf.
+
+    Refinement, as in the sweeps (``run_sweep``): the samples the rollout's step may not resolve
+    (diverged, or a chamber below ``unresolved_pressure``, default
+    ``ups3s_jax.rollout.UNRESOLVED_PRESSURE_PA``) are run again with ``refine_substeps`` RK4
+    substeps per tick (same plants and noise keys), and those results are reported instead; a
+    sample still diverged then counts as diverged. Without it a soft-oil sample's cavitating
+    chamber can make the held-out figures of one set of gains an integration artefact
+    (docs/tuning.md). ``refine_substeps`` None or 0, or not above the problem's substeps: off.
+    ``problem`` needs ``rollout_gains(gains, plant, key)``, and for refinement ``config`` and
+    ``with_config(config)``.
+    """
     from ups3s_jax.metrics import comprehensive_error
+    from ups3s_jax.rollout import UNRESOLVED_PRESSURE_PA
 
     key = jax.random.PRNGKey(0) if key is None else key
+    threshold = UNRESOLVED_PRESSURE_PA if unresolved_pressure is None else unresolved_pressure
     b = jax.tree.leaves(plants)[0].shape[0]
     keys = jax.random.split(key, b)
 
-    def one(gains, p, k):
-        traj = problem.rollout_gains(gains, p, k)
-        z = comprehensive_error(traj)
-        mask = traj.t >= t_start
-        n = jnp.maximum(jnp.sum(mask), 1)
-        bad = traj.diverged | ~jnp.all(jnp.isfinite(traj.q))
-        mean = jnp.where(bad, jnp.inf, jnp.sum(jnp.where(mask, z, 0.0)) / n)
-        peak = jnp.where(bad, jnp.inf, jnp.max(jnp.where(mask, z, -jnp.inf)))
-        return mean, peak, bad
+    def evaluator(prob):
+        def one(gains, p, k):
+            traj = prob.rollout_gains(gains, p, k)
+            z = comprehensive_error(traj)
+            mask = traj.t >= t_start
+            n = jnp.maximum(jnp.sum(mask), 1)
+            bad = traj.diverged | ~jnp.all(jnp.isfinite(traj.q))
+            mean = jnp.where(bad, jnp.inf, jnp.sum(jnp.where(mask, z, 0.0)) / n)
+            peak = jnp.where(bad, jnp.inf, jnp.max(jnp.where(mask, z, -jnp.inf)))
+            low = jnp.minimum(jnp.min(traj.pressure_a), jnp.min(traj.pressure_b))
+            return mean, peak, bad, low
 
-    batched = jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
+        return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
+
+    def run(fn, gains, idx=None):
+        p, k = (plants, keys) if idx is None else (jax.tree.map(lambda a: a[idx], plants),
+                                                    keys[idx])
+        return [np.array(x) for x in jax.device_get(fn(gains, p, k))]
+
+    batched = evaluator(problem)
+    fine = None
+    if refine_substeps and refine_substeps > problem.config.substeps:
+        fine = evaluator(problem.with_config(problem.config._replace(substeps=refine_substeps)))
     out = {}
     for label, gains in gains_by_label.items():
-        mean, peak, bad = (np.asarray(x) for x in jax.device_get(batched(gains, plants, keys)))
+        mean, peak, bad, low = run(batched, gains)
+        suspect = bad | (np.nan_to_num(low, nan=-np.inf) < threshold)
+        refined = np.flatnonzero(suspect) if fine is not None else np.zeros(0, int)
+        if refined.size:
+            mean[refined], peak[refined], bad[refined], _ = run(fine, gains, refined)
         nd = int(np.sum(bad))
         ok_mean, ok_peak = mean[~bad], peak[~bad]
         some = ok_mean.size > 0
@@ -186,16 +216,24 @@ def robust_comparison(problem, gains_by_label: dict, plants, key=None,
                       "worst": float(np.max(ok_mean)) if some else math.nan,
                       "worst_peak": float(np.max(ok_peak)) if some else math.nan,
                       "n_diverged": nd, "n": int(b), "diverged": np.flatnonzero(bad).tolist(),
-                      "per_sample": mean.tolist()}
+                      "n_refined": int(refined.size), "refined": refined.tolist(),
+                      "refine_substeps": int(refine_substeps) if fine is not None else 0,
+                      "unresolved_pressure_pa": float(threshold), "per_sample": mean.tolist()}
     return out
 
 
 def format_robust_table(stats: dict, t_start: float = 1.0) -> str:
+    refine = max((s.get("refine_substeps", 0) for s in stats.values()), default=0)
+    low = min((s.get("unresolved_pressure_pa", 0.0) for s in stats.values()), default=0.0)
+    note = (f"; samples the rollout's step may not resolve (diverged, or a chamber below "
+            f"{low / 1e3:g} kPa) rerun with {refine} RK4 substeps per tick" if refine else "")
     lines = [f"Held-out plant samples: per-sample mean z_c from t = {t_start:g} s (rad); "
-             "statistics over the samples that did not diverge, diverged ones counted\n",
-             "| gains | mean | 95th percentile | worst | worst peak z_c | diverged |",
-             "|---|---:|---:|---:|---:|---:|"]
+             f"statistics over the samples that did not diverge, diverged ones counted{note}\n",
+             "| gains | mean | 95th percentile | worst | worst peak z_c | diverged |"
+             + (" rerun finer |" if refine else ""),
+             "|---|---:|---:|---:|---:|---:|" + ("---:|" if refine else "")]
     for label, s in stats.items():
         lines.append(f"| {label} | {s['mean']:.3e} | {s['p95']:.3e} | {s['worst']:.3e} | "
-                     f"{s['worst_peak']:.3e} | {s['n_diverged']}/{s['n']} |")
+                     f"{s['worst_peak']:.3e} | {s['n_diverged']}/{s['n']} |"
+                     + (f" {s.get('n_refined', 0)} |" if refine else ""))
     return "\n".join(lines)

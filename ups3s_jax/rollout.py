@@ -29,7 +29,14 @@ from .plant import (PlantConfig, PlantState, actuator_displacement_components,
 from .references import Reference, leg_reference
 
 __all__ = ["RolloutConfig", "Trajectory", "reference_samples", "run_closed_loop", "divergence",
-           "sensor_noise"]
+           "sensor_noise", "UNRESOLVED_PRESSURE_PA"]
+
+# Min chamber pressure (Pa, absolute) below which a rollout is reported as possibly under-resolved
+# by the fixed step: in benchmarks/results/step_convergence.md every sample that differed from 8
+# substeps at the default step had gone below it, and none did at 8 substeps. A prompt to rerun
+# finer, not a verdict: a chamber pulled for 0.2 s with its valve closed reaches -11 kPa exactly
+# (tests/test_hydraulics.py). The sweeps and the tuner's held-out evaluation rerun such samples.
+UNRESOLVED_PRESSURE_PA = -1e4
 
 
 class RolloutConfig(NamedTuple):

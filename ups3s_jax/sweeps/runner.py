@@ -60,7 +60,8 @@ from ..control import Controller, gains_from_dict, gains_to_dict, get_controller
 from ..params import Params, default_params, validate_params
 from ..plant import initial_state
 from ..references import Reference, check_reference, paper_motion
-from ..rollout import RolloutConfig, reference_samples, run_closed_loop
+from ..rollout import (UNRESOLVED_PRESSURE_PA, RolloutConfig, reference_samples,  # noqa: F401
+                       run_closed_loop)
 from ..sensors import SensorConfig
 from ..simulation import control_times
 from .metrics import BOOL_METRICS, METRICS, sample_metrics
@@ -316,12 +317,6 @@ def _stats(x: np.ndarray) -> dict:
             "p95": float(q[2]), "max": float(x.max())}
 
 
-# min chamber pressure (Pa, absolute) below which a sample is reported as possibly under-resolved
-# by the rollout's fixed step: in benchmarks/results/step_convergence.md every sample that differed
-# from 8 substeps at the default step had gone below it, and none did at 8 substeps. A prompt to
-# check, not a verdict: a chamber pulled for 0.2 s with its valve closed reaches -11 kPa exactly
-# (tests/test_hydraulics.py)
-UNRESOLVED_PRESSURE_PA = -1e4
 
 
 def summarize(result: SweepResult, list_limit: int = 1000) -> dict:
