@@ -296,6 +296,34 @@ class Bench:
 # subprocess workers
 
 
+def _proc_status_mib(field: str) -> float | None:
+    """VmRSS / VmHWM of this process from /proc/self/status (MiB), None where there is none."""
+    try:
+        for line in pathlib.Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return float(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return None
+
+
+def _reset_peak_rss() -> bool:
+    """Reset this process's peak RSS (VmHWM) to its current RSS (Linux: clear_refs 5). Needed
+    because a subprocess inherits the parent's ru_maxrss through fork + exec: the worker's
+    getrusage peak started at the benchmark driver's ~1.2 GB, which the second and third
+    sessions misread as the JAX runtime's."""
+    try:
+        pathlib.Path("/proc/self/clear_refs").write_text("5")
+        return True
+    except OSError:
+        return False
+
+
+def _peak_rss_mib() -> float:
+    hwm = _proc_status_mib("VmHWM")
+    return hwm if hwm is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def worker_gradient(args):
     """Forward loss vs value_and_grad through the rollout; memory; peak RSS (this process)."""
     b = Bench(args.quick, controller=args.controller)
@@ -309,19 +337,30 @@ def worker_gradient(args):
         traj = rollout(p, ctrl, g, ref, key, sensors, config)
         return jnp.mean(ups.smooth_comprehensive_error(traj) ** 2)
 
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    resettable = _reset_peak_rss()
+    rss0 = _peak_rss_mib()
     fwd = jax.jit(loss).lower(gains).compile()
+    rss_before_fwd_run = _proc_status_mib("VmRSS")
+    rss_fwd_compile = _peak_rss_mib()
+    _reset_peak_rss()
     jax.block_until_ready(fwd(gains))
     t_fwd = _timed(lambda: jax.block_until_ready(fwd(gains)), args.repeats)
-    rss_fwd = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rss_fwd_run_peak = _proc_status_mib("VmHWM") if resettable else None
+    rss_fwd = max(_peak_rss_mib(), rss_fwd_compile)
     t0 = time.perf_counter()
     grad = jax.jit(jax.value_and_grad(loss)).lower(gains).compile()
     tc = time.perf_counter() - t0
-    mem = grad.memory_analysis()
+    mem = grad.memory_analysis()  # before the reset below: it allocates ~100 MiB itself
+    rss_compiled = _peak_rss_mib()
+    # the gradient's own run: peak RSS while it runs, above the RSS the process holds before
+    # (the runtime, the compiled programs and what the compiler left allocated)
+    rss_before_run = _proc_status_mib("VmRSS")
+    _reset_peak_rss()
     value, g = grad(gains)
     jax.block_until_ready(g)
     t_grad = _timed(lambda: jax.block_until_ready(grad(gains)), args.repeats)
-    rss_grad = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rss_run_peak = _proc_status_mib("VmHWM") if resettable else None
+    rss_grad = max(_peak_rss_mib(), rss_compiled)
     fmem = fwd.memory_analysis()
     leaves = jax.tree.leaves(g)
     return {"duration_s": args.duration, "controller": b.controller_name,
@@ -335,6 +374,14 @@ def worker_gradient(args):
                                    + mem.output_size_in_bytes) / 2**20,
             "xla_forward_temp_mib": fmem.temp_size_in_bytes / 2**20,
             "rss_start_mib": rss0, "rss_peak_after_forward_mib": rss_fwd,
+            "rss_forward_run_growth_mib": (None if rss_fwd_run_peak is None
+                                           or rss_before_fwd_run is None
+                                           else rss_fwd_run_peak - rss_before_fwd_run),
+            "rss_peak_after_grad_compile_mib": rss_compiled,
+            "rss_before_grad_run_mib": rss_before_run,
+            "rss_peak_during_grad_run_mib": rss_run_peak,
+            "rss_grad_run_growth_mib": (None if rss_run_peak is None or rss_before_run is None
+                                        else rss_run_peak - rss_before_run),
             "rss_peak_after_grad_mib": rss_grad}
 
 
@@ -472,10 +519,16 @@ def markdown(res) -> str:
                      f"{_fmt(g['grad_median_s'])} = {g['grad_over_forward']:.2f} x forward "
                      f"({_fmt(g['forward_median_s'])}) | <= 4 x | "
                      f"{ratio(g['grad_median_s'] * 10.0 / g['duration_s'])} |")
+        run_growth = g.get("rss_grad_run_growth_mib")
+        during = ("" if run_growth is None else
+                  f"; running it raises the process RSS by {run_growth:.0f} MiB (peak "
+                  f"{g['rss_peak_during_grad_run_mib']:.0f} MiB while it runs)")
         lines.append(f"| gradient memory, {g['duration_s']:g} s | XLA temp "
-                     f"{g['xla_grad_temp_mib']:.1f} MiB, total {g['xla_grad_total_mib']:.1f} MiB; "
-                     f"process peak RSS {g['rss_peak_after_grad_mib']:.0f} MiB (after the forward "
-                     f"alone {g['rss_peak_after_forward_mib']:.0f} MiB) | <= 300 MB | |")
+                     f"{g['xla_grad_temp_mib']:.1f} MiB, total {g['xla_grad_total_mib']:.1f} MiB"
+                     f"{during}; process peak RSS {g['rss_peak_after_grad_mib']:.0f} MiB with "
+                     f"the gradient's compile ({g.get('rss_start_mib', 0):.0f} MiB at start, "
+                     f"{g['rss_peak_after_forward_mib']:.0f} MiB after the forward) | "
+                     "<= 300 MB | |")
     if "float32" in res:
         f = res["float32"]
         lines.append(f"| float32 vs float64, {f['duration_s']:g} s, ideal sensors | "
