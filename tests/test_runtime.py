@@ -39,3 +39,32 @@ def test_fresh_process_gets_the_loop_option_and_one_device_per_core():
     n_devices, n_cpu, _ = out[1].split(maxsplit=2)
     assert int(n_devices) == (int(n_cpu) if int(n_cpu) > 1 else 1)
     assert jax.devices()                       # this process is untouched
+
+
+def test_compilation_cache_folder_choices():
+    home = os.path.expanduser("~")
+    assert runtime.compilation_cache_dir({}) == os.path.join(home, ".cache", "ups3s", "xla")
+    assert runtime.compilation_cache_dir({"XDG_CACHE_HOME": "/c"}) == "/c/ups3s/xla"
+    assert runtime.compilation_cache_dir({"UPS3S_COMPILATION_CACHE": "/tmp/x/"}) == "/tmp/x"
+    for off in ("0", "off", "No", "false"):
+        assert runtime.compilation_cache_dir({"UPS3S_COMPILATION_CACHE": off}) is None
+    # a cache the user set up for JAX itself is left alone
+    assert runtime.compilation_cache_dir({"JAX_COMPILATION_CACHE_DIR": "/j"}) is None
+    assert runtime.enable_compilation_cache({"UPS3S_COMPILATION_CACHE": "0"}).startswith("off")
+    assert runtime.enable_compilation_cache({"JAX_COMPILATION_CACHE_DIR": "/j"}) == "JAX's own (/j)"
+    assert not jax.config.jax_compilation_cache_dir      # none of this touched this process
+
+
+def test_command_stores_its_compiled_rollout_and_says_so(tmp_path):
+    # a fresh `ups3s simulate` writes the rollout's compiled program to the cache folder, and
+    # `ups3s info` reports the cache; the reuse itself is JAX's (timed in docs/performance.md)
+    cache = tmp_path / "cache"
+    env = {**os.environ, "UPS3S_COMPILATION_CACHE": str(cache)}
+    subprocess.run([sys.executable, "-m", "ups3s_jax.cli", "simulate", "--controller", "pid",
+                    "--duration", "1", "--out", str(tmp_path / "out")], env=env,
+                   capture_output=True, text=True, timeout=600, check=True)
+    entries = [p.name for p in cache.iterdir()]
+    assert any(name.startswith("jit_compiled_rollout") for name in entries), entries
+    info = subprocess.run([sys.executable, "-m", "ups3s_jax.cli", "info"], env=env,
+                          capture_output=True, text=True, timeout=300, check=True).stdout
+    assert f"compilation cache            on ({cache})" in info

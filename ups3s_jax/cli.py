@@ -47,6 +47,9 @@ def cmd_info(args) -> int:
     print("runtime")
     print(f"  jax {jax.__version__}, devices {[str(d) for d in jax.devices()]}")
     print(f"  XLA loop setting             {ups.xla_status()}")
+    from ups3s_jax.runtime import compilation_cache_status
+
+    print(f"  compilation cache            {compilation_cache_status()}")
     return 0
 
 
@@ -272,6 +275,11 @@ COMMANDS["tune"] = cmd_tune
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    # JAX's persistent compilation cache, so that a second run loads its compiled programs
+    # (ups3s_jax/runtime.py; UPS3S_COMPILATION_CACHE=0 turns it off)
+    from ups3s_jax.runtime import enable_compilation_cache
+
+    enable_compilation_cache()
     return COMMANDS[args.command](args)
 
 

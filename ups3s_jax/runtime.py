@@ -25,7 +25,8 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["SMALL_WHILE_LOOP_OPTION", "configure_xla", "xla_status", "use_all_cpu_cores"]
+__all__ = ["SMALL_WHILE_LOOP_OPTION", "configure_xla", "xla_status", "use_all_cpu_cores",
+           "compilation_cache_dir", "enable_compilation_cache", "compilation_cache_status"]
 
 SMALL_WHILE_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold=1000000000"
 _FLAG = f"--xla_backend_extra_options={SMALL_WHILE_LOOP_OPTION}"
@@ -91,3 +92,66 @@ def use_all_cpu_cores(environ=None) -> str:
         return "one core"
     env["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
     return f"{n} host devices"
+
+
+# ---------------------------------------------------------------------------------------------
+# persistent compilation cache (the command line only)
+
+_cache_status = "off (not enabled: the library does not write caches on import)"
+
+
+def compilation_cache_dir(environ=None):
+    """Where ``ups3s`` commands keep JAX's persistent compilation cache, or None for none.
+
+    ``UPS3S_COMPILATION_CACHE``: "0" / "off" / "no" for none, otherwise a folder; unset:
+    ``$XDG_CACHE_HOME/ups3s/xla`` (``~/.cache/ups3s/xla``). A cache the user configured for JAX
+    (``JAX_COMPILATION_CACHE_DIR``) is left to JAX: None."""
+    env = os.environ if environ is None else environ
+    choice = env.get("UPS3S_COMPILATION_CACHE", "").strip()
+    if choice.lower() in ("0", "off", "no", "false"):
+        return None
+    if env.get("JAX_COMPILATION_CACHE_DIR"):
+        return None
+    if choice:
+        return os.path.abspath(os.path.expanduser(choice))
+    base = env.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "ups3s", "xla")
+
+
+def enable_compilation_cache(environ=None) -> str:
+    """Turn on JAX's persistent compilation cache in :func:`compilation_cache_dir` (called by
+    the ``ups3s`` command before it compiles anything; programs that take >= 1 s to compile are
+    stored, keyed by JAX, XLA flags, backend and program, so a stale entry cannot be used).
+
+    Why: a command's compiles are most of its start-up - the 10 s rollout 8 s, the reverse-mode
+    tuning gradient ~70 s - and a second run of the same command loads them instead (measured in
+    docs/performance.md). An entry is 1-2 MB; JAX does not cap the folder by default (a cap needs
+    the ``filelock`` package), and deleting it at any time is safe. Returns what happened (also
+    :func:`compilation_cache_status`)."""
+    global _cache_status
+    import jax
+
+    env = os.environ if environ is None else environ
+    path = compilation_cache_dir(env)
+    if path is None:
+        if env.get("JAX_COMPILATION_CACHE_DIR"):
+            status = f"JAX's own ({env['JAX_COMPILATION_CACHE_DIR']})"
+        else:
+            status = "off (UPS3S_COMPILATION_CACHE)"
+    elif jax.config.jax_compilation_cache_dir:
+        status = f"already set ({jax.config.jax_compilation_cache_dir})"
+    else:
+        try:
+            os.makedirs(path, exist_ok=True)
+        except OSError as e:
+            status = f"off (cannot create {path}: {e.strerror})"
+        else:
+            jax.config.update("jax_compilation_cache_dir", path)
+            status = f"on ({path})"
+    _cache_status = status
+    return status
+
+
+def compilation_cache_status() -> str:
+    """What :func:`enable_compilation_cache` did in this process."""
+    return _cache_status
