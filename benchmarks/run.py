@@ -18,8 +18,10 @@ runs. Sections (default: all):
             one host device per core (``shard_map``, as ``ups3s sweep`` runs a batch).
   horizon   single rollout at 1, 10, 60 s.
   gradient  gradient of a tuning loss (mean smooth z_c^2, w.r.t. the controller gains) through
-            the rollout: time as a multiple of the forward loss, XLA memory analysis, process
-            peak RSS (in a fresh subprocess, so that RSS is the gradient's alone).
+            the rollout: time as a multiple of the forward loss, XLA memory analysis, and the
+            process RSS from /proc (fresh subprocess; peak reset at its start, since a child
+            inherits its parent's ru_maxrss): at start, after the forward, after the
+            gradient's compile, and the growth while the compiled gradient runs.
   float32   the same rollout in float32 (fresh subprocess, jax_enable_x64 off, ideal sensors):
             speed and max attitude deviation from float64.
 
