@@ -120,7 +120,7 @@ def rhs_section(batch: int, top: int) -> tuple[str, dict]:
     trans = sum(v[0] for k, v in kernels.items()
                 if k in fusions and any(fusions[k]["ops"].get(t) for t in TRANSCENDENTAL))
     per_sample = total / iterations / batch * 1e3
-    lines = [f"## 1. Batched plant right-hand side (B = {batch}, {iterations} evaluations, "
+    lines = [f"## Batched plant right-hand side (B = {batch}, {iterations} evaluations, "
              f"thunk runtime)", "",
              f"{len(kernels)} kernels per evaluation, {per_sample:.0f} ns per sample and "
              f"evaluation in them; the kernels that call a transcendental function (exp, log1p, "
