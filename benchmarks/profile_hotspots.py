@@ -26,6 +26,10 @@ from __future__ import annotations
 import os
 
 os.environ["UPS3S_XLA_DEFAULTS"] = "0"  # one profiler event per fusion (see the docstring)
+# ... and drop the option if a parent process (e.g. one that imported ups3s_jax) put it there
+os.environ["XLA_FLAGS"] = " ".join(
+    f for f in os.environ.get("XLA_FLAGS", "").split()
+    if "xla_cpu_small_while_loop_byte_threshold" not in f)
 
 import argparse  # noqa: E402
 import collections  # noqa: E402
@@ -117,6 +121,9 @@ def rhs_section(batch: int, top: int) -> tuple[str, dict]:
     kernels = {k: v for k, v in events.items()
                if v[1] >= iterations and not k.startswith(("$", "Thunk"))}
     total = sum(v[0] for v in kernels.values())
+    if not kernels or total <= 0:
+        raise SystemExit("profile_hotspots: the trace has no per-fusion events (is the whole loop "
+                         f"compiled as one function? XLA_FLAGS={os.environ.get('XLA_FLAGS')!r})")
     trans = sum(v[0] for k, v in kernels.items()
                 if k in fusions and any(fusions[k]["ops"].get(t) for t in TRANSCENDENTAL))
     per_sample = total / iterations / batch * 1e3

@@ -2,6 +2,7 @@
 the script runs end to end for one section and writes a consistent JSON and report."""
 
 import json
+import os
 import pathlib
 import subprocess
 import sys
@@ -34,7 +35,11 @@ def test_profile_script_attributes_the_rhs_kernels(tmp_path):
     out = tmp_path / "profile.md"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "profile_hotspots.py"), "--batch", "8",
            "--top", "40", "--out", str(out)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    # as after `import ups3s_jax` in the parent: the script must drop the whole-loop option that
+    # the child inherits, or the trace has no per-fusion events
+    from ups3s_jax.runtime import SMALL_WHILE_LOOP_OPTION
+    env = {**os.environ, "XLA_FLAGS": f"--xla_backend_extra_options={SMALL_WHILE_LOOP_OPTION}"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT, env=env)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     summary = json.loads(proc.stdout[proc.stdout.index("\n{") + 1:])["rhs"]
     # the right-hand side is ~750 elementwise operations in dozens of fusions (docs/performance.md)
