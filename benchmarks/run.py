@@ -277,6 +277,7 @@ class Bench:
     def section_horizon(self, durations, repeats):
         out = {"controller": self.controller_name, "rows": []}
         for d in durations:
+            self.jax.clear_caches()  # a real compile per horizon (the 10 s one ran before)
             compiled, run, t = self.compile_rollout(d)
             run()
             times = _timed(run, repeats)
