@@ -23,7 +23,9 @@ runs. Sections (default: all):
             inherits its parent's ru_maxrss): at start, after the forward, after the
             gradient's compile, and the growth while the compiled gradient runs.
   float32   the same rollout in float32 (fresh subprocess, jax_enable_x64 off, ideal sensors):
-            speed and max attitude deviation from float64.
+            speed and max attitude deviation from float64; and a vmapped batch of 256 (64 with
+            --quick) 2 s rollouts on one host device in both dtypes: speed and final attitude
+            deviation (ideal sensors: the two dtypes draw different noise from one key).
 
 ``--quick`` (CI smoke test, ~2-3 min): shorter horizons (said in the output), fewer repeats,
 batches of 64 and 256 only, no substep/horizon sweeps. Results go to
@@ -224,11 +226,11 @@ class Bench:
             out["per_substep_us"] = b
         return out
 
-    def batch_fn(self, duration, name=None, devices=None):
+    def batch_fn(self, duration, name=None, devices=None, sensors=None):
         """jit of the vmapped batch; with ``devices`` (more than one) the batch axis is sharded
         over them by ``shard_map`` (each device runs its share as one vmapped rollout loop)."""
         jax, jnp, ups = self.jax, self.jnp, self.ups
-        ctrl, gains, sensors, config, _ = self.rollout_fn(name)
+        ctrl, gains, sensors, config, _ = self.rollout_fn(name, sensors)
         ref = self.reference(duration, self.p.stroke.dtype)
         base = self.p
         rollout = self.compiled_rollout
@@ -395,8 +397,27 @@ def worker_float32(args):
     ups = b.ups
     traj, times = b.trajectory(args.duration, None, ups.SensorConfig.ideal())
     np.save(args.save, np.asarray(traj.q))
-    return {"duration_s": args.duration, "dtype": str(traj.q.dtype), "median_s": _median(times),
-            "runs_s": times, "diverged": bool(traj.diverged)}
+    out = {"duration_s": args.duration, "dtype": str(traj.q.dtype), "median_s": _median(times),
+           "runs_s": times, "diverged": bool(traj.diverged)}
+    if args.batch:
+        # a vmapped batch on one host device (bulk moduli 2e8..1.4e9 Pa) as in the batch section,
+        # where SIMD width matters; ideal sensors, since the noise draws differ between dtypes
+        jax, jnp = b.jax, b.jnp
+        duration = 2.0 if not args.quick else 1.0
+        batch = b.batch_fn(duration, devices=jax.local_devices()[:1],
+                           sensors=ups.SensorConfig.ideal())
+        moduli = jnp.linspace(2e8, 1.4e9, args.batch, dtype=b.p.bulk_modulus.dtype)
+        keys = jax.random.split(jax.random.PRNGKey(1), args.batch)
+        compiled = batch.lower(moduli, keys).compile()
+        run = lambda: jax.block_until_ready(compiled(moduli, keys))  # noqa: E731
+        run()
+        batch_times = _timed(run, args.repeats)
+        _, q_end, div = run()
+        np.save(args.save.replace(".npy", "_batch.npy"), np.asarray(q_end))
+        out["batch"] = {"size": args.batch, "duration_s": duration,
+                        "per_rollout_s": _median(batch_times) / args.batch,
+                        "runs_s": batch_times, "diverged": int(np.sum(np.asarray(div)))}
+    return out
 
 
 def _run_worker(kind, args, extra):
@@ -539,6 +560,16 @@ def markdown(res) -> str:
                      f"({f['float64_median_s'] / f['float32_median_s']:.2f}x); max attitude "
                      f"deviation {f['max_attitude_deviation_rad']:.2e} rad | within 1e-4 rad, "
                      "faster | |")
+        fb = f.get("batch")
+        if fb:
+            dev = fb["final_attitude_deviation_rad"]
+            lines.append(f"| float32 vs float64, vmapped batch of {fb['size']} on one core "
+                         f"({fb['duration_s']:g} s rollouts, ideal sensors, E' 2e8..1.4e9 Pa) | "
+                         f"{_fmt(fb['float32_per_rollout_s'])} vs "
+                         f"{_fmt(fb['float64_per_rollout_s'])} per rollout "
+                         f"({fb['float64_per_rollout_s'] / fb['float32_per_rollout_s']:.2f}x); "
+                         f"final attitude deviation median {dev['median']:.1e}, max "
+                         f"{dev['max']:.1e} rad | faster | |")
     lines.append("")
     if "substeps" in res:
         s = res["substeps"]
@@ -592,6 +623,7 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--save", default=None)
     ap.add_argument("--x64", type=int, default=1)
+    ap.add_argument("--batch", type=int, default=0, help="(float32 worker) also time a batch")
     ap.add_argument("--controller", default=None, help="override the controller (default "
                     "compound, pid if compound is not importable)")
     args = ap.parse_args(argv)
@@ -657,19 +689,31 @@ def main(argv=None):
         import numpy as np
         tmp = pathlib.Path(args.out)
         tmp.mkdir(parents=True, exist_ok=True)
+        size = "64" if quick else "256"
         f32 = _run_worker("float32", {"duration": horizon, "repeats": 3, "quick": quick},
-                          ["--x64", "0", "--save", str(tmp / "_q32.npy")])
+                          ["--x64", "0", "--save", str(tmp / "_q32.npy"), "--batch", size])
         f64 = _run_worker("float32", {"duration": horizon, "repeats": 3, "quick": quick},
-                          ["--x64", "1", "--save", str(tmp / "_q64.npy")])
+                          ["--x64", "1", "--save", str(tmp / "_q64.npy"), "--batch", size])
         q32, q64 = np.load(tmp / "_q32.npy"), np.load(tmp / "_q64.npy")
-        for f in ("_q32.npy", "_q64.npy"):
+        b32, b64 = np.load(tmp / "_q32_batch.npy"), np.load(tmp / "_q64_batch.npy")
+        for f in ("_q32.npy", "_q64.npy", "_q32_batch.npy", "_q64_batch.npy"):
             (tmp / f).unlink()
+        batch_dev = np.max(np.abs(b32.astype(np.float64) - b64), axis=-1)
         res["float32"] = {"duration_s": horizon, "float32_median_s": f32["median_s"],
                           "float64_median_s": f64["median_s"], "float32_runs_s": f32["runs_s"],
                           "float64_runs_s": f64["runs_s"], "dtypes": [f32["dtype"], f64["dtype"]],
                           "max_attitude_deviation_rad": float(np.max(np.abs(
                               q32.astype(np.float64) - q64))),
-                          "diverged": [f32["diverged"], f64["diverged"]]}
+                          "diverged": [f32["diverged"], f64["diverged"]],
+                          "batch": {"size": f32["batch"]["size"],
+                                    "duration_s": f32["batch"]["duration_s"],
+                                    "float32_per_rollout_s": f32["batch"]["per_rollout_s"],
+                                    "float64_per_rollout_s": f64["batch"]["per_rollout_s"],
+                                    "diverged": [f32["batch"]["diverged"],
+                                                 f64["batch"]["diverged"]],
+                                    "final_attitude_deviation_rad": {
+                                        "median": float(np.median(batch_dev)),
+                                        "max": float(np.max(batch_dev))}}}
     res["machine"]["load_average_end"] = os.getloadavg()
     res["wall_s"] = time.perf_counter() - t_start
     out = pathlib.Path(args.out)
