@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import pathlib
 import re
-import sys
 
 __all__ = ["add_arguments", "run_command", "parse_grid_arg", "parse_dist_arg"]
 

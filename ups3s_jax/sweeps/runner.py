@@ -60,7 +60,7 @@ from ..control import Controller, gains_from_dict, gains_to_dict, get_controller
 from ..params import Params, default_params, validate_params
 from ..plant import initial_state
 from ..references import Reference, check_reference, paper_motion
-from ..rollout import (UNRESOLVED_PRESSURE_PA, RolloutConfig, reference_samples,  # noqa: F401
+from ..rollout import (UNRESOLVED_PRESSURE_PA, RolloutConfig, reference_samples,
                        run_closed_loop)
 from ..sensors import SensorConfig
 from ..simulation import control_times
