@@ -17,7 +17,7 @@ __version__ = "0.1.0"
 from .plant import PlantConfig, PlantState, initial_state, plant_rhs
 from .references import (Reference, paper_motion, sine_motion, chirp_motion, smoothed_step,
                          sea_state_motion, leg_reference, check_reference)
-from .sensors import SensorConfig
+from .sensors import SensorConfig, validate_sensors
 from .rollout import RolloutConfig, Trajectory, reference_samples, run_closed_loop
 from .simulation import simulate, control_times
 from .metrics import (comprehensive_error, command_speed, attitude_error, error_summary,

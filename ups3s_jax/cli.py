@@ -25,12 +25,11 @@ def cmd_info(args) -> int:
 
     import ups3s_jax as ups
 
+    from ups3s_jax.catalog import parameter_table
+
     p = ups.validate_params(ups.default_params())
     print("ups3s", ups.__version__, "- parameters (SI units; see docs/model.md)")
-    for f in dataclasses.fields(p):
-        value = np.asarray(getattr(p, f.name))
-        text = np.array2string(value, precision=6, separator=", ") if value.ndim else f"{value:.6g}"
-        print(f"  {f.name:<28s} {text}")
+    print(parameter_table(p, ups.SensorConfig()))
     a1, a2 = ups.piston_areas(p)
     q_home = ups.home_attitude(p)
     forces = ups.inverse_dynamics(q_home, jnp.zeros(3), jnp.zeros(3), p)
@@ -53,21 +52,15 @@ def cmd_info(args) -> int:
     return 0
 
 
-def _parse_overrides(pairs, p):
-    """--set name=value (repeatable) -> Params with those leaves replaced (validated later)."""
-    import jax.numpy as jnp
+def _parse_overrides(pairs, p, sensors=None):
+    """--set NAME=VALUE (repeatable; NAME[i]=VALUE, NAME=V1,V2,V3, sensors.NAME=VALUE) ->
+    (Params, SensorConfig), validated (ups3s_jax.catalog.apply_assignments)."""
+    from ups3s_jax.catalog import apply_assignments
 
-    changes = {}
-    for pair in pairs or []:
-        name, sep, value = pair.partition("=")
-        if not sep or name not in p.__dataclass_fields__:
-            raise SystemExit(f"ups3s: --set {pair!r}: expected NAME=VALUE with NAME one of the "
-                             f"parameters listed by 'ups3s info'")
-        try:
-            changes[name] = jnp.asarray(float(value), dtype=getattr(p, name).dtype)
-        except ValueError:
-            raise SystemExit(f"ups3s: --set {pair!r}: VALUE must be a number") from None
-    return p.replace(**changes)
+    try:
+        return apply_assignments(pairs, p, sensors, plausibility="ignore")  # simulate warns
+    except ValueError as err:
+        raise SystemExit(f"ups3s: {err}") from None
 
 
 def load_gains(path, controller):
@@ -111,7 +104,8 @@ def cmd_simulate(args) -> int:
     from ups3s_jax.control import get_controller
     from ups3s_jax.plotting import plot_trajectory, save_trajectory
 
-    p = _parse_overrides(args.set, ups.default_params())
+    sensors = ups.SensorConfig.ideal() if args.ideal_sensors else ups.SensorConfig()
+    p, sensors = _parse_overrides(args.set, ups.default_params(), sensors)
     controller = get_controller(args.controller)
     gains = load_gains(args.gains, controller) if args.gains else None
     config = ups.RolloutConfig(plant=ups.PlantConfig(model=args.model,
@@ -121,7 +115,6 @@ def cmd_simulate(args) -> int:
             raise SystemExit(f"ups3s simulate: --substeps = {args.substeps} is not allowed: "
                              "must be an integer >= 1")
         config = config._replace(substeps=args.substeps)
-    sensors = ups.SensorConfig.ideal() if args.ideal_sensors else ups.SensorConfig()
     try:
         traj = ups.simulate(p, controller, gains=gains, duration=args.duration, sensors=sensors,
                             config=config)
@@ -256,7 +249,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--substeps", type=int, default=None,
                      help="RK4 steps per 1 ms control period (default: RolloutConfig's)")
     sim.add_argument("--set", action="append", metavar="NAME=VALUE",
-                     help="override a plant parameter (repeatable), e.g. bulk_modulus=2e8")
+                     help="override a plant or sensor parameter (repeatable), e.g. "
+                          "bulk_modulus=2e8, platform_com[2]=0.15, external_torque=0,0,20, "
+                          "sensors.displacement_noise_std=0")
     sim.add_argument("--out", default="out/simulate", help="output folder")
     pap = sub.add_parser("paper", help="reproduce the paper's experiment (Figs. 10-14, z_c table)")
     pap.add_argument("--duration", type=float, default=20.0, help="s per controller (default 20)")
@@ -273,7 +268,15 @@ COMMANDS["sweep"] = cmd_sweep
 COMMANDS["tune"] = cmd_tune
 
 
+def _format_warning(message, category, filename, lineno, line=None):
+    """Warnings of the model's checks (an implausible parameter, ...) as one plain line."""
+    return f"ups3s: warning: {message}\n"
+
+
 def main(argv=None) -> int:
+    import warnings
+
+    warnings.formatwarning = _format_warning
     args = build_parser().parse_args(argv)
     # JAX's persistent compilation cache, so that a second run loads its compiled programs
     # (ups3s_jax/runtime.py; UPS3S_COMPILATION_CACHE=0 turns it off)

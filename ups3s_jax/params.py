@@ -1,8 +1,8 @@
-"""Physical parameters of the 3UPS/S platform (SPEC sections 1-4) as one JAX pytree.
+"""Physical parameters of the 3UPS/S platform (docs/model.md, sections 1-4) as one JAX pytree.
 
 Every number is a leaf of :class:`Params`, so ``jax.vmap`` / ``jax.grad`` / sharding work on any of
-them (bulk modulus, payload mass, friction, ...). Units are SI throughout; each field's docstring
-line gives its unit. Quantities derived from the leaves (piston areas, home leg length, minimum leg
+them (bulk modulus, payload mass, friction, ...). Units are SI throughout; each field declares its
+unit, shape, allowed and plausible range (``ups3s_jax.fields``). Quantities derived from the leaves (piston areas, home leg length, minimum leg
 length, ...) are functions of the leaves, never stored, so a sweep of a leaf carries through.
 """
 
@@ -15,6 +15,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from .fields import NON_NEGATIVE, POSITIVE, Range, check_fields, field_infos, format_value, leaf
 
 __all__ = [
     "Params",
@@ -29,94 +31,125 @@ __all__ = [
 
 @dataclasses.dataclass(frozen=True)
 class Params:
-    """All constants of the plant. Leaves are scalars unless a shape is given.
+    """All constants of the plant, one leaf per field (scalars unless a shape is given).
 
-    Geometry (SPEC 1)
-      upper_radius            R1, m, radius of the upper (spherical) joints in {A}
-      lower_radius            R2, m, radius of the lower (universal) joints in {N}
-      joint_height            h, m, height of the central spherical joint P above O
-      joint_angles            eta, (3,) rad, angular positions of the three legs
-      home_yaw                rad, yaw of the home pose q_home = (0, 0, home_yaw)
-      gravity                 g, m/s^2, magnitude; gravity acts along -n3
+    Each field is declared with its :class:`~ups3s_jax.fields.FieldInfo` (unit, shape, allowed
+    and plausible range, group, one-line description, the paper's symbol and the default's
+    source): ``fields.field_infos(Params)`` reads them, ``ups3s info`` prints them
+    (``catalog.parameter_table``), and :func:`validate_params`, the sweep targets, the
+    sensitivity groups and ``--set`` are derived from them. Groups: geometry (docs/model.md
+    section 2), mass and load (section 3), hydraulics, friction, end stops and the
+    regularisation scales of the smooth model (section 4).
 
-    Mass properties (SPEC 2)
-      platform_mass           kg, platform with payload
-      platform_com            (3,) m, centre of mass from P, components in {A}
-      platform_inertia        (3,) kg m^2, principal moments about the centre of mass in {A}
-      barrel_mass             kg, lower leg part L_d (each)
-      barrel_com_offset       m, barrel centre of mass at B_i + offset * s_i
-      barrel_inertia_transverse / barrel_inertia_axial   kg m^2, about its centre of mass
-      rod_mass                kg, upper leg part L_u (each)
-      rod_com_offset          m, rod centre of mass at A_i - offset * s_i
-      rod_inertia_transverse / rod_inertia_axial         kg m^2, about its centre of mass
-      external_force          (3,) N, constant force on the platform centre of mass, in {N}
-      external_torque         (3,) N m, constant torque on the platform, in {N}
-
-    Hydraulics (SPEC 3)
-      bore_diameter / rod_diameter   m; A1 = pi D^2/4 (cap side A), A2 = pi (D^2 - d^2)/4
-      stroke                  S, m; x1 = l - L_min, L_min = l_home - S/2
-      supply_pressure / tank_pressure   Pa absolute
-      oil_density             kg/m^3 (kept for reference: K_Q already contains sqrt(2/rho))
-      bulk_modulus            E', Pa, effective bulk modulus of oil, both chambers
-      dead_volume_a / dead_volume_b     m^3, chamber volumes at the stroke end that empties them
-      valve_flow_gain         K_Q, m^3/(s sqrt(Pa)), each land passes K_Q |x_v| sqrt(dp)
-      spool_natural_frequency Hz, second-order spool dynamics
-      spool_damping           -, damping ratio of the spool
-      laminar_pressure        p_cr, Pa, transition pressure of the regularised orifice law
-      spool_lap               -, spool opening scale of the smooth positive part of x_v (valve
-                              centre leakage: each land is open by spool_lap/2 at x_v = 0)
-      internal_leakage        m^3/(s Pa), laminar cross-piston leakage A -> B (0: none)
-      viscous_friction        C_v, N s/m
-      coulomb_friction        F_c, N
-      coulomb_velocity        m/s, velocity scale of the tanh-smoothed Coulomb friction
-      end_stop_stiffness      N/m, stiffness outside [0, S]
-      end_stop_damping        N s/m, damping while in contact
-      end_stop_smoothing      m, length scale of the smooth contact onset
-      cavitation_pressure     Pa, scale below which the effective bulk modulus falls to zero
-                              (E(P) = E' tanh(w softplus(P/w) / cavitation_pressure), w = it/100)
+    Notes beyond the one-line descriptions:
+      - x1 = l - L_min with L_min = l_home - S/2 (home is mid-stroke).
+      - ``oil_density`` is kept for reference: K_Q already contains sqrt(2/rho) (the paper's
+        erratum, docs/model.md section 4).
+      - ``dead_volume_a`` / ``_b`` are the chamber volumes at the stroke end that empties them.
+      - ``spool_lap``: each land is open by spool_lap/2 at x_v = 0 (valve centre leakage).
+      - ``cavitation_pressure``: E(P) = E' tanh(w softplus(P/w) / cavitation_pressure),
+        w = cavitation_pressure / 100.
     """
 
-    upper_radius: Any
-    lower_radius: Any
-    joint_height: Any
-    joint_angles: Any
-    home_yaw: Any
-    gravity: Any
-    platform_mass: Any
-    platform_com: Any
-    platform_inertia: Any
-    barrel_mass: Any
-    barrel_com_offset: Any
-    barrel_inertia_transverse: Any
-    barrel_inertia_axial: Any
-    rod_mass: Any
-    rod_com_offset: Any
-    rod_inertia_transverse: Any
-    rod_inertia_axial: Any
-    external_force: Any
-    external_torque: Any
-    bore_diameter: Any
-    rod_diameter: Any
-    stroke: Any
-    supply_pressure: Any
-    tank_pressure: Any
-    oil_density: Any
-    bulk_modulus: Any
-    dead_volume_a: Any
-    dead_volume_b: Any
-    valve_flow_gain: Any
-    spool_natural_frequency: Any
-    spool_damping: Any
-    laminar_pressure: Any
-    spool_lap: Any
-    internal_leakage: Any
-    viscous_friction: Any
-    coulomb_friction: Any
-    coulomb_velocity: Any
-    end_stop_stiffness: Any
-    end_stop_damping: Any
-    end_stop_smoothing: Any
-    cavitation_pressure: Any
+    upper_radius: Any = leaf("m", "geometry", "radius R1 of the upper (spherical) joints in {A}",
+        allowed=POSITIVE, plausible=(0.05, 5.0), symbol="R1", source="paper Sec. 5")
+    lower_radius: Any = leaf("m", "geometry", "radius R2 of the lower (universal) joints in {N}",
+        allowed=POSITIVE, plausible=(0.05, 5.0), symbol="R2", source="paper Sec. 5")
+    joint_height: Any = leaf("m", "geometry", "height h of the central spherical joint P above O",
+        allowed=POSITIVE, plausible=(0.1, 10.0), symbol="h", source="paper Sec. 5")
+    joint_angles: Any = leaf("rad", "geometry", "angular positions eta of the three legs",
+        shape=(3,), plausible=(-2 * math.pi, 2 * math.pi), symbol="eta", source="paper Sec. 2")
+    home_yaw: Any = leaf("rad", "geometry", "yaw of the home pose q_home = (0, 0, home_yaw)",
+        plausible=(-math.pi, math.pi), source="paper Sec. 5 (initial rotation pi/6)")
+    gravity: Any = leaf("m/s^2", "mass", "magnitude g of gravity, acting along -n3",
+        allowed=POSITIVE, plausible=(0.1, 30.0), symbol="g", source="standard gravity")
+    platform_mass: Any = leaf("kg", "mass", "mass of the platform with its payload",
+        allowed=POSITIVE, plausible=(1.0, 1e5), source="chosen (docs/model.md, section 1)")
+    platform_com: Any = leaf("m", "mass", "platform centre of mass from P, components in {A}",
+        shape=(3,), allowed=Range(-1.0, 1.0), plausible=(-0.5, 0.5), source="chosen")
+    platform_inertia: Any = leaf("kg m^2", "mass",
+        "principal moments of the platform about its centre of mass in {A}", shape=(3,),
+        allowed=POSITIVE, plausible=(0.001, 1e5), source="chosen")
+    barrel_mass: Any = leaf("kg", "mass", "mass of each leg's lower part L_d (barrel)",
+        allowed=POSITIVE, plausible=(0.01, 1000.0), source="chosen")
+    barrel_com_offset: Any = leaf("m", "mass", "barrel centre of mass at B_i + offset s_i",
+        allowed=NON_NEGATIVE, plausible=(0.0, 3.0), source="chosen")
+    barrel_inertia_transverse: Any = leaf("kg m^2", "mass",
+        "barrel moment of inertia about a transverse axis through its centre of mass",
+        allowed=POSITIVE, plausible=(1e-6, 1000.0), source="chosen")
+    barrel_inertia_axial: Any = leaf("kg m^2", "mass", "barrel moment of inertia about its axis",
+        allowed=POSITIVE, plausible=(1e-7, 100.0), source="chosen")
+    rod_mass: Any = leaf("kg", "mass", "mass of each leg's upper part L_u (rod)", allowed=POSITIVE,
+        plausible=(0.01, 1000.0), source="chosen")
+    rod_com_offset: Any = leaf("m", "mass", "rod centre of mass at A_i - offset s_i",
+        allowed=NON_NEGATIVE, plausible=(0.0, 3.0), source="chosen")
+    rod_inertia_transverse: Any = leaf("kg m^2", "mass",
+        "rod moment of inertia about a transverse axis through its centre of mass",
+        allowed=POSITIVE, plausible=(1e-6, 1000.0), source="chosen")
+    rod_inertia_axial: Any = leaf("kg m^2", "mass", "rod moment of inertia about its axis",
+        allowed=POSITIVE, plausible=(1e-8, 100.0), source="chosen")
+    external_force: Any = leaf("N", "load", "constant force on the platform centre of mass, in {N}",
+        shape=(3,), plausible=(-1e5, 1e5), source="none by default (load uncertainty)")
+    external_torque: Any = leaf("N m", "load", "constant torque on the platform, in {N}",
+        shape=(3,), plausible=(-1e4, 1e4), source="none by default (load uncertainty)")
+    bore_diameter: Any = leaf("m", "hydraulics", "cylinder bore D; cap-side area A1 = pi D^2/4",
+        allowed=POSITIVE, plausible=(0.005, 0.5), symbol="D", source="chosen (40 mm)")
+    rod_diameter: Any = leaf("m", "hydraulics", "piston rod d; annulus area A2 = pi (D^2 - d^2)/4",
+        allowed=POSITIVE, plausible=(0.002, 0.5), symbol="d", source="chosen (25 mm)")
+    stroke: Any = leaf("m", "geometry", "actuator stroke S; x1 = l - L_min, L_min = l_home - S/2",
+        allowed=POSITIVE, plausible=(0.01, 5.0), symbol="S", source="chosen")
+    supply_pressure: Any = leaf("Pa", "hydraulics", "supply pressure Ps (absolute)",
+        allowed=POSITIVE, plausible=(1e6, 5e7), symbol="Ps", source="chosen (10.1 MPa)")
+    tank_pressure: Any = leaf("Pa", "hydraulics", "tank (return) pressure P0 (absolute)",
+        allowed=POSITIVE, plausible=(1e4, 2e6), symbol="P0", source="chosen (0.1 MPa)")
+    oil_density: Any = leaf("kg/m^3", "hydraulics",
+        "oil density rho (kept for reference: K_Q holds sqrt(2/rho))", allowed=POSITIVE,
+        plausible=(600.0, 1200.0), symbol="rho", source="mineral oil")
+    bulk_modulus: Any = leaf("Pa", "hydraulics",
+        "effective bulk modulus E' of the oil, both chambers", allowed=POSITIVE,
+        plausible=(1e7, 3e9), symbol="E'",
+        source="chosen (7e8 nominal, 2e8 .. 1.4e9 studied)")
+    dead_volume_a: Any = leaf("m^3", "hydraulics",
+        "chamber A volume at the stroke end that empties it", allowed=POSITIVE,
+        plausible=(1e-8, 0.01), symbol="V_A0", source="chosen")
+    dead_volume_b: Any = leaf("m^3", "hydraulics",
+        "chamber B volume at the stroke end that empties it", allowed=POSITIVE,
+        plausible=(1e-8, 0.01), symbol="V_B0", source="chosen")
+    valve_flow_gain: Any = leaf("m^3/(s sqrt(Pa))", "hydraulics",
+        "flow gain K_Q: each land passes K_Q |x_v| sqrt(dp)", allowed=POSITIVE,
+        plausible=(1e-10, 1e-4), symbol="K_Q", source="20 L/min at 3.5 MPa per land")
+    spool_natural_frequency: Any = leaf("Hz", "hydraulics",
+        "natural frequency of the second-order spool dynamics", allowed=POSITIVE,
+        plausible=(1.0, 1000.0), source="chosen (60 Hz)")
+    spool_damping: Any = leaf("-", "hydraulics", "damping ratio of the spool dynamics",
+        allowed=Range(0.0, 10.0, low_open=True), plausible=(0.05, 5.0), source="chosen (0.7)")
+    laminar_pressure: Any = leaf("Pa", "regularisation",
+        "transition pressure p_cr of the regularised orifice law", allowed=POSITIVE,
+        plausible=(100.0, 2e6), symbol="p_cr", source="chosen (docs/model.md, section 4)")
+    spool_lap: Any = leaf("-", "regularisation",
+        "opening scale of the smooth positive part of x_v (centre leakage)", allowed=POSITIVE,
+        plausible=(1e-6, 0.1), source="chosen (docs/model.md, section 4)")
+    internal_leakage: Any = leaf("m^3/(s Pa)", "hydraulics",
+        "laminar cross-piston leakage coefficient A -> B (0: none)", allowed=NON_NEGATIVE,
+        plausible=(0.0, 1e-9), symbol="C_L", source="none (paper Eq. 13)")
+    viscous_friction: Any = leaf("N s/m", "friction",
+        "viscous friction coefficient C_v of each actuator", allowed=NON_NEGATIVE,
+        plausible=(0.0, 1e6), symbol="C_v", source="chosen")
+    coulomb_friction: Any = leaf("N", "friction", "Coulomb friction force F_c of each actuator",
+        allowed=NON_NEGATIVE, plausible=(0.0, 1e5), symbol="F_c", source="chosen")
+    coulomb_velocity: Any = leaf("m/s", "regularisation",
+        "velocity scale of the tanh-smoothed Coulomb friction", allowed=POSITIVE,
+        plausible=(1e-6, 0.1), source="chosen")
+    end_stop_stiffness: Any = leaf("N/m", "end stops", "stiffness of the end stops outside [0, S]",
+        allowed=POSITIVE, plausible=(1e4, 1e10), source="chosen")
+    end_stop_damping: Any = leaf("N s/m", "end stops", "damping of the end stops while in contact",
+        allowed=NON_NEGATIVE, plausible=(0.0, 1e8), source="chosen")
+    end_stop_smoothing: Any = leaf("m", "regularisation",
+        "length scale of the smooth end-stop contact onset", allowed=POSITIVE,
+        plausible=(1e-7, 0.01), source="chosen")
+    cavitation_pressure: Any = leaf("Pa", "regularisation",
+        "pressure scale below which the effective bulk modulus falls to zero", allowed=POSITIVE,
+        plausible=(1000.0, 1e6), symbol="p_cav", source="chosen (docs/model.md, section 4)")
 
     def replace(self, **changes) -> "Params":
         """A copy with some leaves replaced (unknown names raise ``TypeError``)."""
@@ -126,15 +159,6 @@ class Params:
 jax.tree_util.register_dataclass(
     Params, data_fields=[f.name for f in dataclasses.fields(Params)], meta_fields=[]
 )
-
-# Field -> shape of the leaf (scalars are ()).
-_VECTOR_FIELDS = {
-    "joint_angles": (3,),
-    "platform_com": (3,),
-    "platform_inertia": (3,),
-    "external_force": (3,),
-    "external_torque": (3,),
-}
 
 _DEFAULTS: dict[str, Any] = dict(
     upper_radius=0.38,
@@ -183,7 +207,7 @@ _DEFAULTS: dict[str, Any] = dict(
 
 
 def default_params(dtype=None) -> Params:
-    """The SPEC defaults (sections 1-4) as a :class:`Params` pytree.
+    """The default parameters (docs/model.md, section 1) as a :class:`Params` pytree.
 
     Args:
       dtype: floating dtype of every leaf; default float64 when ``jax_enable_x64`` is on,
@@ -226,57 +250,46 @@ def upper_joints_platform(p: Params):
 # ---------------------------------------------------------------------------------------------
 # Validation
 
-_POSITIVE = [
-    "upper_radius", "lower_radius", "joint_height", "gravity", "platform_mass",
-    "platform_inertia", "barrel_mass", "barrel_inertia_transverse", "barrel_inertia_axial",
-    "rod_mass", "rod_inertia_transverse", "rod_inertia_axial", "bore_diameter", "rod_diameter",
-    "stroke", "supply_pressure", "tank_pressure", "oil_density", "bulk_modulus",
-    "dead_volume_a", "dead_volume_b", "valve_flow_gain", "spool_natural_frequency",
-    "spool_damping", "laminar_pressure", "spool_lap", "coulomb_velocity",
-    "end_stop_stiffness", "end_stop_smoothing", "cavitation_pressure",
-]
-_NON_NEGATIVE = [
-    "barrel_com_offset", "rod_com_offset", "internal_leakage", "viscous_friction",
-    "coulomb_friction", "end_stop_damping",
-]
-
-
 def _fail(field: str, value, allowed: str):
-    raise ValueError(f"Params.{field} = {np.array2string(np.asarray(value), precision=6)} "
-                     f"is not allowed: must be {allowed}")
+    unit = field_infos(Params)[field].unit
+    raise ValueError(f"Params.{field} = {format_value(value, unit)} is not allowed: must be "
+                     f"{allowed}")
 
 
-def validate_params(p: Params) -> Params:
-    """Reject physically impossible parameters with a ``ValueError`` naming field, value, range.
+def validate_params(p: Params, plausibility: str = "warn") -> Params:
+    """Reject impossible parameters with a ``ValueError`` naming field, value, unit and range.
 
-    Works on concrete (non-traced) values; batched leaves (a sweep) are checked element-wise.
-    Returns ``p`` unchanged so it can be chained: ``p = validate_params(p)``.
+    Per field (from its :class:`~ups3s_jax.fields.FieldInfo`): a real number (not a string,
+    None, bool or complex value), the declared trailing shape, finite, inside the allowed range;
+    then the rules that couple fields (rod narrower than the bore, supply above tank pressure,
+    inertia triangle inequalities, a stroke shorter than twice the home leg, centre-of-mass
+    offsets shorter than the leg). Last, a value outside its field's plausible range gives an
+    :class:`~ups3s_jax.fields.ImplausibleValueWarning` (``plausibility="error"``: a
+    ``ValueError``; ``"ignore"``: nothing).
+
+    Works on concrete values; batched leaves (a sweep, any leading shape) are checked
+    element-wise; traced leaves (under jit / grad / vmap) are skipped. Returns ``p`` unchanged so
+    it can be chained: ``p = validate_params(p)``.
     """
     if not isinstance(p, Params):
         raise TypeError(f"expected ups3s_jax.Params, got {type(p).__name__}")
-    v = {f.name: np.asarray(getattr(p, f.name)) for f in dataclasses.fields(Params)}
-    for name, arr in v.items():
-        want = _VECTOR_FIELDS.get(name, ())
-        if arr.shape[arr.ndim - len(want):] != want:
-            _fail(name, arr, f"an array whose trailing shape is {want}")
-        if not np.all(np.isfinite(arr)):
-            _fail(name, arr, "finite")
-    for name in _POSITIVE:
-        if np.any(v[name] <= 0):
-            _fail(name, v[name], "> 0")
-    for name in _NON_NEGATIVE:
-        if np.any(v[name] < 0):
-            _fail(name, v[name], ">= 0")
+    infos = field_infos(Params)
+    v = check_fields("Params", p, infos, plausibility="ignore")
+    if len(v) == len(infos):
+        _check_coupled(v)
+    if plausibility != "ignore":
+        check_fields("Params", p, infos, plausibility=plausibility)
+    return p
+
+
+def _check_coupled(v: dict) -> None:
+    """The rules between fields (concrete float64 arrays, any leading batch shape)."""
     if np.any(v["rod_diameter"] >= v["bore_diameter"]):
         _fail("rod_diameter", v["rod_diameter"],
-              f"< bore_diameter = {np.asarray(v['bore_diameter'])} m (rod wider than bore)")
+              f"< bore_diameter = {format_value(v['bore_diameter'], 'm')} (rod wider than bore)")
     if np.any(v["supply_pressure"] <= v["tank_pressure"]):
         _fail("supply_pressure", v["supply_pressure"],
-              f"> tank_pressure = {np.asarray(v['tank_pressure'])} Pa")
-    if np.any(v["spool_damping"] > 10):
-        _fail("spool_damping", v["spool_damping"], "in (0, 10]")
-    if np.any(np.abs(v["platform_com"]) > 1.0):
-        _fail("platform_com", v["platform_com"], "within 1 m of the central joint per axis")
+              f"> tank_pressure = {format_value(v['tank_pressure'], 'Pa')}")
     inertia = v["platform_inertia"]
     i1, i2, i3 = inertia[..., 0], inertia[..., 1], inertia[..., 2]
     if np.any(i1 + i2 < i3) or np.any(i2 + i3 < i1) or np.any(i3 + i1 < i2):
@@ -286,16 +299,21 @@ def validate_params(p: Params) -> Params:
         ax, tr = v[f"{part}_inertia_axial"], v[f"{part}_inertia_transverse"]
         if np.any(ax > 2 * tr):
             _fail(f"{part}_inertia_axial", ax,
-                  f"<= 2 * {part}_inertia_transverse = {2 * tr} kg m^2 (triangle inequality)")
-    # the leg must be longer than its stroke allows it to shrink: L_min = l_home - S/2 > 0
-    b = np.stack([v["lower_radius"] * np.cos(v["joint_angles"]),
-                  v["lower_radius"] * np.sin(v["joint_angles"])], -1)
-    a = np.stack([v["upper_radius"] * np.cos(v["joint_angles"] + v["home_yaw"][..., None]),
-                  v["upper_radius"] * np.sin(v["joint_angles"] + v["home_yaw"][..., None])], -1)
+                  f"<= 2 * {part}_inertia_transverse = {format_value(2 * tr, 'kg m^2')} "
+                  "(triangle inequality)")
+    # the leg must be longer than its stroke allows it to shrink: L_min = l_home - S/2 > 0.
+    # Scalars get a trailing leg axis, so batched scalars broadcast against the (..., 3) angles.
+    eta = v["joint_angles"]
+    b = np.stack([v["lower_radius"][..., None] * np.cos(eta),
+                  v["lower_radius"][..., None] * np.sin(eta)], -1)
+    eta_a = eta + v["home_yaw"][..., None]
+    a = np.stack([v["upper_radius"][..., None] * np.cos(eta_a),
+                  v["upper_radius"][..., None] * np.sin(eta_a)], -1)
     l_home = np.sqrt(np.sum((a - b) ** 2, -1) + v["joint_height"][..., None] ** 2)
-    if np.any(v["stroke"] / 2 >= np.min(l_home, -1)):
-        _fail("stroke", v["stroke"], f"< 2 * home leg length = {2 * np.min(l_home)} m")
+    l_min = np.min(l_home, -1)
+    if np.any(v["stroke"] / 2 >= l_min):
+        _fail("stroke", v["stroke"], f"< 2 * home leg length = {format_value(2 * np.min(l_min), 'm')}")
     for part, cap in (("barrel_com_offset", "barrel"), ("rod_com_offset", "rod")):
-        if np.any(v[part] >= np.min(l_home, -1)):
-            _fail(part, v[part], f"< home leg length = {np.min(l_home)} m (on the {cap})")
-    return p
+        if np.any(v[part] >= l_min):
+            _fail(part, v[part], f"< home leg length = {format_value(np.min(l_min), 'm')} "
+                                 f"(on the {cap})")

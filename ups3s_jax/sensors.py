@@ -30,8 +30,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .fields import NON_NEGATIVE, FieldInfo, Range, check_fields, field_infos
+
 __all__ = [
     "SensorConfig",
+    "validate_sensors",
     "quantize",
     "measure_displacement",
     "measure_attitude",
@@ -63,6 +66,28 @@ class SensorConfig(NamedTuple):
     inclinometer_resolution: float = 0.0
     velocity_filter_cutoff_hz: float = 50.0
 
+    # unit, group, one-line description, allowed and plausible range of each field (the table
+    # that ``fields.field_infos(SensorConfig)`` reads; see ``ups3s_jax.fields``)
+    FIELD_INFO = {
+        "displacement_resolution": FieldInfo(
+            "m", "sensors", "quantisation step of the displacement transducer (0: none)",
+            allowed=NON_NEGATIVE, plausible=(0.0, 1e-2), source="0.02 % of the 0.45 m stroke"),
+        "displacement_noise_std": FieldInfo(
+            "m", "sensors", "std of the additive Gaussian noise on the displacement x1",
+            allowed=NON_NEGATIVE, plausible=(0.0, 1e-2),
+            source="0.02 % of the stroke read as 3 sigma"),
+        "inclinometer_noise_std": FieldInfo(
+            "rad", "sensors", "std of the additive Gaussian noise on roll and pitch",
+            allowed=NON_NEGATIVE, plausible=(0.0, 0.05), source="1.67e-3 rad read as 3 sigma"),
+        "inclinometer_resolution": FieldInfo(
+            "rad", "sensors", "quantisation step of roll and pitch (0: none)",
+            allowed=NON_NEGATIVE, plausible=(0.0, 0.05), source="not stated: none"),
+        "velocity_filter_cutoff_hz": FieldInfo(
+            "Hz", "sensors", "cut-off of the filtered-derivative velocity estimate (inf: raw "
+            "backward difference)", allowed=Range(0.0, math.inf, low_open=True, allow_inf=True),
+            plausible=(1.0, 1e4), source="chosen (50 Hz, see above)"),
+    }
+
     @classmethod
     def ideal(cls, velocity_filter_cutoff_hz: float = 50.0) -> "SensorConfig":
         """No noise and no quantisation: measurements equal the true values exactly.
@@ -76,6 +101,17 @@ class SensorConfig(NamedTuple):
     def prototype(cls) -> "SensorConfig":
         """The defaults (SPEC 5 prototype accuracies), spelled out."""
         return cls()
+
+
+def validate_sensors(cfg: SensorConfig, plausibility: str = "warn") -> SensorConfig:
+    """Reject impossible sensor settings with a ``ValueError`` naming field, value and range
+    (a real number, finite or for the cut-off +inf, >= 0 / > 0); an implausible one warns
+    (``plausibility`` as in :func:`~ups3s_jax.params.validate_params`). Batched leaves are
+    checked element-wise, traced ones skipped. Returns ``cfg``."""
+    if not isinstance(cfg, SensorConfig):
+        raise TypeError(f"expected ups3s_jax.SensorConfig, got {type(cfg).__name__}")
+    check_fields("SensorConfig", cfg, field_infos(SensorConfig), plausibility)
+    return cfg
 
 
 def quantize(x, step):

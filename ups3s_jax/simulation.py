@@ -18,7 +18,7 @@ from .params import Params, validate_params
 from .plant import PlantConfig, initial_state
 from .references import Reference, check_reference, paper_motion
 from .rollout import RolloutConfig, Trajectory, reference_samples, run_closed_loop
-from .sensors import SensorConfig
+from .sensors import SensorConfig, validate_sensors
 
 __all__ = ["simulate", "control_times", "compiled_rollout"]
 
@@ -76,6 +76,6 @@ def simulate(p: Params, controller: str | Controller = "pid", gains=None, durati
     check_reference(reference, p)
     gains = controller.default_gains() if gains is None else gains
     key = jax.random.PRNGKey(0) if key is None else key
-    sensors = SensorConfig() if sensors is None else sensors
+    sensors = validate_sensors(SensorConfig() if sensors is None else sensors)
     return compiled_rollout(_strong(p), controller, _strong(gains), reference, key,
                             _strong(sensors), config, disturbance)

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..catalog import PARAM_FIELDS, groups
 from ..control import Controller, get_controller
 from ..metrics import smooth_comprehensive_error
 from ..params import Params, default_params, validate_params
@@ -31,32 +32,17 @@ from ..references import Reference, check_reference, paper_motion
 from ..rollout import RolloutConfig, reference_samples, run_closed_loop
 from ..sensors import SensorConfig
 from ..simulation import control_times
-from .spec import PARAM_FIELDS
 
 __all__ = ["SensitivityResult", "sensitivity", "smooth_loss", "finite_difference",
            "REGULARISATION_LEAVES", "GROUPS"]
 
-# leaves that set the smoothing of the model, not a physical property (docs/model.md)
-REGULARISATION_LEAVES = ("laminar_pressure", "spool_lap", "coulomb_velocity",
-                         "end_stop_smoothing", "cavitation_pressure")
-# groups for the table. "geometry" leaves act as calibration errors here: the controller and the
-# reference planning keep the nominal geometry, so a perturbed plant geometry shifts the measured
-# displacement against the planned one (e.g. L_min = l_home - S/2 moves with the stroke S).
-GROUPS = {
-    "geometry": ("upper_radius", "lower_radius", "joint_height", "joint_angles", "home_yaw",
-                 "stroke"),
-    "mass": ("gravity", "platform_mass", "platform_com", "platform_inertia", "barrel_mass",
-             "barrel_com_offset", "barrel_inertia_transverse", "barrel_inertia_axial",
-             "rod_mass", "rod_com_offset", "rod_inertia_transverse", "rod_inertia_axial"),
-    "load": ("external_force", "external_torque"),
-    "hydraulics": ("bore_diameter", "rod_diameter", "supply_pressure", "tank_pressure",
-                   "oil_density", "bulk_modulus", "dead_volume_a", "dead_volume_b",
-                   "valve_flow_gain", "spool_natural_frequency", "spool_damping",
-                   "internal_leakage"),
-    "friction": ("viscous_friction", "coulomb_friction"),
-    "end stops": ("end_stop_stiffness", "end_stop_damping"),
-    "regularisation": REGULARISATION_LEAVES,
-}
+# groups for the table, from the field descriptions (ups3s_jax.catalog). "geometry" leaves act as
+# calibration errors here: the controller and the reference planning keep the nominal geometry, so
+# a perturbed plant geometry shifts the measured displacement against the planned one (e.g. L_min =
+# l_home - S/2 moves with the stroke S). The "regularisation" leaves set the smoothing of the
+# model, not a physical property (docs/model.md, section 4).
+GROUPS = groups()
+REGULARISATION_LEAVES = GROUPS["regularisation"]
 GROUP_OF = {leaf: g for g, leaves in GROUPS.items() for leaf in leaves}
 
 

@@ -34,7 +34,7 @@ wrong shape for the leaf, relative on a leaf whose nominal value is 0, ...).
 from __future__ import annotations
 
 import dataclasses
-import re
+import warnings
 import zlib
 from typing import Mapping
 
@@ -42,8 +42,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..catalog import PARAM_FIELDS, SENSOR_FIELDS, Target, parse_target
+from ..fields import ImplausibleValueWarning
 from ..params import Params, validate_params
-from ..sensors import SensorConfig
+from ..sensors import SensorConfig, validate_sensors
 
 __all__ = [
     "Distribution", "GridAxis", "SweepSpec",
@@ -53,70 +55,7 @@ __all__ = [
     "PARAM_FIELDS", "SENSOR_FIELDS",
 ]
 
-PARAM_FIELDS = tuple(f.name for f in dataclasses.fields(Params))
-SENSOR_FIELDS = tuple(SensorConfig._fields)
-_VECTOR = {"joint_angles", "platform_com", "platform_inertia", "external_force",
-           "external_torque"}
-# leaves that validate_params cannot check as a batch (its home-leg-length check broadcasts a
-# batched scalar against the (3,) joint angles): samples varying these are checked one by one
-_GEOMETRY = {"upper_radius", "lower_radius", "joint_height", "joint_angles", "home_yaw",
-             "stroke", "barrel_com_offset", "rod_com_offset"}
-
-
-# ---------------------------------------------------------------------------------------------
-# targets
-
-
-@dataclasses.dataclass(frozen=True)
-class Target:
-    """A resolved target: ``group`` "params" or "sensors", ``field`` name, ``index`` (component
-    of a (3,) leaf, or None), ``shape`` of one value ((), or (3,) for a whole vector leaf)."""
-
-    group: str
-    field: str
-    index: int | None
-
-    @property
-    def name(self) -> str:
-        base = self.field if self.group == "params" else f"sensors.{self.field}"
-        return base if self.index is None else f"{base}[{self.index}]"
-
-    @property
-    def shape(self) -> tuple:
-        return (3,) if (self.field in _VECTOR and self.index is None) else ()
-
-
-_TARGET_RE = re.compile(r"^(?:(sensors)\.)?([A-Za-z_][A-Za-z0-9_]*)(?:\[(\d+)\])?$")
-
-
-def parse_target(name: str) -> Target:
-    """``"bulk_modulus"``, ``"platform_com[2]"``, ``"sensors.inclinometer_noise_std"`` -> Target.
-    Raises ``ValueError`` naming the target for anything that is not a Params / SensorConfig
-    leaf (or a component 0..2 of a (3,) leaf)."""
-    if not isinstance(name, str):
-        raise ValueError(f"sweep target {name!r} is not allowed: must be a field name (str)")
-    m = _TARGET_RE.match(name.strip())
-    if not m:
-        raise ValueError(f"sweep target {name!r} is not allowed: expected NAME, NAME[i] or "
-                         "sensors.NAME")
-    prefix, field, index = m.group(1), m.group(2), m.group(3)
-    if prefix is None and field in PARAM_FIELDS:
-        group = "params"
-    elif field in SENSOR_FIELDS:
-        group = "sensors"
-    else:
-        raise ValueError(f"sweep target {name!r} is not allowed: {field!r} is not a Params field "
-                         f"({', '.join(PARAM_FIELDS)}) nor a SensorConfig field "
-                         f"(sensors.{', sensors.'.join(SENSOR_FIELDS)})")
-    if index is not None:
-        index = int(index)
-        if field not in _VECTOR:
-            raise ValueError(f"sweep target {name!r} is not allowed: {field} is a scalar leaf, "
-                             "it has no components")
-        if index > 2:
-            raise ValueError(f"sweep target {name!r} is not allowed: component index must be "
-                             "0, 1 or 2")
-    return Target(group, field, index)
+# names, shapes and ranges of the leaves come from their field descriptions (ups3s_jax.catalog)
 
 
 def target_nominal(target: Target, nominal: Params, sensors: SensorConfig) -> np.ndarray:
@@ -597,56 +536,45 @@ def apply_values(values: Mapping, nominal: Params, sensors: SensorConfig, m: int
     return Params(**p_leaves), SensorConfig(**s_leaves)
 
 
-_SENSOR_RULES = {
-    "displacement_resolution": (">= 0", lambda a: a >= 0),
-    "displacement_noise_std": (">= 0", lambda a: a >= 0),
-    "inclinometer_noise_std": (">= 0", lambda a: a >= 0),
-    "inclinometer_resolution": (">= 0", lambda a: a >= 0),
-    "velocity_filter_cutoff_hz": ("> 0", lambda a: a > 0),
-}
-
-
 def validate_points(values: Mapping, nominal: Params, sensors: SensorConfig,
                     indices=None) -> None:
-    """``validate_params`` on the batch of samples (and the SensorConfig leaves: finite, std and
-    resolution >= 0, cut-off > 0). On failure the ``ValueError`` names the field, the first bad
-    sample's index and its value."""
+    """``validate_params`` / ``validate_sensors`` on the batch of samples (the field
+    descriptions' allowed ranges and the rules between fields). On failure the ``ValueError``
+    names the first bad sample's index, the field and its value. Samples outside a field's
+    plausible range give one :class:`~ups3s_jax.fields.ImplausibleValueWarning` per field,
+    counting them."""
     m = len(next(iter(values.values()))) if values else 0
     if m == 0:
         return
     idx = np.arange(m) if indices is None else np.asarray(indices)
-    # sensors
-    for name, v in values.items():
-        t = parse_target(name)
-        if t.group != "sensors":
-            continue
-        rule, ok = _SENSOR_RULES[t.field]
-        good = np.isfinite(v) & ok(np.where(np.isfinite(v), v, 0.0))
-        if not np.all(good):
-            i = int(np.argmin(good))
-            raise ValueError(f"sweep sample {int(idx[i])}: SensorConfig.{t.field} = {v[i]} is not "
-                             f"allowed: must be finite and {rule}")
-    # params: only the varied leaves are batched, the rest stay nominal (scalars broadcast)
-    varied = {parse_target(k).field for k in values if parse_target(k).group == "params"}
-    if not varied:
-        return
-    p_batch, _ = apply_values({k: v for k, v in values.items()
-                               if parse_target(k).group == "params"}, nominal, sensors, m)
+    groups = {"params": {}, "sensors": {}}
+    for k, v in values.items():
+        groups[parse_target(k).group][k] = v
+    p_batch, s_batch = apply_values(values, nominal, sensors, m)
+    varied = {parse_target(k).field for k in groups["params"]}
     leaves = {f: (getattr(p_batch, f) if f in varied else np.asarray(getattr(nominal, f)))
               for f in PARAM_FIELDS}
-    if not (varied & _GEOMETRY):
+    checks = []
+    if groups["sensors"]:
+        checks.append((validate_sensors, lambda i: SensorConfig(
+            *[np.asarray(x)[i] for x in s_batch]), s_batch))
+    if groups["params"]:
+        checks.append((validate_params, lambda i: Params(
+            **{f: (np.asarray(leaves[f])[i] if f in varied else leaves[f])
+               for f in PARAM_FIELDS}), Params(**leaves)))
+    for validate, one, batch in checks:
         try:
-            validate_params(Params(**leaves))
-            return
+            validate(batch)      # the whole batch at once, plausibility warnings counted
+            continue
         except ValueError:
-            pass  # find the first bad sample below, for a message that names it
-    for i in range(m):
-        one = Params(**{f: (np.asarray(leaves[f])[i] if f in varied else leaves[f])
-                        for f in PARAM_FIELDS})
-        try:
-            validate_params(one)
-        except ValueError as err:
-            raise ValueError(f"sweep sample {int(idx[i])}: {err}") from None
+            pass                 # find the first bad sample, for a message that names it
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ImplausibleValueWarning)
+            for i in range(m):
+                try:
+                    validate(one(i))
+                except ValueError as err:
+                    raise ValueError(f"sweep sample {int(idx[i])}: {err}") from None
 
 
 def describe(spec: SweepSpec) -> str:
