@@ -51,7 +51,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ups3s_jax.metrics import comprehensive_error, smooth_comprehensive_error
+from ups3s_jax.metrics import (comprehensive_error, smooth_comprehensive_error, window_mask,
+                              window_stats)
 
 __all__ = ["LossConfig", "LossTerms", "trajectory_loss", "smooth_max", "check_loss_config"]
 
@@ -134,12 +135,11 @@ def trajectory_loss(traj, cfg: LossConfig = LossConfig()):
     actuator_force, diverged). Differentiable; NaN loss for a diverged run."""
     t = traj.t
     dtype = traj.q.dtype
-    mask = (t >= cfg.t_start).astype(dtype)
-    n = jnp.maximum(jnp.sum(mask), 1.0)
+    mask = window_mask(t, cfg.t_start)
 
-    def mean(x):  # over the window; x (N,) or (N, 3) (mean over the legs too)
+    def mean(x):  # over the window (0 if empty); x (N,) or (N, 3) (mean over the legs too)
         x = x if x.ndim == 1 else jnp.mean(x, axis=-1)
-        return jnp.sum(mask * x) / n
+        return window_stats(x, mask, empty=0.0).mean
 
     s2 = cfg.zc_scale**2
     z = smooth_comprehensive_error(traj, cfg.eps)
@@ -148,10 +148,8 @@ def trajectory_loss(traj, cfg: LossConfig = LossConfig()):
     force = traj.actuator_force
     track = mean(z**2) / s2
     yaw = mean(e_yaw**2) / s2
-    mask_rate = mask[1:]
-    n_rate = jnp.maximum(jnp.sum(mask_rate), 1.0)
     e_yaw_rate = jnp.diff(e_yaw) / jnp.diff(t)
-    yaw_rate_ms = jnp.sum(mask_rate * e_yaw_rate**2) / n_rate
+    yaw_rate_ms = window_stats(e_yaw_rate**2, mask[1:], empty=0.0).mean
     yaw_rate = yaw_rate_ms / cfg.yaw_rate_scale**2
     # p-norm of z~ / s >= 0; the tiny offset keeps the p-th root's derivative finite at z~ = 0
     tiny = jnp.finfo(dtype).tiny
@@ -167,11 +165,9 @@ def trajectory_loss(traj, cfg: LossConfig = LossConfig()):
             + cfg.w_peak * peak + cfg.w_effort * effort
             + cfg.w_saturation * saturation + cfg.w_force * force_term)
 
-    zc = comprehensive_error(traj)
-    inside = mask > 0
-    zc_mean = jnp.sum(jnp.where(inside, zc, 0.0)) / n
-    zc_peak = jnp.max(jnp.where(inside, zc, -jnp.inf))
-    yaw_peak = jnp.max(jnp.where(inside, jnp.abs(e_yaw), -jnp.inf))
+    zc = window_stats(comprehensive_error(traj), mask, empty=0.0)
+    zc_mean, zc_peak = zc.mean, zc.peak
+    yaw_peak = window_stats(jnp.abs(e_yaw), mask, empty=0.0).peak
     force_peak = jnp.max(jnp.abs(force))
     diverged = jnp.logical_or(jnp.asarray(traj.diverged, bool), ~jnp.isfinite(loss))
     nan = jnp.asarray(jnp.nan, dtype)

@@ -1,6 +1,6 @@
 """A tuning problem: controller + free gains + reference + plant(s) + loss -> objective(theta, key).
 
-The objective runs the closed loop (``ups3s_jax.rollout.run_closed_loop``) from rest in static
+The objective runs the closed loop (``ups3s_jax.rollout.run_from_rest``) from rest in static
 equilibrium at the reference's first attitude, exactly as ``ups3s_jax.simulate`` does, and scores
 it with :func:`tuning.loss.trajectory_loss`. The leg-space reference r = l(q_ref) - L_min is built
 from the *nominal* parameters (what the controller knows; the sampled plant parameters do not
@@ -32,9 +32,8 @@ import jax.numpy as jnp
 
 from ups3s_jax.control import Controller, get_controller
 from ups3s_jax.params import Params, default_params, validate_params
-from ups3s_jax.plant import initial_state
 from ups3s_jax.references import Reference, check_reference, paper_motion
-from ups3s_jax.rollout import RolloutConfig, reference_samples, run_closed_loop
+from ups3s_jax.rollout import RolloutConfig, reference_samples, run_from_rest
 from ups3s_jax.sensors import SensorConfig
 from ups3s_jax.simulation import control_times
 
@@ -122,15 +121,12 @@ class TuningProblem:
 
     def rollout(self, theta, p: Params, key):
         """One closed loop with the gains of theta on the plant p (a Trajectory)."""
-        state0 = initial_state(self.reference.q[0], p, self.config.plant)
-        return run_closed_loop(p, self.controller, self.space.to_gains(theta), self._refs,
-                               state0, key, self.sensors, self.config)
+        return self.rollout_gains(self.space.to_gains(theta), p, key)
 
     def rollout_gains(self, gains, p: Params, key):
         """As :meth:`rollout` with a gains NamedTuple."""
-        state0 = initial_state(self.reference.q[0], p, self.config.plant)
-        return run_closed_loop(p, self.controller, gains, self._refs, state0, key, self.sensors,
-                               self.config)
+        return run_from_rest(p, self.controller, gains, self._refs, key, self.sensors,
+                             self.config)
 
     def plant_loss(self, theta, p: Params, key):
         """(loss, LossTerms) on one plant."""

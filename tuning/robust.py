@@ -1,18 +1,17 @@
-"""Plant samples for robust tuning and the held-out comparison (SPEC 2-3 "load uncertainty").
+"""Plant samples for robust tuning and the held-out comparison (docs/model.md, section 1).
 
 Only the *plant* varies; the controller is built from the nominal parameters (the controllers
 fix what they know of the plant when built, and ``Controller.step`` never sees the plant).
 
-A sample draws, independently:
-
-- bulk_modulus     log-uniform in [2e8, 1.4e9] Pa (the SPEC 3 sweep);
-- platform mass    nominal x a scale log-uniform in [0.5, 2] (payload); the platform's inertia
-                   is scaled by the same factor (``scale_inertia``: the payload grows as a whole);
-- platform_com     lateral (x, y in {A}) uniform in [-0.05, 0.05] m each, height (z) uniform in
-                   [0.05, 0.15] m (nominal 0.10 m);
-- external_torque  uniform in [-50, 50] N m per axis (in {N}), constant over the run. For scale:
-                   at home 1 N m of yaw torque needs 4.1 N per leg, 1 N m of roll 1.8 N, so
-                   50 N m is up to ~200 N per leg, the order of the legs' motion forces.
+A sample draws the "load" rows of the project's plant-uncertainty table
+(``ups3s_jax.sweeps.uncertainty``, the table the standard sweep draws too), independently:
+bulk modulus log-uniform in [2e8, 1.4e9] Pa, the payload scale log-uniform in [0.5, 2] on the
+platform mass (the platform's inertia scaled by the same factor, ``scale_inertia``: the payload
+grows as a whole), the centre of mass uniform in a box (x, y in [-0.05, 0.05] m, z in [0.05,
+0.15] m, in {A}) and a constant external torque uniform in [-50, 50] N m per axis (in {N}). For
+scale: at home 1 N m of yaw torque needs 4.1 N per leg, 1 N m of roll 1.8 N, so 50 N m is up to
+~200 N per leg, the order of the legs' motion forces. :class:`PlantSampler` holds the ranges
+(its defaults are the table's), so a TOML ``[robust]`` table can narrow or widen them.
 
 The plant starts in static equilibrium against gravity (``plant.initial_state``) but not against
 the external torque, which therefore acts as a step at t = 0 (inside the start transient).
@@ -32,6 +31,8 @@ import jax
 import jax.numpy as jnp
 
 from ups3s_jax.params import Params
+from ups3s_jax.sweeps import uncertainty as table
+from ups3s_jax.sweeps.spec import log_uniform, uniform
 
 __all__ = ["PlantSampler", "sample_plants", "validation_plants", "VALIDATION_SEED",
            "check_sampler", "take_plant"]
@@ -47,12 +48,20 @@ class PlantSampler(NamedTuple):
     scale_inertia: scale platform_inertia with the mass.
     """
 
-    bulk_modulus: tuple = (2.0e8, 1.4e9)
-    mass_scale: tuple = (0.5, 2.0)
-    com_lateral: float = 0.05
-    com_height: tuple = (0.05, 0.15)
-    torque: float = 50.0
+    bulk_modulus: tuple = table.BULK_MODULUS_RANGE
+    mass_scale: tuple = table.MASS_SCALE_RANGE
+    com_lateral: float = table.COM_LATERAL
+    com_height: tuple = table.COM_HEIGHT_RANGE
+    torque: float = table.TORQUE_HALF_WIDTH
     scale_inertia: bool = True
+
+    def distributions(self) -> dict:
+        """{target: Distribution} of these ranges, of the kinds of the uncertainty table."""
+        lat, (h0, h1), t = self.com_lateral, self.com_height, self.torque
+        return {"bulk_modulus": log_uniform(*self.bulk_modulus),
+                "platform_mass": log_uniform(*self.mass_scale, relative=True),
+                "platform_com": uniform([-lat, -lat, h0], [lat, lat, h1]),
+                "external_torque": uniform([-t] * 3, [t] * 3)}
 
 
 def check_sampler(s: PlantSampler, where: str = "robust") -> PlantSampler:
@@ -78,26 +87,20 @@ def check_sampler(s: PlantSampler, where: str = "robust") -> PlantSampler:
     return s
 
 
-def _log_uniform(key, n, lo, hi, dtype):
-    u = jax.random.uniform(key, (n,), dtype)
-    return jnp.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * u)
-
-
 def sample_plants(key, n: int, nominal: Params, sampler: PlantSampler = PlantSampler()) -> Params:
     """n plant samples around ``nominal`` (a Params with every leaf batched, leading axis n)."""
     dtype = nominal.bulk_modulus.dtype
-    kb, km, kl, kh, kt = jax.random.split(key, 5)
-    bulk = _log_uniform(kb, n, *sampler.bulk_modulus, dtype)
-    scale = _log_uniform(km, n, *sampler.mass_scale, dtype)
-    lateral = sampler.com_lateral * jax.random.uniform(kl, (n, 2), dtype, -1.0, 1.0)
-    height = jax.random.uniform(kh, (n, 1), dtype, *sampler.com_height)
-    torque = sampler.torque * jax.random.uniform(kt, (n, 3), dtype, -1.0, 1.0)
+    dists = sampler.distributions()
+    assert set(dists) == set(table.LOAD_TARGETS), "PlantSampler and the table disagree"
+    draws = {}
+    for target, k in zip(table.LOAD_TARGETS, jax.random.split(key, len(table.LOAD_TARGETS))):
+        shape = jnp.shape(getattr(nominal, target))
+        draws[target] = dists[target].draw(jax.random.split(k, n), shape, dtype)
+    scale = draws.pop("platform_mass")           # a factor (relative) on the nominal mass
     batched = jax.tree.map(lambda a: jnp.broadcast_to(a, (n,) + jnp.shape(a)), nominal)
     inertia = batched.platform_inertia * (scale[:, None] if sampler.scale_inertia else 1.0)
-    return batched.replace(bulk_modulus=bulk, platform_mass=nominal.platform_mass * scale,
-                           platform_inertia=inertia,
-                           platform_com=jnp.concatenate([lateral, height], axis=1),
-                           external_torque=torque)
+    return batched.replace(platform_mass=nominal.platform_mass * scale,
+                           platform_inertia=inertia, **draws)
 
 
 def validation_plants(n: int, nominal: Params, sampler: PlantSampler = PlantSampler(),

@@ -37,6 +37,9 @@ __all__ = [
     "smooth_comprehensive_error",
     "command_speed",
     "is_diverged",
+    "WindowStats",
+    "window_mask",
+    "window_stats",
     "ErrorSummary",
     "error_summary",
     "ErrorReport",
@@ -130,26 +133,46 @@ def is_diverged(traj):
 # windowed summaries
 
 
-def _window(t, t_start, t_end):
+def window_mask(t, t_start=None, t_end=None):
+    """(N,) bool: t_start <= t <= t_end (None: that end open). The bounds may be traced."""
     t = jnp.asarray(t)
     mask = jnp.ones(t.shape, bool)
     if t_start is not None:
-        mask = mask & (t >= t_start)
+        mask = mask & (t >= jnp.asarray(t_start, t.dtype))
     if t_end is not None:
-        mask = mask & (t <= t_end)
+        mask = mask & (t <= jnp.asarray(t_end, t.dtype))
     return mask
 
 
-def _masked_stats(x, mask, axis=0):
-    """mean, peak (max), rms of x over mask (NaN where the mask is empty)."""
+class WindowStats(NamedTuple):
+    """Statistics of x over a time window (reduced over the time axis): ``count`` samples in
+    the window, ``mean``, ``peak`` (max) and ``rms``; each is ``empty`` where the window holds
+    no sample."""
+
+    count: Any
+    mean: Any
+    peak: Any
+    rms: Any
+
+
+def window_stats(x, mask, axis=0, empty=jnp.nan) -> WindowStats:
+    """Mean, peak (max) and RMS of ``x`` over the samples where ``mask`` is set: the one
+    windowed-statistics helper of the metrics, the sweeps' per-sample metrics and the tuning loss.
+
+    Args: x (N, ...) (time on ``axis``); mask (N,) bool (:func:`window_mask`); empty: the value
+    of a statistic over an empty window (NaN; the tuning loss passes 0). Pure jnp: jit, vmap and
+    grad pass (the masked-out samples get zero gradient; a NaN outside the window does not leak
+    into the mean or RMS).
+    """
     m = mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim))
     n = jnp.sum(m, axis=axis)
-    nanv = jnp.asarray(jnp.nan, x.dtype)
+    fill = jnp.asarray(empty, x.dtype)
     safe = jnp.where(m, x, 0.0)
-    mean = jnp.where(n > 0, jnp.sum(safe, axis=axis) / jnp.maximum(n, 1), nanv)
-    rms = jnp.where(n > 0, jnp.sqrt(jnp.sum(safe**2, axis=axis) / jnp.maximum(n, 1)), nanv)
-    peak = jnp.where(n > 0, jnp.max(jnp.where(m, x, -jnp.inf), axis=axis), nanv)
-    return mean, peak, rms
+    some = n > 0
+    mean = jnp.where(some, jnp.sum(safe, axis=axis) / jnp.maximum(n, 1), fill)
+    rms = jnp.where(some, jnp.sqrt(jnp.sum(safe**2, axis=axis) / jnp.maximum(n, 1)), fill)
+    peak = jnp.where(some, jnp.max(jnp.where(m, x, -jnp.inf), axis=axis), fill)
+    return WindowStats(n, mean, peak, rms)
 
 
 class ErrorSummary(NamedTuple):
@@ -205,15 +228,15 @@ def _error_summary(t, q, q_ref, flag, t_start, t_end) -> ErrorSummary:
     traj = TrackingData(t, q, q_ref, None, flag)
     e = attitude_error(traj)
     z = comprehensive_error(traj)
-    mask = _window(t, t_start, t_end)
+    mask = window_mask(t, t_start, t_end)
     div = is_diverged(traj)
     nanv = jnp.asarray(jnp.nan, z.dtype)
 
-    zc_mean, zc_peak, zc_rms = _masked_stats(z, mask)
+    _, zc_mean, zc_peak, zc_rms = window_stats(z, mask)
     k_peak = jnp.argmax(jnp.where(mask, z, -jnp.inf))
     t_peak = jnp.where(jnp.any(mask), t[k_peak], nanv)
-    mean_abs, peak, rms = _masked_stats(jnp.abs(e), mask)
-    bias, _, _ = _masked_stats(e, mask)
+    _, mean_abs, peak, rms = window_stats(jnp.abs(e), mask)
+    bias = window_stats(e, mask).mean
 
     def g(x):  # NaN-guard for divergence
         return jnp.where(div, nanv, x)
@@ -290,7 +313,7 @@ def _binned(t, q, q_ref, qdot_ref, flag, v_range, n_bins, t_start, t_end) -> Bin
     traj = TrackingData(t, q, q_ref, qdot_ref, flag)
     z = comprehensive_error(traj)
     v = command_speed(traj)
-    mask = _window(t, t_start, t_end)
+    mask = window_mask(t, t_start, t_end)
     div = is_diverged(traj)
     if v_range is None:
         lo = jnp.min(jnp.where(mask, v, jnp.inf))

@@ -24,11 +24,12 @@ from .integrate import integrate_fixed
 from .linalg import as_vec, stack_vec
 from .params import Params
 from .plant import (PlantConfig, PlantState, actuator_displacement_components,
-                    finalize_state_components, plant_outputs, plant_rhs_components,
-                    state_arrays, state_components)
+                    finalize_state_components, initial_state, plant_outputs,
+                    plant_rhs_components, state_arrays, state_components)
 from .references import Reference, leg_reference
 
-__all__ = ["RolloutConfig", "Trajectory", "reference_samples", "run_closed_loop", "divergence",
+__all__ = ["RolloutConfig", "Trajectory", "reference_samples", "run_closed_loop", "run_from_rest",
+           "divergence",
            "sensor_noise", "UNRESOLVED_PRESSURE_PA"]
 
 # Min chamber pressure (Pa, absolute) below which a rollout is reported as possibly under-resolved
@@ -206,3 +207,16 @@ def run_closed_loop(p: Params, controller: Controller, gains: Any, refs: Referen
                       out.displacement, refs.displacement, out.velocity, out.pressure_a,
                       out.pressure_b, states.spool_position, u, out.actuator_force, diverged,
                       first_bad)
+
+
+def run_from_rest(p: Params, controller: Controller, gains: Any, refs: ReferenceSample, key,
+                  sensor_config: sens.SensorConfig, config: RolloutConfig = RolloutConfig(),
+                  disturbance=None) -> Trajectory:
+    """:func:`run_closed_loop` with the plant starting at rest in static equilibrium at the
+    reference's first attitude (``plant.initial_state(refs.q[0], p)``): the start every
+    simulation, sweep sample, sensitivity and tuning rollout uses. Arguments as
+    :func:`run_closed_loop`; pure, so jit / vmap / grad pass through both steps (the equilibrium
+    has an implicit gradient)."""
+    state0 = initial_state(refs.q[0], p, config.plant)
+    return run_closed_loop(p, controller, gains, refs, state0, key, sensor_config, config,
+                           disturbance)

@@ -15,9 +15,8 @@ import numpy as np
 
 from .control import Controller, get_controller
 from .params import Params, validate_params
-from .plant import PlantConfig, initial_state
 from .references import Reference, check_reference, paper_motion
-from .rollout import RolloutConfig, Trajectory, reference_samples, run_closed_loop
+from .rollout import RolloutConfig, Trajectory, reference_samples, run_from_rest
 from .sensors import SensorConfig, validate_sensors
 
 __all__ = ["simulate", "control_times", "compiled_rollout"]
@@ -38,10 +37,8 @@ def control_times(duration: float, dt: float = 1e-3, dtype=None):
 def compiled_rollout(p, controller, gains, reference: Reference, key, sensor_config,
                      config: RolloutConfig, disturbance=None) -> Trajectory:
     """jit-compiled: reference -> leg references -> equilibrium start -> rollout."""
-    refs = reference_samples(reference, p)
-    state0 = initial_state(reference.q[0], p, config.plant)
-    return run_closed_loop(p, controller, gains, refs, state0, key, sensor_config, config,
-                           disturbance)
+    return run_from_rest(p, controller, gains, reference_samples(reference, p), key,
+                         sensor_config, config, disturbance)
 
 
 def _strong(tree):

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ..metrics import comprehensive_error, smooth_comprehensive_error
+from ..metrics import comprehensive_error, smooth_comprehensive_error, window_mask, window_stats
 
 __all__ = ["METRICS", "BOOL_METRICS", "sample_metrics"]
 
@@ -43,17 +43,15 @@ def sample_metrics(traj, stroke, t_start, dt) -> dict:
     nan = jnp.asarray(jnp.nan, dtype)
     div = jnp.asarray(traj.diverged, bool) | ~jnp.all(jnp.isfinite(traj.q))
     before = t < traj.first_bad_time  # every sample when the run did not diverge
-    win = t >= jnp.asarray(t_start, t.dtype)
-    n_win = jnp.maximum(jnp.sum(win), 1)
+    win = window_mask(t, t_start)
 
-    def g(x):
-        return jnp.where(div | (jnp.sum(win) == 0), nan, x)
+    def g(x):  # NaN for a diverged run (an empty window is NaN already)
+        return jnp.where(div, nan, x)
 
     z = comprehensive_error(traj)
     zs = smooth_comprehensive_error(traj)
-    z0 = jnp.where(win, z, 0.0)
-    yaw = jnp.abs(traj.q[:, 2] - traj.q_ref[:, 2])
-    y0 = jnp.where(win, yaw, 0.0)
+    zc = window_stats(z, win)
+    yaw = window_stats(jnp.abs(traj.q[:, 2] - traj.q_ref[:, 2]), win)
     pressures = jnp.concatenate([traj.pressure_a, traj.pressure_b], -1)
     sat = jnp.any(jnp.abs(traj.valve_input) >= 1.0, -1) & before
     x = traj.displacement
@@ -62,14 +60,14 @@ def sample_metrics(traj, stroke, t_start, dt) -> dict:
     over = jnp.max(jnp.where(before[:, None], jnp.maximum(-x, x - s), 0.0))
     over = jnp.maximum(jnp.where(jnp.isfinite(over), over, 0.0), 0.0)
     return {
-        "zc_mean": g(jnp.sum(z0) / n_win),
-        "zc_peak": g(jnp.max(jnp.where(win, z, -jnp.inf))),
-        "zc_rms": g(jnp.sqrt(jnp.sum(z0**2) / n_win)),
+        "zc_mean": g(zc.mean),
+        "zc_peak": g(zc.peak),
+        "zc_rms": g(zc.rms),
         "zc_mean_whole": jnp.where(div, nan, jnp.mean(z)),
         "zc_peak_whole": jnp.where(div, nan, jnp.max(z)),
-        "zc_smooth_mean": g(jnp.sum(jnp.where(win, zs, 0.0)) / n_win),
-        "yaw_error_peak": g(jnp.max(jnp.where(win, yaw, -jnp.inf))),
-        "yaw_error_rms": g(jnp.sqrt(jnp.sum(y0**2) / n_win)),
+        "zc_smooth_mean": g(window_stats(zs, win).mean),
+        "yaw_error_peak": g(yaw.peak),
+        "yaw_error_rms": g(yaw.rms),
         "peak_leg_force": jnp.where(div, nan, jnp.max(jnp.abs(traj.actuator_force))),
         "peak_pressure": jnp.where(div, nan, jnp.max(pressures)),
         "min_pressure": jnp.where(div, nan, jnp.min(pressures)),

@@ -25,11 +25,10 @@ import numpy as np
 
 from ..catalog import PARAM_FIELDS, groups
 from ..control import Controller, get_controller
-from ..metrics import smooth_comprehensive_error
+from ..metrics import smooth_comprehensive_error, window_mask, window_stats
 from ..params import Params, default_params, validate_params
-from ..plant import initial_state
 from ..references import Reference, check_reference, paper_motion
-from ..rollout import RolloutConfig, reference_samples, run_closed_loop
+from ..rollout import RolloutConfig, reference_samples, run_from_rest
 from ..sensors import SensorConfig
 from ..simulation import control_times
 
@@ -50,11 +49,9 @@ def smooth_loss(p: Params, controller: Controller, gains, refs, key, sensors: Se
                 config: RolloutConfig, t_start, eps=1e-4):
     """Mean smooth z_c (rad) over t >= t_start of one rollout of plant ``p`` (refs planned with the
     nominal parameters; the plant starts at rest in its own equilibrium)."""
-    state0 = initial_state(refs.q[0], p, config.plant)
-    traj = run_closed_loop(p, controller, gains, refs, state0, key, sensors, config)
+    traj = run_from_rest(p, controller, gains, refs, key, sensors, config)
     z = smooth_comprehensive_error(traj, eps)
-    win = traj.t >= t_start
-    return jnp.sum(jnp.where(win, z, 0.0)) / jnp.maximum(jnp.sum(win), 1)
+    return window_stats(z, window_mask(traj.t, t_start), empty=0.0).mean
 
 
 @functools.partial(jax.jit, static_argnames=("controller", "config"))
