@@ -19,7 +19,7 @@ import ups3s_jax as ups
 from ups3s_jax.control.attitude_estimation import (AttitudeMLP, compare_estimators,
                                                    init_attitude_mlp, mlp_forward_kinematics,
                                                    train_attitude_mlp, workspace_samples)
-from ups3s_jax.control.impedance import make_compound_impedance
+from ups3s_jax.control import CompoundImpedance
 from ups3s_jax.control.base import Measurement, ReferenceSample
 from ups3s_jax.kinematics import actuator_displacement
 
@@ -92,7 +92,7 @@ def test_compare_estimators(tiny):
 
 def test_compound_with_mlp_estimator(tiny):
     net, _ = tiny
-    c = make_compound_impedance(estimator="mlp", mlp_params=net)
+    c = CompoundImpedance(estimator="mlp", mlp_params=net)
     assert c.name == "compound_mlp"
     g = c.default_gains()
     q_ref = jnp.asarray([0.1, -0.05, math.pi / 6])

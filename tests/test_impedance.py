@@ -19,12 +19,12 @@ import pytest
 import ups3s_jax as ups
 from ups3s_jax.control import CONTROLLERS, get_controller
 from ups3s_jax.control.base import Measurement, ReferenceSample
-from ups3s_jax.control.impedance import (CompoundImpedanceGains, JointImpedanceGains,
-                                         TanhCompoundImpedanceGains, balanced_blend_offset,
-                                         default_compound_gains, default_joint_gains,
-                                         joint_impedance_terms, make_compound_impedance,
-                                         make_joint_impedance, nominal_model, task_space_force,
-                                         validate_gains, valve_coefficient)
+from ups3s_jax.control import validate_gains
+from ups3s_jax.control.impedance import (CompoundImpedance, CompoundImpedanceGains,
+                                         JointImpedance, JointImpedanceGains,
+                                         balanced_blend_offset, default_compound_gains,
+                                         default_joint_gains, joint_impedance_terms,
+                                         nominal_model, task_space_force, valve_coefficient)
 from ups3s_jax.kinematics import actuator_displacement, leg_jacobian
 from ups3s_jax.simulation import simulate
 
@@ -61,9 +61,9 @@ def test_valve_coefficient_from_defaults():
 def test_balanced_blend_offset_zeroes_the_output():
     # with h_v from balanced_blend_offset, the law outputs u = 0 at zero error, speed and force
     for spring in ("linear", "tanh"):
-        g = default_joint_gains(spring, NOM)
+        g = default_joint_gains(NOM)
         z = jnp.zeros(3)
-        u = joint_impedance_terms(z, z, z, z, g, NOM).u
+        u = joint_impedance_terms(z, z, z, z, g, NOM, spring).u
         np.testing.assert_allclose(u, 0.0, atol=1e-12)
     assert balanced_blend_offset(50.0, NOM) == pytest.approx(0.12382 / 50.0, rel=1e-4)
 
@@ -72,26 +72,26 @@ def test_balanced_blend_offset_zeroes_the_output():
 # the inner law: bounded, continuous, denominators positive
 
 
-def _grid_terms(g, n=41):
+def _grid_terms(g, n=41, spring="linear"):
     e = np.concatenate([-np.logspace(-6, 1, n)[::-1], [0.0], np.logspace(-6, 1, n)])  # m
     rdot = np.array([-5.0, -0.5, -0.1, -1e-3, 0.0, 1e-3, 0.1, 0.5, 5.0])                # m/s
     x2 = np.array([-5.0, -0.3, 0.0, 0.3, 5.0])                                        # m/s
     dq = np.array([-1e6, -1e4, 0.0, 1e4, 1e6])                                        # N
     E, R, X, D = (a.ravel() for a in np.meshgrid(e, rdot, x2, dq, indexing="ij"))
-    f = jax.jit(jax.vmap(lambda a, b, c, d: joint_impedance_terms(a, b, c, d, g, NOM)))
+    f = jax.jit(jax.vmap(lambda a, b, c, d: joint_impedance_terms(a, b, c, d, g, NOM, spring)))
     return E, f(E, R, X, D)
 
 
 @pytest.mark.parametrize("spring", ["linear", "tanh"])
 def test_law_bounded_and_denominators_positive(spring):
-    g = default_joint_gains(spring, NOM)
+    g = default_joint_gains(NOM)
     # also extreme gains: a huge spring and damping, a steep blend, a big F_Lmax
     g_hard = g._replace(K2=jnp.asarray(1e7), k=jnp.asarray(1e5), F_Lmax=jnp.asarray(2e4),
                         v_max=jnp.asarray(5.0))
     g_hard = g_hard._replace(**({"K1": jnp.asarray(1e9)} if spring == "linear"
                                 else {"F_m": jnp.asarray(1e6)}))
     for gg in (g, g_hard):
-        _, t = _grid_terms(gg)
+        _, t = _grid_terms(gg, spring=spring)
         u = np.asarray(t.u)
         assert np.all(np.isfinite(u))
         assert np.max(np.abs(u)) <= 1.0                     # Eq. 43, S_m = 1
@@ -109,7 +109,7 @@ def test_law_continuous_in_error():
     # like the paper's printed switch of Eq. 40 with u+ - u- ~ 0.56, would not shrink). Near
     # zero error the slope is ~ k (u+ - u-) / 2 ~ 14 1/m, so with h = 1e-5 m the steps are
     # < 1e-3 there.
-    g = default_joint_gains("linear", NOM)
+    g = default_joint_gains(NOM)
     for rdot, x2 in [(0.0, 0.0), (0.05, 0.02), (-0.05, 0.1)]:
         f = jax.jit(jax.vmap(lambda ee: joint_impedance_terms(
             jnp.full(3, ee), jnp.full(3, rdot), jnp.full(3, x2), jnp.zeros(3), g, NOM).u[0]))
@@ -129,7 +129,7 @@ def test_blend_direction_erratum():
     # positive one extends (u ~ u+ > 0); the paper's (tanh - 1)/2 weight would give -u- > 0 on
     # retraction. A steep blend (k = 300 1/m: w = 0.0025 at -1 cm) and a soft spring (so the
     # valve does not saturate) make u equal u- to the weight of the other side (< 1 %).
-    g = default_joint_gains("linear", NOM)._replace(K1=jnp.asarray(1e4), k=jnp.asarray(300.0),
+    g = default_joint_gains(NOM)._replace(K1=jnp.asarray(1e4), k=jnp.asarray(300.0),
                                                     h_v=jnp.asarray(0.0))
     z = jnp.zeros(3)
     t_neg = joint_impedance_terms(jnp.full(3, -0.01), z, z, z, g, NOM)
@@ -143,7 +143,7 @@ def test_blend_direction_erratum():
 
 def test_speed_smoothing():
     # v = smooth min(v_max, max(|rdot|, v_min)): v_min binds for slow commands, v_max for fast
-    g = default_joint_gains("linear", NOM)
+    g = default_joint_gains(NOM)
     z = jnp.zeros(3)
     v = lambda rd: float(joint_impedance_terms(z, jnp.full(3, rd), z, z, g, NOM).v[0])  # noqa
     assert v(0.0) == pytest.approx(0.1, abs=1e-9)           # softplus tail e^-50
@@ -188,7 +188,7 @@ def test_outer_loop_restores():
 def test_compound_step_reacts_to_attitude_error():
     # a positive roll error (platform rolled further than the reference) makes dQ restore it:
     # compared with K = 0, the valve input changes by -du/dF J^-T (K e) per leg
-    c = make_compound_impedance()
+    c = CompoundImpedance()
     g = c.default_gains()
     q_ref = jnp.asarray([0.05, -0.02, math.pi / 6])
     q = q_ref + jnp.asarray([2e-3, 0.0, 0.0])
@@ -259,7 +259,7 @@ def test_joint_equals_compound_with_zero_outer_gains():
 @pytest.mark.parametrize("name", ["joint", "compound", "joint_tanh", "compound_tanh"])
 def test_gradients_finite_for_all_gains(name):
     base, spring = name.split("_")[0], ("tanh" if name.endswith("tanh") else "linear")
-    c = (make_joint_impedance if base == "joint" else make_compound_impedance)(spring=spring)
+    c = (JointImpedance if base == "joint" else CompoundImpedance)(spring=spring)
     g0 = c.default_gains()
     # yaw outer gains are 0 by default; use positive ones so every leaf has a path
     if base == "compound":
@@ -270,10 +270,14 @@ def test_gradients_finite_for_all_gains(name):
         return jnp.sum(_run(c, g, seq)[1] ** 2)
 
     grads = jax.grad(f)(g0)
+    unused = "K1" if spring == "tanh" else "F_m"           # the other spring's parameter
     for field, val in grads._asdict().items():
         v = np.asarray(val)
         assert np.all(np.isfinite(v)), field
-        assert np.any(v != 0), field                       # every gain influences u
+        if field == unused:
+            assert np.all(v == 0), field
+        else:
+            assert np.any(v != 0), field                   # every gain influences u
 
 
 def test_controller_uses_only_nominal_values():
@@ -291,13 +295,13 @@ def test_controller_uses_only_nominal_values():
     seq = _random_measurements(3, seed=3)
     c = get_controller("joint")
     g = c.default_gains()
-    c_other = make_joint_impedance(nominal=p_true)
+    c_other = JointImpedance(nominal=p_true)
     u1 = np.asarray(_run(c, g, seq)[1])
     u1_again = np.asarray(_run(c, g, seq)[1])
     u3 = np.asarray(_run(c_other, g, seq)[1])
     np.testing.assert_array_equal(u1, u1_again)
     assert np.max(np.abs(u3 - u1)) > 1e-3                  # the nominal model is used
-    assert make_joint_impedance(nominal=p_true).default_gains().h_v == pytest.approx(
+    assert JointImpedance(nominal=p_true).default_gains().h_v == pytest.approx(
         float(g.h_v))                                      # areas unchanged -> same h_v
 
 
@@ -305,8 +309,7 @@ def test_registry_and_validation():
     assert {"joint", "compound"} <= set(CONTROLLERS)
     assert isinstance(get_controller("joint").default_gains(), JointImpedanceGains)
     assert isinstance(get_controller("compound").default_gains(), CompoundImpedanceGains)
-    assert isinstance(make_compound_impedance(spring="tanh").default_gains(),
-                      TanhCompoundImpedanceGains)
+    assert isinstance(CompoundImpedance(spring="tanh").default_gains(), CompoundImpedanceGains)
     g = default_compound_gains()
     validate_gains(g)
     for field, bad in [("K1", 0.0), ("k", -1.0), ("v_min", 0.0), ("F_Lmax", -1.0),
@@ -314,9 +317,9 @@ def test_registry_and_validation():
         with pytest.raises(ValueError, match=field):
             validate_gains(g._replace(**{field: jnp.asarray(bad)}))
     with pytest.raises(ValueError, match="spring"):
-        make_joint_impedance(spring="cubic")
+        JointImpedance(spring="cubic")
     with pytest.raises(ValueError, match="estimator"):
-        make_compound_impedance(estimator="lookup")
+        CompoundImpedance(estimator="lookup")
 
 
 def test_newton_estimate_warm_start():
@@ -356,7 +359,7 @@ def closed_loop():
 
 def test_closed_loop_tracks(closed_loop):
     # Bounds (window 1-3 s, after the start-up transient): the 10 s runs recorded in
-    # HAND_SET_NOTES give z_c mean ~4e-3 (compound) and ~1.1e-2 (joint) rad, peaks ~8e-3 and
+    # docs/tuning.md (hand-set gains) gives z_c mean ~4e-3 (compound) and ~1.1e-2 (joint) rad, peaks ~8e-3 and
     # ~2.3e-2; the bounds leave ~2x for the noise seed and the short window, and are far below
     # the motion's amplitude (0.16 rad roll). Peak leg force: the motion needs a few hundred N;
     # 2 kN would mean the 9-10 Hz yaw oscillation of SPEC 5 has started (it shows 5-10 kN).

@@ -194,11 +194,11 @@ def test_equilibrium_state_matches_jax_initial_state(q0):
 def test_pid_step_matches_jax():
     # random references and measurements large enough to saturate the valve half of the time, so
     # the back-calculation anti-windup and the filtered derivative are both exercised
-    from ups3s_jax.control import make_pid
+    from ups3s_jax.control import PID
     from ups3s_jax.control.base import Measurement, ReferenceSample
     rng = np.random.default_rng(3)
     gains = dict(kp=80.0, ki=900.0, kd=2.0)
-    pid = make_pid(dt=1e-3)
+    pid = PID(dt=1e-3)
     jg = _pid_gains(gains)
     x = 0.225 + 1e-3 * rng.standard_normal(3)
     zero = jnp.zeros(3)

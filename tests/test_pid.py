@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import ups3s_jax as ups
-from ups3s_jax.control import Measurement, PIDGains, ReferenceSample, make_pid
+from ups3s_jax.control import PID, Measurement, PIDGains, ReferenceSample
 from ups3s_jax.metrics import error_summary
 
 P = ups.default_params(jnp.float64)
@@ -18,7 +18,7 @@ def _sample(x, r, t=0.0):
 
 
 def test_output_saturates_and_back_calculation_bounds_the_integral():
-    pid = make_pid(dt=1e-3, antiwindup_time=0.05)
+    pid = PID(dt=1e-3, antiwindup_time=0.05)
     gains = PIDGains(kp=30.0, ki=400.0, kd=0.0)
     m, r = _sample(jnp.full(3, 0.2), jnp.full(3, 0.3))     # 0.1 m error: kp e = 3 >> 1
     state = pid.init(m, r, gains)
@@ -31,7 +31,7 @@ def test_output_saturates_and_back_calculation_bounds_the_integral():
 
 
 def test_proportional_and_integral_action_signs():
-    pid = make_pid(dt=1e-3)
+    pid = PID(dt=1e-3)
     gains = PIDGains(kp=30.0, ki=400.0, kd=0.0)
     m, r = _sample(jnp.full(3, 0.2), jnp.full(3, 0.201))
     state = pid.init(m, r, gains)

@@ -1,5 +1,7 @@
 """The full plant and the rollout engine (issue: plant and rollout)."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,7 +9,7 @@ import pytest
 
 import ups3s_jax as ups
 from ups3s_jax import hydraulics as hyd
-from ups3s_jax.control import Controller, PIDGains, get_controller
+from ups3s_jax.control import PID, PIDGains, get_controller
 from ups3s_jax.plant import PlantConfig, initial_state, plant_rhs
 from ups3s_jax.references import paper_motion, sine_motion
 from ups3s_jax.rollout import RolloutConfig
@@ -137,15 +139,23 @@ def test_reference_leaving_the_stroke_is_rejected_before_simulation():
         simulate(P, "pid", reference=big)
 
 
-def _nan_after(controller: Controller, t_bad: float) -> Controller:
-    def step(state, measurement, ref, gains):
-        state, u = controller.step(state, measurement, ref, gains)
-        return state, jnp.where(measurement.t >= t_bad, jnp.nan, u)
-    return controller._replace(name="nan-after", step=step)
+@dataclasses.dataclass(frozen=True)
+class _NanAfter(PID):
+    """The PID, whose valve input turns NaN from t_bad on (a controller fault)."""
+
+    t_bad: float = 0.05
+
+    @property
+    def name(self):
+        return "nan-after"
+
+    def step(self, state, measurement, ref, gains):
+        state, u = super().step(state, measurement, ref, gains)
+        return state, jnp.where(measurement.t >= self.t_bad, jnp.nan, u)
 
 
 def test_non_finite_state_marks_trajectory_diverged_with_first_bad_time():
-    faulty = _nan_after(get_controller("pid"), 0.05)
+    faulty = _NanAfter(t_bad=0.05)
     traj = simulate(P, faulty, duration=0.1, sensors=IDEAL)
     assert bool(traj.diverged)
     # u_k at t_k = 0.050 is NaN; the state first turns NaN at the next sample

@@ -436,7 +436,7 @@ def test_config_errors_name_key_value_and_allowed(tmp_path):
 
 
 def test_tuned_gains_json_loads_in_simulate(tmp_path):
-    from ups3s_jax.cli import load_gains
+    from ups3s_jax.control import load_gains
 
     ctrl = get_controller("compound")
     g = ctrl.default_gains()._replace(K1=jnp.asarray(1.25e5))

@@ -22,7 +22,7 @@ import json
 import pathlib
 import time
 
-from ups3s_jax.control.base import gains_to_dict
+from ups3s_jax.control import save_gains
 from ups3s_jax.rollout import RolloutConfig
 
 __all__ = ["gradient_free_study", "nominal_vs_robust", "main"]
@@ -98,8 +98,9 @@ def nominal_vs_robust(controller: str = "compound", horizon: float = 2.0, steps:
     table = format_robust_table(stats)
     (out / f"nominal_vs_robust_{controller}.md").write_text(table + "\n")
     (out / f"nominal_vs_robust_{controller}.json").write_text(json.dumps(stats, indent=2))
-    (out / f"nominal_vs_robust_{controller}_gains.json").write_text(json.dumps(
-        {k: gains_to_dict(g) for k, g in candidates.items()}, indent=2))
+    recommended = [k for k in candidates if k.startswith("robust")][0]
+    save_gains(out / f"nominal_vs_robust_{controller}_gains.json", ev.controller,
+               candidates[recommended], candidates=candidates, recommended=recommended)
     result = {"table": table, "stats": stats, "gains": tuned}
     if check_substeps:
         fine = make_problem(controller, horizon=eval_horizon or horizon, space=space,

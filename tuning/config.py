@@ -260,7 +260,7 @@ def config_from_dict(values: dict, source: str = "config",
 def check_gain_settings(cfg: TuneConfig, source: str = "config") -> TuneConfig:
     """Check free / bounds / init against the controllers' gains (builds the GainSpaces, which
     is cheap: no rollout). ValueError prefixed with the key."""
-    from ups3s_jax.control import get_controller
+    from ups3s_jax.control import get_controller, validate_gains
 
     jobs = [(cfg.controller, "", dict(free=cfg.free, bounds=cfg.bounds, init=cfg.init))]
     if cfg.pid_baseline and cfg.controller != "pid":
@@ -269,8 +269,9 @@ def check_gain_settings(cfg: TuneConfig, source: str = "config") -> TuneConfig:
         ctrl = get_controller(name)
         free = spec.get("free") or None
         try:
-            GainSpace(ctrl.default_gains(), free, spec.get("bounds"), spec.get("init"), None,
-                      cfg.bound_mode, ctrl.name)
+            space = GainSpace(ctrl.default_gains(), free, spec.get("bounds"), spec.get("init"),
+                              None, cfg.bound_mode, ctrl.name)
+            validate_gains(space.to_gains(space.theta0), "start gains")
         except ValueError as err:
             keys = ", ".join(f"{prefix}{k}" for k in ("free", "bounds", "init")
                              if spec.get(k))

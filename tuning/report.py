@@ -135,16 +135,11 @@ def plot_loss_curves(histories: dict, path) -> pathlib.Path:
 
 
 def write_gains(path, controller_name: str, gains, extra: dict | None = None) -> pathlib.Path:
-    """{"controller": name, "gains": gains_to_dict(gains), ...extra} as JSON (loadable by
-    ``ups3s simulate --gains`` and ``ups3s paper --gains``)."""
-    from ups3s_jax.control import gains_to_dict
+    """A gains file (``ups3s_jax.control.save_gains``) with ``extra`` top-level keys (loadable
+    by ``ups3s simulate --gains`` and ``ups3s paper --gains``)."""
+    from ups3s_jax.control import save_gains
 
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    data = {"controller": controller_name, "gains": gains_to_dict(gains)}
-    data.update(extra or {})
-    path.write_text(json.dumps(data, indent=2, default=float))
-    return path
+    return save_gains(path, controller_name, gains, **(extra or {}))
 
 
 def robust_comparison(problem, gains_by_label: dict, plants, key=None,

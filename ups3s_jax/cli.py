@@ -64,22 +64,13 @@ def _parse_overrides(pairs, p, sensors=None):
 
 
 def load_gains(path, controller):
-    """Gains JSON ({"controller": name, "gains": {...}}, as written by ``ups3s tune``)."""
-    import json
-    import pathlib
+    """``ups3s_jax.control.load_gains`` with its ValueError as a one-line exit message."""
+    from ups3s_jax.control import load_gains as load
 
-    from ups3s_jax.control import gains_from_dict
-
-    data = json.loads(pathlib.Path(path).read_text())
-    values = data.get("gains", data)
-    named = data.get("controller")
-    if named is not None and named != controller.name:
-        raise SystemExit(f"ups3s: {path} holds gains for controller {named!r}, not "
-                         f"{controller.name!r}; pass --controller {named}")
     try:
-        return gains_from_dict(controller, values)
+        return load(path, controller)
     except ValueError as err:
-        raise SystemExit(f"ups3s: {path}: {err}") from None
+        raise SystemExit(f"ups3s: {err}") from None
 
 
 def print_summary(label, traj):

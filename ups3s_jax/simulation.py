@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .control import Controller, get_controller
+from .control import Controller, get_controller, validate_gains
 from .params import Params, validate_params
 from .references import Reference, check_reference, paper_motion
 from .rollout import RolloutConfig, Trajectory, reference_samples, run_from_rest
@@ -62,7 +62,8 @@ def simulate(p: Params, controller: str | Controller = "pid", gains=None, durati
       config: RolloutConfig (control period, RK4 substeps, plant model).
       disturbance: optional (force (N,3) N, torque (N,3) N m) on the platform.
     Returns: Trajectory; ``traj.diverged`` flags a run that blew up (and when).
-    Raises: ValueError for invalid parameters or a reference that leaves the stroke.
+    Raises: ValueError for invalid parameters or gains (naming the field, value and allowed
+      range) or a reference that leaves the stroke.
     """
     validate_params(p)
     config.plant.check()
@@ -71,7 +72,7 @@ def simulate(p: Params, controller: str | Controller = "pid", gains=None, durati
     if reference is None:
         reference = paper_motion(control_times(duration, config.dt, p.stroke.dtype))
     check_reference(reference, p)
-    gains = controller.default_gains() if gains is None else gains
+    gains = controller.default_gains() if gains is None else validate_gains(gains)
     key = jax.random.PRNGKey(0) if key is None else key
     sensors = validate_sensors(SensorConfig() if sensors is None else sensors)
     return compiled_rollout(_strong(p), controller, _strong(gains), reference, key,

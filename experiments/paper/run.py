@@ -161,16 +161,16 @@ def run_paper(out_dir="out/paper", duration: float = 20.0, controllers=("pid", "
 
     jax.config.update("jax_enable_x64", True)
     import ups3s_jax as ups
-    from ups3s_jax.cli import load_gains
-    from ups3s_jax.control import get_controller
+    from ups3s_jax.control import get_controller, load_gains, read_gains_file
 
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     overrides = {}
     for path in gains_files or ():
-        named = json.loads(pathlib.Path(path).read_text()).get("controller")
+        named = read_gains_file(path).controller
         if named not in controllers:
-            raise SystemExit(f"{path}: names controller {named!r}; expected one of {controllers}")
+            raise ValueError(f"gains file {path}: names controller {named!r}; expected one of "
+                             f"{list(controllers)}")
         overrides[named] = load_gains(path, get_controller(named))
     p = ups.default_params()
     trajs, rows = {}, []

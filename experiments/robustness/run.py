@@ -69,8 +69,7 @@ def run_study(out_dir="out/robustness", duration=20.0, n_bulk=7, n_payload=7, mc
 
     jax.config.update("jax_enable_x64", True)
     import ups3s_jax.sweeps as sw
-    from ups3s_jax.cli import load_gains
-    from ups3s_jax.control import get_controller
+    from ups3s_jax.control import get_controller, load_gains, read_gains_file
     from ups3s_jax.sweeps import plots
     from ups3s_jax.sweeps.progress import ProgressBar
 
@@ -78,9 +77,9 @@ def run_study(out_dir="out/robustness", duration=20.0, n_bulk=7, n_payload=7, mc
     out.mkdir(parents=True, exist_ok=True)
     runs = [(name, name, None) for name in controllers]
     for path in gains_files or ():
-        named = json.loads(pathlib.Path(path).read_text()).get("controller")
+        named = read_gains_file(path).controller
         if named is None:
-            raise SystemExit(f"{path}: the gains JSON does not name its controller")
+            raise ValueError(f"gains file {path}: does not name its controller")
         runs.append((_label(named, path, [r[0] for r in runs]), named,
                      load_gains(path, get_controller(named))))
 

@@ -1,31 +1,32 @@
-"""Controllers: a pluggable interface (:mod:`.base`) and the paper's controllers.
+"""Controllers: the interface and gains machinery (:mod:`.base`) and the paper's controllers.
 
-``CONTROLLERS`` maps a name to a factory ``make(dt) -> Controller``.
+A controller is a frozen dataclass (hashing by its configuration, so equal controllers share one
+compiled rollout); ``CONTROLLERS`` maps a family name to its class: ``CONTROLLERS["pid"](dt=1e-3)``
+builds one, as does ``get_controller("pid")``. A new family subclasses :class:`Controller`,
+describes its gains type's fields (``fields_info``) and registers here.
 """
 
-from .base import Controller, Measurement, ReferenceSample, gains_from_dict, gains_to_dict
-from .pid import PIDGains, PIDState, make_pid
-from .impedance import (CompoundImpedanceGains, JointImpedanceGains, TanhCompoundImpedanceGains,
-                        TanhJointImpedanceGains, make_compound_impedance, make_joint_impedance)
+from .base import (GAINS_FORMAT, Controller, FilledGainsWarning, FrozenTree, GainInfo,
+                   Measurement, ReferenceSample, gains_from_dict, gains_table, gains_to_dict,
+                   load_gains, read_gains_file, save_gains, strict_json, validate_gains)
+from .pid import PID, PIDGains, PIDState
+from .impedance import (CompoundImpedance, CompoundImpedanceGains, JointImpedance,
+                        JointImpedanceGains)
 
-CONTROLLERS = {"pid": make_pid, "joint": make_joint_impedance,
-               "compound": make_compound_impedance}
+CONTROLLERS: dict[str, type[Controller]] = {"pid": PID, "joint": JointImpedance,
+                                            "compound": CompoundImpedance}
 
-__all__ = ["Controller", "Measurement", "ReferenceSample", "PIDGains", "PIDState", "make_pid",
-           "JointImpedanceGains", "TanhJointImpedanceGains", "CompoundImpedanceGains",
-           "TanhCompoundImpedanceGains", "make_joint_impedance", "make_compound_impedance",
-           "CONTROLLERS", "get_controller", "gains_to_dict", "gains_from_dict"]
+__all__ = ["Controller", "Measurement", "ReferenceSample", "GainInfo", "FrozenTree", "PID",
+           "PIDGains", "PIDState", "JointImpedance", "JointImpedanceGains", "CompoundImpedance",
+           "CompoundImpedanceGains", "CONTROLLERS", "get_controller", "gains_to_dict",
+           "gains_from_dict", "validate_gains", "gains_table", "save_gains", "load_gains",
+           "read_gains_file", "FilledGainsWarning", "GAINS_FORMAT", "strict_json"]
 
-_BUILT: dict = {}
 
-
-def get_controller(name: str, dt: float = 1e-3) -> Controller:
-    """The controller ``name`` for control period dt, built once and reused, so that jit caches
-    the compiled rollout across calls (a Controller is a static argument)."""
+def get_controller(name: str, dt: float = 1e-3, **options) -> Controller:
+    """``CONTROLLERS[name](dt=dt, **options)``; ``ValueError`` naming the allowed names for an
+    unknown one. Equal arguments give equal (same-hash) controllers, so jit reuses its cache."""
     if name not in CONTROLLERS:
         raise ValueError(f"controller = {name!r} is not allowed: must be one of "
                          f"{sorted(CONTROLLERS)}")
-    key = (name, float(dt))
-    if key not in _BUILT:
-        _BUILT[key] = CONTROLLERS[name](dt=dt)
-    return _BUILT[key]
+    return CONTROLLERS[name](dt=dt, **options)

@@ -1,4 +1,4 @@
-"""Joint-space and compound (joint + task-space) impedance control (paper Eq. 36-51, SPEC 4).
+"""Joint-space and compound (joint + task-space) impedance control (paper Eq. 36-51; docs/model.md, controllers).
 
 Inner loop: joint-space impedance, per actuator i
 -------------------------------------------------
@@ -11,7 +11,7 @@ Inner loop: joint-space impedance, per actuator i
     w      = (1 + tanh(k (e + h_v))) / 2                                        (Eq. 50)
     u      = sat(w u+ + (1 - w) u-)                                             (Eq. 43)
 
-with the SPEC errata: K_A = A1^3 / K_Q^2 + A2^3 / K_Q^2 (Eq. 38; K_Q the valve flow gain of one
+with the errata of docs/model.md: K_A = A1^3 / K_Q^2 + A2^3 / K_Q^2 (Eq. 38; K_Q the valve flow gain of one
 land) and the second weight (1 - w) (the paper's (tanh - 1)/2 drives the valve the wrong way on
 retraction). x2_est is the filtered derivative of the measured displacement
 (:func:`ups3s_jax.sensors.derivative_filter_step`, cut-off ``velocity_cutoff_hz``).
@@ -31,7 +31,7 @@ Smoothing (gradients pass through every step; all choices are factory arguments)
   smooth min(a, b) = a - s_v softplus((a - b)/s_v) (<= min), width s_v = ``speed_smoothing``
   (default 2e-3 m/s, well below v_min = 0.1 m/s). Note: the paper motion asks for at most
   ~0.075 m/s of leg speed, so with v_min = 0.1 m/s the speed-dependent part of the law is idle (v is
-  constant ~ v_min) at the paper's values (SPEC 4).
+  constant ~ v_min) at the paper's values.
 - Eq. 42 (denominators > 0): D -> D_min + D_min softplus((D - D_min)/D_min), a smooth max with the
   floor D_min = ``denominator_floor`` * A Ps (default 5 %, per side: 635 N for A1 Ps = 12.7 kN),
   so D_safe > D_min > 0 always; it equals D to 1e-4 D_min once D > 0.5 A Ps.
@@ -72,13 +72,19 @@ joint-only K1 = 3e5 N/m, K2 = 1e3 N s/m, k = 70 1/m, h_v = 1.77e-3 m, F_Lmax = 0
 v_max = 0.5 m/s; compound the same with k = 50 1/m, h_v = 2.48e-3 m, and K = (5e5, 5e5, 0)
 N m/rad, C = (30, 30, 0) N m s/rad; tanh spring F_m = 3e3 N. h_v is not tuned but derived
 (:func:`balanced_blend_offset`). The search, the numbers and the limits (the ~10 Hz yaw mode caps
-k and K_yaw; the 37-43 Hz roll/pitch modes cap K) are in :data:`HAND_SET_NOTES`.
+k and K_yaw; the 37-43 Hz roll/pitch modes cap K) are in docs/tuning.md ("Hand-set gains").
+
+Gains: one type per family, :class:`JointImpedanceGains` and :class:`CompoundImpedanceGains`
+(inner gains + K, C). Both carry the two spring parameters, K1 (used by spring="linear") and F_m
+(used by spring="tanh"); the controller's ``spring`` picks the law, the other one is unused.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -88,13 +94,11 @@ from .. import sensors
 from ..kinematics import forward_kinematics, leg_jacobian, min_leg_length
 from ..linalg import solve3
 from ..params import Params, default_params, home_attitude, piston_areas
-from .base import Controller, Measurement, ReferenceSample
+from .base import Controller, FrozenTree, GainInfo, Measurement, ReferenceSample, validate_gains
 
 __all__ = [
     "JointImpedanceGains",
-    "TanhJointImpedanceGains",
     "CompoundImpedanceGains",
-    "TanhCompoundImpedanceGains",
     "NominalModel",
     "nominal_model",
     "valve_coefficient",
@@ -104,42 +108,49 @@ __all__ = [
     "task_space_force",
     "JointImpedanceState",
     "CompoundImpedanceState",
-    "make_joint_impedance",
-    "make_compound_impedance",
-    "validate_gains",
+    "JointImpedance",
+    "CompoundImpedance",
     "default_joint_gains",
     "default_compound_gains",
     "balanced_blend_offset",
-    "HAND_SET_NOTES",
+    "SPRINGS",
 ]
 
+SPRINGS = ("linear", "tanh")
 
 # ---------------------------------------------------------------------------------------------
 # gains
 
+_INNER_INFO = {
+    "K1": GainInfo("N/m", low=0.0, low_open=True,
+                   description="spring stiffness, F_s = K1 e (spring='linear', Eq. 36)"),
+    "F_m": GainInfo("N", low=0.0, low_open=True,
+                    description="spring force scale, F_s = F_m tanh(k e) (spring='tanh', Eq. 41)"),
+    "K2": GainInfo("N s/m", low=0.0, low_open=True, description="damping (Eq. 36 / 41)"),
+    "k": GainInfo("1/m", low=0.0, low_open=True, description="tanh steepness of the blend "
+                  "(Eq. 50)"),
+    "h_v": GainInfo("m", description="blend offset (Eq. 50; balanced_blend_offset)"),
+    "F_Lmax": GainInfo("N", low=0.0, description="assumed maximum load (Eq. 51)"),
+    "v_min": GainInfo("m/s", low=0.0, low_open=True, description="lower bound of the command "
+                      "speed v"),
+    "v_max": GainInfo("m/s", low=0.0, low_open=True, description="upper bound of the command "
+                      "speed v"),
+}
+_OUTER_INFO = {
+    "K": GainInfo("N m/rad", shapes=((3,),), low=0.0,
+                  description="task-space stiffness per (roll, pitch, yaw) (Eq. 49)"),
+    "C": GainInfo("N m s/rad", shapes=((3,),), low=0.0,
+                  description="task-space damping per (roll, pitch, yaw) (Eq. 49)"),
+}
+
 
 class JointImpedanceGains(NamedTuple):
-    """Gains of the joint-space impedance with the linear spring (Eq. 36). Scalars apply to all
-    three actuators; (3,) arrays set each.
-
-    K1 N/m (> 0) spring stiffness; K2 N s/m (> 0) damping; k 1/m (> 0) tanh steepness of the
-    blend; h_v m (any sign) blend offset; F_Lmax N (>= 0) assumed maximum load;
-    v_min, v_max m/s (> 0) bounds of the command speed v.
-    """
+    """Gains of the joint-space impedance (Eq. 36-43, 50-51); ``fields_info`` gives each field's
+    unit and allowed range. Scalars apply to all three actuators; (3,) arrays set each. K1 is the
+    linear spring's stiffness, F_m the tanh spring's force scale: the controller's ``spring``
+    uses one of them."""
 
     K1: Any
-    K2: Any
-    k: Any
-    h_v: Any
-    F_Lmax: Any
-    v_min: Any
-    v_max: Any
-
-
-class TanhJointImpedanceGains(NamedTuple):
-    """As :class:`JointImpedanceGains` with the tanh-planned spring F_m tanh(k e) (Eq. 41):
-    F_m N (> 0) replaces K1."""
-
     F_m: Any
     K2: Any
     k: Any
@@ -147,6 +158,8 @@ class TanhJointImpedanceGains(NamedTuple):
     F_Lmax: Any
     v_min: Any
     v_max: Any
+
+    fields_info = _INNER_INFO
 
 
 class CompoundImpedanceGains(NamedTuple):
@@ -154,19 +167,6 @@ class CompoundImpedanceGains(NamedTuple):
     K (3,) N m/rad (>= 0) and C (3,) N m s/rad (>= 0), diagonal, per (roll, pitch, yaw)."""
 
     K1: Any
-    K2: Any
-    k: Any
-    h_v: Any
-    F_Lmax: Any
-    v_min: Any
-    v_max: Any
-    K: Any
-    C: Any
-
-
-class TanhCompoundImpedanceGains(NamedTuple):
-    """:class:`CompoundImpedanceGains` with the tanh spring: F_m N (> 0) replaces K1."""
-
     F_m: Any
     K2: Any
     k: Any
@@ -177,94 +177,17 @@ class TanhCompoundImpedanceGains(NamedTuple):
     K: Any
     C: Any
 
-
-_POSITIVE = ("K1", "F_m", "K2", "k", "v_min", "v_max")
-_NON_NEGATIVE = ("F_Lmax", "K", "C")
+    fields_info = {**_INNER_INFO, **_OUTER_INFO}
 
 
-def validate_gains(g):
-    """Reject impossible gains (concrete values) with a ``ValueError`` naming field and value:
-    K1 / F_m, K2, k, v_min, v_max must be > 0; F_Lmax, K, C >= 0; all finite. Returns ``g``."""
-    for name, value in g._asdict().items():
-        a = np.asarray(value, dtype=float)
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"gain {name} = {a} is not allowed: must be finite")
-        if name in _POSITIVE and np.any(a <= 0):
-            raise ValueError(f"gain {name} = {a} is not allowed: must be > 0")
-        if name in _NON_NEGATIVE and np.any(a < 0):
-            raise ValueError(f"gain {name} = {a} is not allowed: must be >= 0")
-    return g
-
-
-# Hand-set defaults (see HAND_SET_NOTES for how they were found). h_v is not listed: it is
-# derived from k and the nominal areas by balanced_blend_offset.
+# Hand-set defaults (docs/tuning.md, "Hand-set gains", for how they were found). h_v is not
+# listed: it is derived from k and the nominal areas by balanced_blend_offset.
 # k differs: joint-only takes the highest k with margin to the yaw oscillation (k = 100 starts it);
 # the compound loop's outer forces use up part of that margin, so its inner k is lower.
-_INNER_DEFAULTS = dict(K1=3.0e5, K2=1.0e3, F_Lmax=0.0, v_min=0.1, v_max=0.5)
+_INNER_DEFAULTS = dict(K1=3.0e5, F_m=3.0e3, K2=1.0e3, F_Lmax=0.0, v_min=0.1, v_max=0.5)
 _JOINT_K = 70.0
 _COMPOUND_K = 50.0
-_TANH_SPRING_F_M = 3.0e3
 _OUTER_DEFAULTS = dict(K=(5.0e5, 5.0e5, 0.0), C=(30.0, 30.0, 0.0))
-
-HAND_SET_NOTES = """
-How the default gains were found (by hand, before any gradient tuning). Every number below is a
-10 s run of the paper motion on the nominal plant, prototype sensors (noise key PRNGKey(0)),
-statistics over t >= 1 s: z_c mean / peak (rad), yaw peak (rad), peak |leg force| (N).
-
-Reading of the law first (module docstring): v_min = 0.1 m/s binds, so u+ ~ 0.246 and
-u- ~ -0.315 are fixed-size velocity commands and the blend is a tanh relay of width ~1/k. The
-small-signal loop gain is ~k (u+ - u-) / 2 = 0.28 k per metre; the spring (~1.5e-5 K1) and the
-damping term add little. The law has no integral action, so its velocity lag is ~rdot / gain.
-
-Joint-only (K1 = 3e5, K2 = 1e3..3e3, F_Lmax = 0, v_min = 0.1, v_max = 0.5):
-- k = 300 (first guess) / 1000: 9.5 Hz yaw limit cycle, 10.6 kN / diverged. This is the SPEC 5
-  yaw mode: yaw moves all three legs together (J's yaw column is 0.082 m for each leg), so it is
-  the common mode of the three valve loops, the softest hydraulic mode (~10 Hz), and it caps k.
-- without h_v the area asymmetry leaves a common-mode error ~0.124/k -> yaw bias 0.02 rad at
-  k = 50; h_v = atanh((sqrt A1 - sqrt A2)/(sqrt A1 + sqrt A2)) / k (balanced_blend_offset)
-  removes it (yaw bias 2.3e-3 rad at k = 70, the rest comes from the load and the motion).
-- with that h_v: k = 50: 1.35e-2 / 2.9e-2, 186 N; k = 70: 1.07e-2 / 2.29e-2, yaw 3.9e-3,
-  219 N; k = 100: 8.1e-3 / 1.75e-2 but 1.0 kN (the yaw oscillation starts). At E' = 4e8 Pa
-  k = 70 already shows 1.15 kN, so k = 70 is the default (the largest with some margin).
-- K2 = 3e4: no gain; K2 = 1e5: diverges (filtered-derivative lag). K1 = 1e6 (k = 50):
-  8.3e-3 but 2.1 kN. v_min = 0.15 at k = 70: the yaw oscillation (9.4 kN) - v_min scales the
-  loop gain like k does. F_Lmax = 2000 (k = 50): 1.14e-2. The tanh spring (F_m = 3e3): z_c
-  within 10 % of the linear spring (joint 1.15e-2 / 2.5e-2).
-
-Compound (outer loop on top; inner k = 50, h_v from k, K1 = 3e5, K2 = 1e3):
-- the outer loop adds stiffness only where it is asked for: with K_yaw = 0 its leg forces are
-  differential (at home J^-T maps roll/pitch torques to forces summing to zero), so it raises
-  the roll/pitch gain without loading the yaw mode. To matter it must rival the inner gain:
-  ~1.5e-5 (du/dF) x 1.8 (J^-T) x K vs 0.28 k x 0.37 (J) -> K ~ 1e6 N m/rad doubles it.
-- K = (K, K, 0): K = 1e5: 9.5e-3 / 1.9e-2; 3e5: 5.8e-3 / 1.1e-2; 5e5: 4.2e-3 / 7.8e-3, 250 N;
-  7e5: 3.2e-3 / 6.1e-3, 0.5-0.8 kN; 8e5: 2.9e-3 / 5.6e-3, 0.9 kN; 1e6: 2.4e-3 but a 37 Hz
-  roll/pitch oscillation (the 43 Hz hydraulic mode) with 4-6 kN; 3e6 diverges. K = 5e5 is the
-  default (half the oscillation threshold; at E' = 4e8 Pa it gives 818 N, K = 6e5 1.2 kN).
-- K_yaw = 1e4 or 2e4: the 9-10 Hz yaw oscillation (9.4 / 11.2 kN) - K_yaw = 0.
-- C: <= 300 changes nothing measurable; 1e3: more force (0.8-3.8 kN), no z_c gain; 1e4
-  diverges; a faster rate filter (150 Hz) does not help. The rate of the FK estimate is noisy
-  (the 9e-5 m quantisation) and lags at the 37-43 Hz modes, so damping through it does not
-  work here. C = (30, 30, 0) is a token value (kept positive so tuners see a gradient).
-  C_yaw = 100-300 excites the yaw mode.
-- inner k = 60-70 with K = 4e5-6e5 is fine at the nominal E' but oscillates in yaw at
-  E' = 4e8 (9.6-11 kN) where k = 50 does not: the outer loop's forces are only differential to
-  first order (the law is nonlinear in F), and they eat part of the yaw margin. Hence k = 50.
-- v_min = 0.12: 3.6e-3 (better, kept at the paper's 0.1); K1 = 6e5: 3.8e-3 but 610 N;
-  F_Lmax = 500: 3.9e-3; K2 = 3e3: no change; tanh spring F_m = 300 / 1e3 / 3e3: 4.5e-3 /
-  4.5e-3 / 4.4e-3.
-
-Result (10 s, t >= 1 s; whole run in brackets):
-  joint-only  z_c 1.07e-2 / 2.29e-2  [1.13e-2 / 2.29e-2], yaw peak 3.9e-3, force 219 N
-  compound    z_c 4.17e-3 / 7.80e-3  [4.30e-3 / 7.80e-3], yaw peak 8.7e-3 [1.4e-2],
-              force 250 N [830 N in the start-up transient]
-  compound (MLP estimator, 32-32 net trained 20000 steps): 4.16e-3 / 7.83e-3, same otherwise.
-So the compound loop earns its place against joint-only (2.6x lower mean z_c, 2.9x lower peak),
-close to the paper's compound numbers (mean ~5e-3, peak ~1e-2). It does NOT beat this
-project's hand-set PID (kp = 30, ki = 400: 1.26e-3 / 2.32e-3, 476 N): the impedance law is a
-type-1 loop (no integral, no velocity feed-forward at v_min = 0.1) whose gain the hydraulic
-modes cap, while the PID's integral removes the velocity lag. At E' = 4e8 Pa the PID falls into
-the yaw oscillation (8.8 kN) while compound stays at 0.8 kN (z_c 4.2e-3 / 7.9e-3).
-"""
 
 
 def _as(x):
@@ -285,27 +208,21 @@ def balanced_blend_offset(k, nominal: "NominalModel | None" = None):
     return math.atanh((r1 - r2) / (r1 + r2)) / k
 
 
-def default_joint_gains(spring: str = "linear", nominal: "NominalModel | None" = None,
-                        k: float = _JOINT_K):
-    """The hand-set gains of the joint-only controller (linear or tanh spring); h_v from
-    :func:`balanced_blend_offset` for the nominal model (default ``default_params()``)."""
-    _check_spring(spring)
+def default_joint_gains(nominal: "NominalModel | None" = None,
+                        k: float = _JOINT_K) -> JointImpedanceGains:
+    """The hand-set gains of the joint-only controller; h_v from :func:`balanced_blend_offset`
+    for the nominal model (default ``default_params()``)."""
     d = {name: _as(v) for name, v in _INNER_DEFAULTS.items()}
     d["k"] = _as(k)
     d["h_v"] = _as(balanced_blend_offset(k, nominal))
-    order = ("K2", "k", "h_v", "F_Lmax", "v_min", "v_max")
-    rest = {k: d[k] for k in order}
-    if spring == "linear":
-        return JointImpedanceGains(K1=d["K1"], **rest)
-    return TanhJointImpedanceGains(F_m=_as(_TANH_SPRING_F_M), **rest)
+    return JointImpedanceGains(**{f: d[f] for f in JointImpedanceGains._fields})
 
 
-def default_compound_gains(spring: str = "linear", nominal: "NominalModel | None" = None):
+def default_compound_gains(nominal: "NominalModel | None" = None) -> CompoundImpedanceGains:
     """The hand-set compound gains (inner gains + K, C)."""
-    inner = default_joint_gains(spring, nominal, k=_COMPOUND_K)._asdict()
+    inner = default_joint_gains(nominal, k=_COMPOUND_K)._asdict()
     outer = {k: _as(v) for k, v in _OUTER_DEFAULTS.items()}
-    cls = CompoundImpedanceGains if spring == "linear" else TanhCompoundImpedanceGains
-    return cls(**inner, **outer)
+    return CompoundImpedanceGains(**inner, **outer)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -327,8 +244,8 @@ class NominalModel(NamedTuple):
 
 
 def valve_coefficient(p: Params):
-    """K_A = A1^3 / K_Q^2 + A2^3 / K_Q^2, N s^2/m^2 (Eq. 38 with the SPEC erratum; both lands have
-    the same flow gain K_Q = ``valve_flow_gain``). About 7.67e4 with the defaults."""
+    """K_A = A1^3 / K_Q^2 + A2^3 / K_Q^2, N s^2/m^2 (Eq. 38 with the erratum of docs/model.md; both lands
+    have the same flow gain K_Q = ``valve_flow_gain``). About 7.67e4 with the defaults."""
     a1, a2 = piston_areas(p)
     return (a1**3 + a2**3) / p.valve_flow_gain**2
 
@@ -389,21 +306,22 @@ class ImpedanceTerms(NamedTuple):
     u: Any
 
 
-def _spring_force(g, error):
-    if hasattr(g, "K1"):
+def _spring_force(g, error, spring: str):
+    if spring == "linear":
         return g.K1 * error
     return g.F_m * jnp.tanh(g.k * error)
 
 
 def joint_impedance_terms(error, rdot, x2_est, dQ, g, nominal: NominalModel,
-                          speed_smoothing: float = 2e-3, denominator_floor: float = 0.05,
+                          spring: str = "linear", speed_smoothing: float = 2e-3, denominator_floor: float = 0.05,
                           saturation_smoothing: float = 0.02) -> ImpedanceTerms:
     """The inner impedance law (module docstring), all terms.
 
     Args:
       error: (3,) m, r - x1 (measured x1); rdot (3,) m/s; x2_est (3,) m/s; dQ (3,) N extra load.
-      g: any of the four gains NamedTuples (K1 -> linear spring, F_m -> tanh spring; K, C unused).
+      g: JointImpedanceGains or CompoundImpedanceGains (K, C unused here).
       nominal: :class:`NominalModel`.
+      spring: "linear" (K1 e, Eq. 36) or "tanh" (F_m tanh(k e), Eq. 41).
       speed_smoothing: m/s, width of the smooth |.|, max and min in v.
       denominator_floor: fraction of A Ps below which the denominators are smoothly held (Eq. 42).
       saturation_smoothing: width of the smooth valve saturation (Eq. 43), valve-input units.
@@ -415,7 +333,7 @@ def joint_impedance_terms(error, rdot, x2_est, dQ, g, nominal: NominalModel,
     a1, a2, ps, k_a = (jnp.asarray(c, dtype) for c in (nominal.A1, nominal.A2, nominal.Ps,
                                                          nominal.K_A))
     s_v = jnp.asarray(speed_smoothing, dtype)
-    f_v = _spring_force(g, error) + g.K2 * (rdot - x2_est)
+    f_v = _spring_force(g, error, spring) + g.K2 * (rdot - x2_est)
     force = f_v + dQ
     speed = jnp.sqrt(rdot**2 + s_v**2)
     v = _smin(_smax(speed, g.v_min, s_v), g.v_max, s_v)
@@ -434,9 +352,10 @@ def joint_impedance_terms(error, rdot, x2_est, dQ, g, nominal: NominalModel,
                           u_raw, u)
 
 
-def joint_impedance_law(error, rdot, x2_est, dQ, g, nominal: NominalModel, **smoothing):
+def joint_impedance_law(error, rdot, x2_est, dQ, g, nominal: NominalModel,
+                        spring: str = "linear", **smoothing):
     """The valve input u (3,) of the inner law; see :func:`joint_impedance_terms`."""
-    return joint_impedance_terms(error, rdot, x2_est, dQ, g, nominal, **smoothing).u
+    return joint_impedance_terms(error, rdot, x2_est, dQ, g, nominal, spring, **smoothing).u
 
 
 def task_space_force(q_est, qdot_est, q_ref, qdot_ref, K, C, nominal_params: Params):
@@ -465,113 +384,148 @@ class CompoundImpedanceState(NamedTuple):
     attitude_derivative: Any   # derivative-filter state of q_est
 
 
-def _check_spring(spring):
-    if spring not in ("linear", "tanh"):
-        raise ValueError(f"spring = {spring!r} is not allowed: must be 'linear' or 'tanh'")
+def _check_choice(name, value, allowed):
+    if value not in allowed:
+        raise ValueError(f"{name} = {value!r} is not allowed: must be one of {list(allowed)}")
 
 
-def make_joint_impedance(dt: float = 1e-3, nominal: Params | None = None,
-                         spring: str = "linear", velocity_cutoff_hz: float = 50.0,
-                         gains=None, speed_smoothing: float = 2e-3,
-                         denominator_floor: float = 0.05,
-                         saturation_smoothing: float = 0.02) -> Controller:
+@dataclasses.dataclass(frozen=True)
+class JointImpedance(Controller):
     """Joint-space impedance control (inner loop only, dQ = 0), Eq. 36-43 and 50-51.
 
-    Args:
-      dt: s, control period.
-      nominal: the nominal Params the controller is built from (default ``default_params()``).
-      spring: "linear" (K1 e) or "tanh" (F_m tanh(k e)).
-      velocity_cutoff_hz: cut-off of the filtered derivative giving x2_est.
-      gains: default gains returned by ``default_gains()`` (hand-set if None).
-      speed_smoothing, denominator_floor, saturation_smoothing: see the module docstring.
-    Returns: Controller named "joint" (or "joint_tanh").
+    dt: s, control period; nominal: the nominal Params the controller knows (None:
+    ``default_params()``; a Params given is frozen into a hashable :class:`FrozenTree`);
+    spring: "linear" (K1 e) or "tanh" (F_m tanh(k e)); velocity_cutoff_hz: cut-off of the
+    filtered derivative giving x2_est; speed_smoothing, denominator_floor, saturation_smoothing:
+    see the module docstring. Named "joint" (or "joint_tanh").
     """
-    _check_spring(spring)
-    nom = nominal_model(nominal)
-    hand_set = validate_gains(gains if gains is not None else default_joint_gains(spring, nom))
-    smoothing = dict(speed_smoothing=speed_smoothing, denominator_floor=denominator_floor,
-                     saturation_smoothing=saturation_smoothing)
 
-    def init(measurement: Measurement, ref: ReferenceSample, g):
+    dt: float = 1e-3
+    nominal: Any = None
+    spring: str = "linear"
+    velocity_cutoff_hz: float = 50.0
+    speed_smoothing: float = 2e-3
+    denominator_floor: float = 0.05
+    saturation_smoothing: float = 0.02
+
+    family: ClassVar[str] = "joint"
+    gains_type: ClassVar[type] = JointImpedanceGains
+
+    def __post_init__(self):
+        _check_choice("spring", self.spring, SPRINGS)
+        if self.nominal is not None and not isinstance(self.nominal, FrozenTree):
+            object.__setattr__(self, "nominal", FrozenTree(self.nominal))
+
+    @property
+    def name(self) -> str:
+        return self.family + ("_tanh" if self.spring == "tanh" else "")
+
+    @functools.cached_property
+    def nominal_model(self) -> NominalModel:
+        """What the controller knows of the plant (:class:`NominalModel`); concrete values even
+        when first asked for inside a jit trace."""
+        with jax.ensure_compile_time_eval():
+            return nominal_model(None if self.nominal is None else self.nominal.value)
+
+    @property
+    def _smoothing(self) -> dict:
+        return dict(speed_smoothing=self.speed_smoothing,
+                    denominator_floor=self.denominator_floor,
+                    saturation_smoothing=self.saturation_smoothing)
+
+    def default_gains(self) -> JointImpedanceGains:
+        return validate_gains(default_joint_gains(self.nominal_model),
+                              f"hand-set gains of {self.name!r}")
+
+    def init(self, measurement: Measurement, ref: ReferenceSample, g):
         return JointImpedanceState(sensors.derivative_filter_init(measurement.displacement))
 
-    def step(state: JointImpedanceState, measurement: Measurement, ref: ReferenceSample, g):
+    def step(self, state: JointImpedanceState, measurement: Measurement, ref: ReferenceSample,
+             g):
         x1 = measurement.displacement
-        deriv, x2_est = sensors.derivative_filter_step(state.derivative, x1, dt,
-                                                       velocity_cutoff_hz)
+        deriv, x2_est = sensors.derivative_filter_step(state.derivative, x1, self.dt,
+                                                       self.velocity_cutoff_hz)
         u = joint_impedance_law(ref.displacement - x1, ref.velocity, x2_est,
-                                jnp.zeros_like(x1), g, nom, **smoothing)
+                                jnp.zeros_like(x1), g, self.nominal_model, self.spring,
+                                **self._smoothing)
         return JointImpedanceState(deriv), u
 
-    name = "joint" if spring == "linear" else "joint_tanh"
-    return Controller(name, init, step, lambda: hand_set)
 
-
-def make_compound_impedance(dt: float = 1e-3, nominal: Params | None = None,
-                            spring: str = "linear", estimator: str = "newton",
-                            velocity_cutoff_hz: float = 50.0, gains=None,
-                            fk_iterations: int = 3, mlp_params=None,
-                            attitude_rate_cutoff_hz: float | None = None,
-                            speed_smoothing: float = 2e-3, denominator_floor: float = 0.05,
-                            saturation_smoothing: float = 0.02) -> Controller:
+@dataclasses.dataclass(frozen=True)
+class CompoundImpedance(JointImpedance):
     """Compound impedance control: the inner law with dQ from the task-space loop (Eq. 49-51).
 
-    Args:
-      dt, nominal, spring, velocity_cutoff_hz, smoothing: as :func:`make_joint_impedance`.
-      attitude_rate_cutoff_hz: cut-off of the filtered derivative of q_est (default: the same
-        as ``velocity_cutoff_hz``).
-      estimator: "newton" (FK by Newton on the nominal IK, warm-started from the previous
-        estimate, ``fk_iterations`` steps; 12 at init from home) or "mlp" (the network of
-        :mod:`.attitude_estimation`; ``mlp_params`` from ``train_attitude_mlp``, or None to
-        train the default network once, cached, which takes some seconds).
-      gains: default gains (hand-set if None).
-    Returns: Controller named "compound" (suffixes "_tanh", "_mlp" for the options).
+    Fields as :class:`JointImpedance`, and: attitude_rate_cutoff_hz: cut-off of the filtered
+    derivative of q_est (None: ``velocity_cutoff_hz``); estimator: "newton" (FK by Newton on the
+    nominal IK, warm-started from the previous estimate, ``fk_iterations`` steps; 12 at init
+    from home) or "mlp" (the network of :mod:`.attitude_estimation`; ``mlp_params`` from
+    ``train_attitude_mlp``, frozen into a :class:`FrozenTree`, or None for the default network,
+    trained once per session on first use, which takes some seconds).
+    Named "compound" (suffixes "_tanh", "_mlp" for the options).
     """
-    _check_spring(spring)
-    if estimator not in ("newton", "mlp"):
-        raise ValueError(f"estimator = {estimator!r} is not allowed: must be 'newton' or 'mlp'")
-    nom = nominal_model(nominal)
-    hand_set = validate_gains(gains if gains is not None
-                               else default_compound_gains(spring, nom))
-    rate_cutoff = velocity_cutoff_hz if attitude_rate_cutoff_hz is None else \
-        attitude_rate_cutoff_hz
-    smoothing = dict(speed_smoothing=speed_smoothing, denominator_floor=denominator_floor,
-                     saturation_smoothing=saturation_smoothing)
-    if estimator == "mlp":
-        from . import attitude_estimation as att
-        if mlp_params is None:
-            mlp_params = att.default_attitude_mlp(nom.params)
-        mlp_params = jax.tree.map(np.asarray, mlp_params)
 
-    def estimate(lengths, q_guess, iterations):
-        p = _cast_params(nom.params, lengths.dtype)
-        if estimator == "newton":
+    estimator: str = "newton"
+    fk_iterations: int = 3
+    mlp_params: Any = None
+    attitude_rate_cutoff_hz: float | None = None
+
+    family: ClassVar[str] = "compound"
+    gains_type: ClassVar[type] = CompoundImpedanceGains
+
+    def __post_init__(self):
+        super().__post_init__()
+        _check_choice("estimator", self.estimator, ("newton", "mlp"))
+        if self.mlp_params is not None and not isinstance(self.mlp_params, FrozenTree):
+            object.__setattr__(self, "mlp_params", FrozenTree(self.mlp_params))
+
+    @property
+    def name(self) -> str:
+        return (self.family + ("_tanh" if self.spring == "tanh" else "")
+                + ("_mlp" if self.estimator == "mlp" else ""))
+
+    def default_gains(self) -> CompoundImpedanceGains:
+        return validate_gains(default_compound_gains(self.nominal_model),
+                              f"hand-set gains of {self.name!r}")
+
+    def _mlp(self):
+        from . import attitude_estimation as att
+
+        if self.mlp_params is not None:
+            return self.mlp_params.value
+        return jax.tree.map(np.asarray, att.default_attitude_mlp(self.nominal_model.params))
+
+    def _estimate(self, lengths, q_guess, iterations):
+        if self.estimator == "newton":
+            p = _cast_params(self.nominal_model.params, lengths.dtype)
             return forward_kinematics(lengths, p, q_guess=q_guess, iterations=iterations)
-        params = jax.tree.map(lambda a: jnp.asarray(a, lengths.dtype), mlp_params)
+        from . import attitude_estimation as att
+
+        params = jax.tree.map(lambda a: jnp.asarray(a, lengths.dtype), self._mlp())
         return att.mlp_forward_kinematics(params, lengths)
 
-    def init(measurement: Measurement, ref: ReferenceSample, g):
+    def init(self, measurement: Measurement, ref: ReferenceSample, g):
+        nom = self.nominal_model
         x1 = measurement.displacement
         lengths = x1 + jnp.asarray(nom.L_min, x1.dtype)
         q0 = home_attitude(_cast_params(nom.params, x1.dtype))
-        q_est = estimate(lengths, q0, 12)
+        q_est = self._estimate(lengths, q0, 12)
         return CompoundImpedanceState(sensors.derivative_filter_init(x1), q_est,
                                       sensors.derivative_filter_init(q_est))
 
-    def step(state: CompoundImpedanceState, measurement: Measurement, ref: ReferenceSample, g):
+    def step(self, state: CompoundImpedanceState, measurement: Measurement,
+             ref: ReferenceSample, g):
+        nom = self.nominal_model
+        rate_cutoff = (self.velocity_cutoff_hz if self.attitude_rate_cutoff_hz is None
+                       else self.attitude_rate_cutoff_hz)
         x1 = measurement.displacement
-        deriv, x2_est = sensors.derivative_filter_step(state.derivative, x1, dt,
-                                                       velocity_cutoff_hz)
+        deriv, x2_est = sensors.derivative_filter_step(state.derivative, x1, self.dt,
+                                                       self.velocity_cutoff_hz)
         lengths = x1 + jnp.asarray(nom.L_min, x1.dtype)
-        q_est = estimate(lengths, state.q_est, fk_iterations)
-        att_deriv, qdot_est = sensors.derivative_filter_step(state.attitude_derivative, q_est, dt,
-                                                             rate_cutoff)
+        q_est = self._estimate(lengths, state.q_est, self.fk_iterations)
+        att_deriv, qdot_est = sensors.derivative_filter_step(state.attitude_derivative, q_est,
+                                                             self.dt, rate_cutoff)
         dQ = task_space_force(q_est, qdot_est, ref.q, ref.qdot, g.K, g.C,
                               _cast_params(nom.params, x1.dtype))
         u = joint_impedance_law(ref.displacement - x1, ref.velocity, x2_est, dQ, g, nom,
-                                **smoothing)
+                                self.spring, **self._smoothing)
         return CompoundImpedanceState(deriv, q_est, att_deriv), u
-
-    name = "compound" + ("_tanh" if spring == "tanh" else "") + \
-        ("_mlp" if estimator == "mlp" else "")
-    return Controller(name, init, step, lambda: hand_set)

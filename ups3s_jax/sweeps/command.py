@@ -222,7 +222,7 @@ def run_command(args) -> int:
         controller = get_controller(args.controller)
         gains = None
         if args.gains:
-            from ups3s_jax.cli import load_gains
+            from ups3s_jax.control import load_gains
 
             gains = load_gains(args.gains, controller)
         config = ups.RolloutConfig(plant=ups.PlantConfig(model=args.model,

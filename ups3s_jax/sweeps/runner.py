@@ -42,6 +42,7 @@ Files (``out_dir``)
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -49,14 +50,15 @@ import os
 import pathlib
 import shutil
 import time
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from ..control import Controller, gains_from_dict, gains_to_dict, get_controller
+from ..control import (Controller, gains_from_dict, gains_to_dict, get_controller,
+                       validate_gains)
 from ..params import Params, default_params, validate_params
 from ..plant import initial_state
 from ..references import Reference, check_reference, paper_motion
@@ -147,36 +149,48 @@ def initialize_distributed(coordinator_address: str | None = None, num_processes
 # ---------------------------------------------------------------------------------------------
 # the compiled chunk program
 
-_PROGRAMS: dict = {}
+def _one_sample(p, s, k, t_start, gains, refs, controller, config):
+    state0 = initial_state(refs.q[0], p, config.plant)
+    traj = run_closed_loop(p, controller, gains, refs, state0, k, s, config)
+    return sample_metrics(traj, p.stroke, t_start, config.dt)
 
 
-def chunk_program(controller: Controller, config: RolloutConfig, devices) -> Callable:
-    """The jitted ``program(params_b, sensors_b, keys_b, t_start, gains, refs) -> {metric: (B,)}``
-    for a batch B (a multiple of len(devices)) sharded over ``devices``; cached, so every chunk
-    (and every sweep with the same controller, config and horizon) reuses one compiled program."""
-    devices = tuple(devices)
-    key = (controller, config, tuple(d.id for d in devices), devices[0].platform)
-    if key in _PROGRAMS:
-        return _PROGRAMS[key]
-    mesh = Mesh(np.array(devices), ("samples",))
-
-    def one(p, s, k, t_start, gains, refs):
-        state0 = initial_state(refs.q[0], p, config.plant)
-        traj = run_closed_loop(p, controller, gains, refs, state0, k, s, config)
-        return sample_metrics(traj, p.stroke, t_start, config.dt)
-
+@functools.partial(jax.jit, static_argnames=("controller", "config", "mesh"))
+def _chunk(params_b, sensors_b, keys_b, t_start, gains, refs, *, controller: Controller,
+           config: RolloutConfig, mesh: Mesh):
+    """One chunk: the vmapped rollout of a batch, shard_mapped over ``mesh``'s sample axis.
+    Compiled once per (controller, config, mesh, shapes): controllers and configs are hashable
+    values, so equal ones reuse jit's cache."""
     def sweep_chunk(params_b, sensors_b, keys_b, t_start, gains, refs):
+        one = functools.partial(_one_sample, controller=controller, config=config)
         return jax.vmap(one, in_axes=(0, 0, 0, None, None, None))(
             params_b, sensors_b, keys_b, t_start, gains, refs)
 
     batched, repl = P("samples"), P()
-    sharded = jax.shard_map(sweep_chunk, mesh=mesh,
-                            in_specs=(batched, batched, batched, repl, repl, repl),
-                            out_specs=batched, check_vma=False)
-    program = jax.jit(sharded)
-    program.mesh = mesh  # type: ignore[attr-defined]
-    _PROGRAMS[key] = program
-    return program
+    return jax.shard_map(sweep_chunk, mesh=mesh,
+                         in_specs=(batched, batched, batched, repl, repl, repl),
+                         out_specs=batched, check_vma=False)(params_b, sensors_b, keys_b,
+                                                             t_start, gains, refs)
+
+
+class ChunkProgram(NamedTuple):
+    """``program(params_b, sensors_b, keys_b, t_start, gains, refs) -> {metric: (B,)}`` for a
+    batch B (a multiple of the mesh's devices), sharded over ``mesh``."""
+
+    controller: Controller
+    config: RolloutConfig
+    mesh: Mesh
+
+    def __call__(self, params_b, sensors_b, keys_b, t_start, gains, refs):
+        return _chunk(params_b, sensors_b, keys_b, t_start, gains, refs,
+                      controller=self.controller, config=self.config, mesh=self.mesh)
+
+
+def chunk_program(controller: Controller, config: RolloutConfig, devices) -> ChunkProgram:
+    """The chunk program of ``controller`` and ``config`` sharded over ``devices``; every chunk
+    (and every sweep with an equal controller, config and horizon) reuses one compiled
+    program (jit's own cache: no global cache here)."""
+    return ChunkProgram(controller, config, Mesh(np.array(tuple(devices)), ("samples",)))
 
 
 def _place(tree, mesh, spec):
@@ -413,6 +427,8 @@ def _diff(a: dict, b: dict, prefix="") -> list[str]:
 
 
 def _resolve_gains(controller: Controller, gains):
+    """(gains, source) validated: hand-set if None, a {name: value} dict or a gains-file dict,
+    or the controller's gains type."""
     if gains is None:
         return controller.default_gains(), "hand-set"
     if isinstance(gains, dict):
@@ -422,7 +438,10 @@ def _resolve_gains(controller: Controller, gains):
             raise ValueError(f"gains for controller {named!r} given to controller "
                              f"{controller.name!r}")
         return gains_from_dict(controller, values), "given"
-    return gains, "given"
+    if not isinstance(gains, controller.gains_type):
+        raise ValueError(f"gains of type {type(gains).__name__} given to controller "
+                         f"{controller.name!r}: must be {controller.gains_type.__name__}")
+    return validate_gains(gains), "given"
 
 
 def _params_dict(p: Params) -> dict:
