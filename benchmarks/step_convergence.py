@@ -30,7 +30,7 @@ RUNS = [("2e4", 1), ("2e4", 2), ("2e4", 8), ("2e5", 1), ("2e5", 2), ("2e5", 8)]
 def run_sweep(out: pathlib.Path, controller: str, cavitation: str, substeps: int, n: int):
     if (out / "results.npz").exists():
         return
-    cmd = [sys.executable, "-m", "ups3s_jax.cli", "sweep", "--standard-mc", "--n-samples", str(n),
+    cmd = [sys.executable, "-m", "ups3s", "sweep", "--standard-mc", "--n-samples", str(n),
            "--controller", controller, "--substeps", str(substeps),
            "--grid", f"cavitation_pressure={cavitation}", "--out", str(out), "--no-progress"]
     print("+", " ".join(cmd), flush=True)

@@ -57,7 +57,7 @@ def test_two_processes_gather_every_sample_exactly_once(tmp_path):
         log = open(tmp_path / f"log{rank}.txt", "w")
         logs.append(log)
         procs.append(subprocess.Popen(
-            [sys.executable, "-m", "ups3s_jax.cli", *ARGS, "--out", str(out), "--distributed",
+            [sys.executable, "-m", "ups3s", *ARGS, "--out", str(out), "--distributed",
              "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
              "--process-id", str(rank)],
             env=_env(), cwd=REPO, stdout=log, stderr=subprocess.STDOUT))

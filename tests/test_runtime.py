@@ -60,11 +60,11 @@ def test_command_stores_its_compiled_rollout_and_says_so(tmp_path):
     # `ups3s info` reports the cache; the reuse itself is JAX's (timed in docs/performance.md)
     cache = tmp_path / "cache"
     env = {**os.environ, "UPS3S_COMPILATION_CACHE": str(cache)}
-    subprocess.run([sys.executable, "-m", "ups3s_jax.cli", "simulate", "--controller", "pid",
+    subprocess.run([sys.executable, "-m", "ups3s", "simulate", "--controller", "pid",
                     "--duration", "1", "--out", str(tmp_path / "out")], env=env,
                    capture_output=True, text=True, timeout=600, check=True)
     entries = [p.name for p in cache.iterdir()]
     assert any(name.startswith("jit_compiled_rollout") for name in entries), entries
-    info = subprocess.run([sys.executable, "-m", "ups3s_jax.cli", "info"], env=env,
+    info = subprocess.run([sys.executable, "-m", "ups3s", "info"], env=env,
                           capture_output=True, text=True, timeout=300, check=True).stdout
     assert f"compilation cache            on ({cache})" in info

@@ -123,7 +123,7 @@ def _start_background():
     global _SHARDED, _SENSITIVITY
     d = pathlib.Path(tempfile.mkdtemp(prefix="ups3s_sweep_out_"))
     atexit.register(shutil.rmtree, d, True)
-    _SHARDED = _Background("sharded", ["-m", "ups3s_jax.cli", *SHARDED_ARGS,
+    _SHARDED = _Background("sharded", ["-m", "ups3s", *SHARDED_ARGS,
                                        "--out", str(d / "sharded")], devices=2)
     _SHARDED.out = d / "sharded"
     _SENSITIVITY = _Background("sensitivity", ["-c", SENSITIVITY_SCRIPT,
@@ -299,7 +299,7 @@ def test_diverged_samples_are_failures_excluded_and_reported(tmp_path):
 
 
 def test_cli_sweep_progress_and_summary(tmp_path, capsys):
-    from ups3s_jax.cli import main
+    from ups3s.cli import main
 
     args = ["sweep", "--grid", "bulk_modulus=3e8,1e9", "--n-samples", "2", "--controller", "pid",
             "--duration", str(DURATION), "--t-start", str(T_START), "--chunk-size", str(CHUNK),
@@ -313,8 +313,9 @@ def test_cli_sweep_progress_and_summary(tmp_path, capsys):
     assert "4/4 samples done" in out.out and "mean z_c" in out.out and "failures: 0" in out.out
     assert (tmp_path / "cli" / "results.npz").exists()
     assert (tmp_path / "cli" / "zc_distribution.png").exists()
-    with pytest.raises(SystemExit, match="bulk_modulus"):
-        main(["sweep", "--dist", "bulk_modulus=uniform(2e9,1e9)", "--out", str(tmp_path / "x")])
+    assert main(["sweep", "--dist", "bulk_modulus=uniform(2e9,1e9)",
+                 "--out", str(tmp_path / "x")]) == 1
+    assert "bulk_modulus" in capsys.readouterr().err
 
 
 def test_sharded_over_two_devices_equals_unsharded():

@@ -396,7 +396,7 @@ def test_plant_samples_ranges_and_fixed_validation_set():
 # --------------------------------------------------------------------------- configuration
 
 
-def test_config_errors_name_key_value_and_allowed(tmp_path):
+def test_config_errors_name_key_value_and_allowed(tmp_path, capsys):
     cases = [
         ({"optimizer": {"learning_rate": -1.0}}, ["optimizer.learning_rate", "-1", "> 0"]),
         ({"steps": 2.5}, ["steps", "2.5", "integer"]),
@@ -425,13 +425,13 @@ def test_config_errors_name_key_value_and_allowed(tmp_path):
     cfg2 = config_from_dict({"optimizer": {"warmup_steps": 1}}, "command line", base=cfg)
     assert cfg2.optimizer.learning_rate == 0.05 and cfg2.optimizer.warmup_steps == 1
     path.write_text("horizon = 'long'\n")
-    from ups3s_jax.cli import main
+    from ups3s.cli import main
 
-    with pytest.raises(SystemExit) as err:
-        main(["tune", "--config", str(path)])
-    assert "horizon" in str(err.value) and "'long'" in str(err.value)
-    with pytest.raises(SystemExit, match="steps = 0"):
-        main(["tune", "--steps", "0"])
+    assert main(["tune", "--config", str(path)]) == 1
+    err = capsys.readouterr().err
+    assert "horizon" in err and "'long'" in err and len(err.strip().splitlines()) == 1
+    assert main(["tune", "--steps", "0"]) == 1
+    assert "steps = 0" in capsys.readouterr().err
     assert TuneConfig().controller == "compound"
 
 
