@@ -355,12 +355,20 @@ def test_plots_write_files(tmp_path):
     mc = _fake_result(sw.SweepSpec(distributions=sw.standard_distributions(), n_samples=40))
     assert grid.grid_stat("zc_mean").shape == (3, 4)
     assert grid.grid_stat("diverged_fraction").sum() == pytest.approx(0.5)  # 1 of 2 replicates
-    files = [plots.plot_heatmap(grid, tmp_path / "h.png"),
-             plots.plot_failure_map(grid, tmp_path / "f.png"),
-             plots.plot_failure_map(mc, tmp_path / "fm.png", "bulk_modulus", "platform_mass"),
-             plots.plot_distribution({"pid": mc, "compound": grid}, tmp_path / "d.png"),
-             plots.plot_comparison({"pid": mc, "compound": grid}, tmp_path / "c.png")]
-    for f in files:
+    import matplotlib
+    from matplotlib.figure import Figure
+
+    from ups3s_jax.plotting import save_figure
+
+    backend = matplotlib.get_backend()
+    figs = {"h": plots.plot_heatmap(grid), "f": plots.plot_failure_map(grid),
+            "fm": plots.plot_failure_map(mc, "bulk_modulus", "platform_mass"),
+            "d": plots.plot_distribution({"pid": mc, "compound": grid}),
+            "c": plots.plot_comparison({"pid": mc, "compound": grid})}
+    assert matplotlib.get_backend() == backend          # the library leaves the backend alone
+    for name, fig in figs.items():
+        assert isinstance(fig, Figure)
+        f = save_figure(fig, tmp_path / f"{name}.png")
         assert f.exists() and f.stat().st_size > 1000
 
 

@@ -139,6 +139,12 @@ def test_resume_is_bit_identical(tuner, uninterrupted, tmp_path):
     other = Tuner(tuner.problem, total_steps=TOTAL_STEPS + 1, n_starts=2, seed=0)
     with pytest.raises(ValueError, match="total_steps"):
         other.load_checkpoint(path)
+    # a damaged checkpoint (truncated, empty, not an npz) is refused by name, not a traceback
+    for damage in (path.read_bytes()[:200], b"", b"pickled? no"):
+        path.write_bytes(damage)
+        with pytest.raises(ValueError, match=r"checkpoint .*ckpt.npz: damaged or not a tuning "
+                                             r"checkpoint"):
+            same.load_checkpoint(path)
 
 
 def test_non_finite_step_is_skipped_and_counted(tuner):

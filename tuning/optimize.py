@@ -58,12 +58,15 @@ import math
 import os
 import pathlib
 import time
+import zipfile
 from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+
+from ups3s_jax.io import atomic_savez
 
 from .problem import TuningProblem
 
@@ -445,44 +448,49 @@ class Tuner:
         meta = {"format": "ups3s-tuning-checkpoint-1", "step": int(state.step),
                 "n_leaves": len(leaves), "fingerprint": self.fingerprint()}
         arrays["meta"] = np.asarray(json.dumps(meta))
-        tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-        return path
+        return atomic_savez(path, arrays)
 
     def load_checkpoint(self, path) -> tuple[TrainState, dict]:
         """(state, history) from ``path``; ValueError if it belongs to another run."""
         path = pathlib.Path(path)
         if not path.exists():
             raise ValueError(f"checkpoint = {str(path)!r} is not allowed: no such file")
-        with np.load(path, allow_pickle=False) as data:
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
             meta = json.loads(str(data["meta"]))
-            mine = json.loads(json.dumps(self.fingerprint()))
-            if meta.get("format") != "ups3s-tuning-checkpoint-1":
-                raise ValueError(f"checkpoint {path}: unknown format {meta.get('format')!r}")
-            theirs = meta["fingerprint"]
-            diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
-            if diff:
-                detail = []
-                for k in diff:
-                    if k == "problem":
-                        sub = sorted(j for j in set(mine[k]) | set(theirs.get(k, {}))
-                                     if mine[k].get(j) != theirs.get(k, {}).get(j))
-                        detail.append(f"problem ({', '.join(sub)})")
-                    else:
-                        detail.append(f"{k} (checkpoint {theirs.get(k)!r}, this run "
-                                      f"{mine.get(k)!r})")
-                raise ValueError(f"checkpoint {path} belongs to another tuning run: it differs "
-                                 f"in {'; '.join(detail)}")
-            template = self.init_state()
-            treedef = jax.tree.structure(template)
-            leaves = [data[f"state_{i:04d}"] for i in range(meta["n_leaves"])]
-            ref = jax.tree.leaves(template)
-            if len(leaves) != len(ref):
-                raise ValueError(f"checkpoint {path}: {len(leaves)} state leaves, expected "
-                                 f"{len(ref)}")
-            leaves = [jnp.asarray(x, dtype=r.dtype) for x, r in zip(leaves, ref)]
-            state = jax.tree.unflatten(treedef, leaves)
-            history = {k[len("history__"):]: list(data[k]) for k in data.files
-                       if k.startswith("history__")}
+            if not isinstance(meta, dict) or not isinstance(meta.get("fingerprint"), dict):
+                raise ValueError("no run description")
+        except (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile) as err:
+            raise ValueError(f"checkpoint {path}: damaged or not a tuning checkpoint "
+                             f"({type(err).__name__}: {err}); delete it, or rerun without "
+                             "--resume to start fresh") from None
+        mine = json.loads(json.dumps(self.fingerprint()))
+        if meta.get("format") != "ups3s-tuning-checkpoint-1":
+            raise ValueError(f"checkpoint {path}: unknown format {meta.get('format')!r}")
+        theirs = meta["fingerprint"]
+        diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+        if diff:
+            detail = []
+            for k in diff:
+                if k == "problem":
+                    sub = sorted(j for j in set(mine[k]) | set(theirs.get(k, {}))
+                                 if mine[k].get(j) != theirs.get(k, {}).get(j))
+                    detail.append(f"problem ({', '.join(sub)})")
+                else:
+                    detail.append(f"{k} (checkpoint {theirs.get(k)!r}, this run "
+                                  f"{mine.get(k)!r})")
+            raise ValueError(f"checkpoint {path} belongs to another tuning run: it differs "
+                             f"in {'; '.join(detail)}")
+        template = self.init_state()
+        treedef = jax.tree.structure(template)
+        leaves = [data[f"state_{i:04d}"] for i in range(meta["n_leaves"])]
+        ref = jax.tree.leaves(template)
+        if len(leaves) != len(ref):
+            raise ValueError(f"checkpoint {path}: {len(leaves)} state leaves, expected "
+                             f"{len(ref)}")
+        leaves = [jnp.asarray(x, dtype=r.dtype) for x, r in zip(leaves, ref)]
+        state = jax.tree.unflatten(treedef, leaves)
+        history = {k[len("history__"):]: list(data[k]) for k in data
+                   if k.startswith("history__")}
         return state, history

@@ -73,7 +73,7 @@ def run_tune(cfg: TuneConfig, log=print, progress: bool = True) -> dict:
     """Run the whole ``ups3s tune`` job (module docstring); returns a summary dict with the
     table, rows, files, wall times and the tuning results."""
     import ups3s_jax as ups
-    from ups3s_jax.plotting import plot_trajectory
+    from ups3s_jax.plotting import plot_trajectory, save_figures
 
     t_all = time.perf_counter()
     out = pathlib.Path(cfg.out)
@@ -94,6 +94,8 @@ def run_tune(cfg: TuneConfig, log=print, progress: bool = True) -> dict:
             f"horizon, {cfg.steps} steps x {tuner.n_starts} start(s), {cfg.sensors} sensors, "
             f"{plant}, {cfg.grad_mode}-mode gradients (the first step compiles)")
         bar = ProgressBar(f"  {problem.controller.name:>8s}") if progress else None
+        if cfg.resume and not ckpt.exists():
+            log(f"  resume: no checkpoint {ckpt}; starting fresh")
         if cfg.resume and ckpt.exists():
             log(f"  resuming from {ckpt}")
             res = tuner.resume(ckpt, checkpoint_every=cfg.checkpoint_every, progress=bar)
@@ -144,9 +146,9 @@ def run_tune(cfg: TuneConfig, log=print, progress: bool = True) -> dict:
                                    for n, _, _, _ in jobs}, out / "loss_curve.png"))
     files.append(plot_before_after(trajs, out / "tracking_before_after.png"))
     for label in ("hand-set", "tuned"):
-        files += plot_trajectory(trajs[f"{main} {label}"], out,
-                                 prefix=f"{main}_{label.replace('-', '_')}_",
-                                 title=f"{main}, {label} gains, {cfg.eval_duration:g} s")
+        files += save_figures(plot_trajectory(
+            trajs[f"{main} {label}"], title=f"{main}, {label} gains, {cfg.eval_duration:g} s"),
+            out, prefix=f"{main}_{label.replace('-', '_')}_")
     robust_stats = None
     if cfg.robust.samples > 0:
         log(f"held-out validation: {cfg.robust.validation_samples} fixed plant samples, "

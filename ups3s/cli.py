@@ -119,7 +119,9 @@ def cmd_simulate(args) -> int:
 
     import ups3s_jax as ups
     from ups3s_jax.control import get_controller, load_gains
-    from ups3s_jax.plotting import plot_trajectory, save_trajectory
+    from ups3s_jax.plotting import plot_trajectory, save_figures
+    from ups3s_jax.provenance import provenance
+    from ups3s_jax.trajectory_io import save_trajectory, trajectory_to_csv
 
     sensors = ups.SensorConfig.ideal() if args.ideal_sensors else ups.SensorConfig()
     p, sensors = _parse_overrides(args.set, ups.default_params(), sensors)
@@ -139,9 +141,16 @@ def cmd_simulate(args) -> int:
     traj = ups.simulate(p, controller, gains=gains, duration=args.duration, sensors=sensors,
                         config=config, key=jax.random.PRNGKey(args.seed))
     print_summary(controller.name, traj)
-    npz = save_trajectory(traj, out / f"{controller.name}_trajectory.npz")
-    pngs = plot_trajectory(traj, out, prefix=f"{controller.name}_",
-                           title=f"{controller.name}, {args.duration:g} s, {args.model} plant")
+    record = provenance(params=p, sensors=sensors, controller=controller,
+                        gains=controller.default_gains() if gains is None else gains,
+                        seed=args.seed, config=config, duration_s=args.duration,
+                        reference="paper_motion", command=["ups3s", *sys.argv[1:]])
+    npz = save_trajectory(traj, out / f"{controller.name}_trajectory.npz", record)
+    if args.csv:
+        print(f"wrote {trajectory_to_csv(traj, out / f'{controller.name}_trajectory.csv')}")
+    pngs = save_figures(plot_trajectory(
+        traj, title=f"{controller.name}, {args.duration:g} s, {args.model} plant"),
+        out, prefix=f"{controller.name}_")
     print(f"wrote {npz}")
     for path in pngs:
         print(f"wrote {path}")
@@ -185,6 +194,7 @@ def cmd_sweep(args) -> int:
     from ups3s_jax.control import get_controller, load_gains
     from ups3s_jax.sweeps.options import print_summary as print_sweep_summary
     from ups3s_jax.sweeps.options import spec_from_options
+    from ups3s_jax.plotting import save_figure
     from ups3s_jax.sweeps.plots import plot_distribution, plot_failure_map, plot_heatmap
     from ups3s_jax.sweeps.progress import ProgressBar
     from ups3s_jax.sweeps.runner import run_sweep
@@ -232,11 +242,12 @@ def cmd_sweep(args) -> int:
         print(f"partial: {int(result.done.sum())}/{result.n} samples in {out / 'chunks'}; run the "
               "same command again to resume")
     if args.plots and result.complete:
-        files = [plot_distribution({controller.name: result}, out / "zc_distribution.png")]
+        files = [save_figure(plot_distribution({controller.name: result}),
+                             out / "zc_distribution.png", 120)]
         if len(spec.grid) >= 2:
-            files.append(plot_heatmap(result, out / "zc_heatmap.png"))
+            files.append(save_figure(plot_heatmap(result), out / "zc_heatmap.png", 120))
         if len(spec.grid) >= 2 or len(spec.targets) >= 2:
-            files.append(plot_failure_map(result, out / "failure_map.png"))
+            files.append(save_figure(plot_failure_map(result), out / "failure_map.png", 120))
         for f in files:
             print(f"wrote {f}")
     return 0 if result.complete else EXIT_PARTIAL
@@ -425,6 +436,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict]:
                      help="override a plant or sensor parameter (repeatable), e.g. "
                           "bulk_modulus=2e8, platform_com[2]=0.15, external_torque=0,0,20, "
                           "sensors.displacement_noise_std=0")
+    sim.add_argument("--csv", action="store_true",
+                     help="also write the trajectory as CSV (one row per control sample)")
     sim.add_argument("--out", default="out/simulate", help="output folder")
     pap = subs["paper"] = sub.add_parser(
         "paper", parents=[common], help="reproduce the paper's experiment (Figs. 10-14, z_c "

@@ -1,4 +1,9 @@
-"""Plots of a trajectory (matplotlib, Agg backend: works with no screen)."""
+"""Figures of a trajectory, and saving figures and trajectories.
+
+The plot functions return matplotlib ``Figure`` objects built without pyplot: they leave the
+backend and pyplot's figure list alone (a notebook shows them, a script saves them with
+:func:`save_figure`). Only the command line selects a backend (Agg).
+"""
 
 from __future__ import annotations
 
@@ -6,47 +11,49 @@ import pathlib
 
 import numpy as np
 
-__all__ = ["plot_trajectory", "save_trajectory"]
+__all__ = ["plot_trajectory", "save_figure", "save_figures"]
 
 _AXES = ("roll", "pitch", "yaw")
 
 
-def _pyplot():
-    import matplotlib
+def new_figure(**kwargs):
+    """A matplotlib Figure not registered with pyplot (no backend needed)."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return Figure(**kwargs)
 
 
-def save_trajectory(traj, path) -> pathlib.Path:
-    """Write every field of a Trajectory to an .npz file (numpy arrays)."""
+def save_figure(fig, path, dpi: int = 110, bbox_inches="tight", **kwargs) -> pathlib.Path:
+    """Write ``fig`` to ``path`` (format from the suffix), atomically; returns the path."""
+    from .io import atomic_open
+
     path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, **{k: np.asarray(v) for k, v in traj._asdict().items()})
+    with atomic_open(path, "wb") as fh:
+        fig.savefig(fh, format=path.suffix.lstrip(".") or "png", dpi=dpi,
+                    bbox_inches=bbox_inches, **kwargs)
     return path
 
 
-def plot_trajectory(traj, out_dir, prefix: str = "", title: str = "") -> list[pathlib.Path]:
-    """PNG plots of attitude (with reference), leg displacements, chamber pressures and valve
-    inputs; returns the written paths."""
-    plt = _pyplot()
+def save_figures(figures: dict, out_dir, prefix: str = "", dpi: int = 110) -> list[pathlib.Path]:
+    """{name: Figure} -> ``out_dir/<prefix><name>.png`` each; returns the paths."""
     out = pathlib.Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    return [save_figure(fig, out / f"{prefix}{name}.png", dpi) for name, fig in figures.items()]
+
+
+def plot_trajectory(traj, title: str = "") -> dict:
+    """Figures of a trajectory: {"attitude" (with reference), "leg_displacements",
+    "pressures", "valve_inputs": Figure}."""
     t = np.asarray(traj.t)
-    paths = []
+    figures = {}
 
     def finish(fig, name):
         if title:
             fig.suptitle(title)
         fig.tight_layout()
-        path = out / f"{prefix}{name}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
+        figures[name] = fig
 
-    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    fig = new_figure(figsize=(8, 7))
+    axes = fig.subplots(3, 1, sharex=True)
     q, q_ref = np.asarray(traj.q), np.asarray(traj.q_ref)
     for i, ax in enumerate(axes):
         ax.plot(t, q_ref[:, i], "k--", lw=1, label="reference")
@@ -57,7 +64,8 @@ def plot_trajectory(traj, out_dir, prefix: str = "", title: str = "") -> list[pa
     axes[-1].set_xlabel("t (s)")
     finish(fig, "attitude")
 
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig = new_figure(figsize=(8, 4))
+    ax = fig.subplots()
     x, x_ref = np.asarray(traj.displacement), np.asarray(traj.displacement_ref)
     for i in range(3):
         ax.plot(t, x_ref[:, i], "k--", lw=0.8)
@@ -68,7 +76,8 @@ def plot_trajectory(traj, out_dir, prefix: str = "", title: str = "") -> list[pa
     ax.grid(alpha=0.3)
     finish(fig, "leg_displacements")
 
-    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    fig = new_figure(figsize=(8, 6))
+    axes = fig.subplots(2, 1, sharex=True)
     for ax, name, data in ((axes[0], "P_A (cap side)", traj.pressure_a),
                            (axes[1], "P_B (rod side)", traj.pressure_b)):
         data = np.asarray(data) / 1e6
@@ -80,7 +89,8 @@ def plot_trajectory(traj, out_dir, prefix: str = "", title: str = "") -> list[pa
     axes[-1].set_xlabel("t (s)")
     finish(fig, "pressures")
 
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig = new_figure(figsize=(8, 4))
+    ax = fig.subplots()
     u = np.asarray(traj.valve_input)
     for i in range(3):
         ax.plot(t, u[:, i], lw=1, label=f"valve {i + 1}")
@@ -89,4 +99,4 @@ def plot_trajectory(traj, out_dir, prefix: str = "", title: str = "") -> list[pa
     ax.legend()
     ax.grid(alpha=0.3)
     finish(fig, "valve_inputs")
-    return paths
+    return figures

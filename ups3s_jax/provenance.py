@@ -6,11 +6,14 @@ sweep results: parameters, gains, controller, seed, code version and config.
 
 from __future__ import annotations
 
+import dataclasses
+import datetime
 import pathlib
 
 import jax
+import numpy as np
 
-__all__ = ["code_version"]
+__all__ = ["code_version", "provenance", "controller_record"]
 
 
 
@@ -56,3 +59,55 @@ def code_version() -> dict:
 
     return {"ups3s": __version__, "git_commit": _git_commit(pathlib.Path(__file__).resolve()),
             "jax": jax.__version__}
+
+
+def _plain(x):
+    """JSON-ready: arrays as lists, NamedTuples as dicts, FrozenTree as its leaves."""
+    from .control.base import FrozenTree
+
+    if isinstance(x, FrozenTree):
+        x = x.value
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return {f.name: _plain(getattr(x, f.name)) for f in dataclasses.fields(x)}
+    if hasattr(x, "_asdict"):
+        return {k: _plain(v) for k, v in x._asdict().items()}
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, (np.ndarray, np.generic, jax.Array)):
+        return np.asarray(x).tolist()
+    return x
+
+
+def controller_record(controller) -> dict:
+    """{"name", "family", "class", "configuration": its dataclass fields}."""
+    return {"name": controller.name, "family": getattr(controller, "family", None),
+            "class": f"{type(controller).__module__}.{type(controller).__qualname__}",
+            "configuration": _plain(controller) if dataclasses.is_dataclass(controller) else {}}
+
+
+def provenance(*, params=None, sensors=None, controller=None, gains=None, seed=None,
+               config=None, **extra) -> dict:
+    """The record every output carries: parameters, gains, controller, seed, code version and
+    config (a RolloutConfig, a TuneConfig, ... as a dict), and the time it was written (UTC).
+    ``extra``: more JSON-ready entries (e.g. the command line)."""
+    from .control.base import gains_to_dict
+
+    out = {"code_version": code_version(),
+           "written_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(
+               timespec="seconds")}
+    if controller is not None:
+        out["controller"] = controller_record(controller)
+    if gains is not None:
+        out["gains"] = gains_to_dict(gains)
+    if seed is not None:
+        out["seed"] = seed
+    if params is not None:
+        out["params"] = _plain(params)
+    if sensors is not None:
+        out["sensors"] = _plain(sensors)
+    if config is not None:
+        out["config"] = _plain(config)
+    out.update({k: _plain(v) for k, v in extra.items()})
+    return out

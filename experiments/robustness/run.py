@@ -70,6 +70,7 @@ def run_study(out_dir="out/robustness", duration=20.0, n_bulk=7, n_payload=7, mc
     jax.config.update("jax_enable_x64", True)
     import ups3s_jax.sweeps as sw
     from ups3s_jax.control import get_controller, load_gains, read_gains_file
+    from ups3s_jax.plotting import save_figure
     from ups3s_jax.sweeps import plots
     from ups3s_jax.sweeps.progress import ProgressBar
 
@@ -97,9 +98,11 @@ def run_study(out_dir="out/robustness", duration=20.0, n_bulk=7, n_payload=7, mc
     grid = {}
     for label, name, gains in runs:
         grid[label] = sweep(grid_spec, f"grid_{label}", name, gains, label)
-        files.append(plots.plot_heatmap(grid[label], out / f"heatmap_{label}.png",
-                                        title=f"{label}: mean z_c from {t_start:g} s"))
-        files.append(plots.plot_failure_map(grid[label], out / f"failure_map_{label}.png"))
+        files.append(save_figure(plots.plot_heatmap(
+            grid[label], title=f"{label}: mean z_c from {t_start:g} s"),
+            out / f"heatmap_{label}.png", 120))
+        files.append(save_figure(plots.plot_failure_map(grid[label]),
+                                 out / f"failure_map_{label}.png", 120))
     rows = [_row(k, v, t_start) for k, v in grid.items()]
     report["grid"] = {"rows": rows, "mean_zc_grid": {k: v.grid_stat("zc_mean").tolist()
                                                      for k, v in grid.items()},
@@ -107,25 +110,27 @@ def run_study(out_dir="out/robustness", duration=20.0, n_bulk=7, n_payload=7, mc
                       "platform_mass": grid[runs[0][0]].grid_values("platform_mass").tolist()}
     md += [_table(rows, f"Grid: bulk modulus 2e8..1.4e9 Pa ({n_bulk}) x payload 0.5..2x "
                         f"({n_payload}), prototype sensors"), ""]
-    files.append(plots.plot_distribution(grid, out / "grid_zc_distribution.png",
-                                         title="mean z_c over the grid cells"))
+    files.append(save_figure(plots.plot_distribution(grid, title="mean z_c over the grid cells"),
+                             out / "grid_zc_distribution.png", 120))
     if mc:
         mc_spec = sw.standard_monte_carlo(mc, seed=seed)
         mcs = {}
         for label, name, gains in runs:
             mcs[label] = sweep(mc_spec, f"mc_{label}", name, gains, label)
-            files.append(plots.plot_failure_map(mcs[label], out / f"mc_failure_map_{label}.png",
-                                                "bulk_modulus", "platform_mass"))
+            files.append(save_figure(plots.plot_failure_map(mcs[label], "bulk_modulus",
+                                                            "platform_mass"),
+                                     out / f"mc_failure_map_{label}.png", 120))
         rows = [_row(k, v, t_start) for k, v in mcs.items()]
         report["monte_carlo"] = {"rows": rows, "n_samples": mc, "seed": seed}
         md += [_table(rows, f"Monte Carlo: {mc} samples of the standard distributions, "
                             f"seed {seed} (same samples for every controller)"), ""]
-        files.append(plots.plot_distribution(mcs, out / "mc_zc_distribution.png"))
-        files.append(plots.plot_comparison(mcs, out / "mc_comparison.png",
-                                           title=f"robustness, {mc} Monte-Carlo samples"))
+        files.append(save_figure(plots.plot_distribution(mcs), out / "mc_zc_distribution.png",
+                                 120))
+        files.append(save_figure(plots.plot_comparison(
+            mcs, title=f"robustness, {mc} Monte-Carlo samples"), out / "mc_comparison.png", 120))
     else:
-        files.append(plots.plot_comparison(grid, out / "grid_comparison.png",
-                                           title="robustness over the grid"))
+        files.append(save_figure(plots.plot_comparison(grid, title="robustness over the grid"),
+                                 out / "grid_comparison.png", 120))
     if sensitivity:
         report["sensitivity"] = {}
         for label, name, gains in runs:

@@ -1,4 +1,5 @@
-"""Figures of sweeps (matplotlib, Agg backend; every function writes a PNG and returns its path).
+"""Figures of sweeps: every function returns a matplotlib Figure (built without pyplot, so the
+backend is left alone; save one with ``ups3s_jax.plotting.save_figure``).
 
 plot_heatmap        a metric (default mean z_c) over two grid axes (bulk modulus x payload)
 plot_distribution   histogram and empirical CDF of a metric, one curve per sweep
@@ -30,21 +31,10 @@ _AXIS = {"bulk_modulus": ("bulk modulus (GPa)", 1e-9), "platform_mass": ("platfo
          "supply_pressure": ("supply pressure (MPa)", 1e-6)}
 
 
-def _plt():
-    import matplotlib
+def _figure(**kwargs):
+    from ..plotting import new_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig, path):
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120, bbox_inches="tight")
-    _plt().close(fig)
-    return path
+    return new_figure(**kwargs)
 
 
 def _axis_label(result: SweepResult, target: str):
@@ -90,13 +80,12 @@ def _reduce_to(result, arr, x, y, reducer):
     return reducer(a)
 
 
-def plot_heatmap(result: SweepResult, path, metric: str = "zc_mean", x: str | None = None,
+def plot_heatmap(result: SweepResult, metric: str = "zc_mean", x: str | None = None,
                  y: str | None = None, title: str | None = None, vmax: float | None = None):
     """Mean over replicates (diverged excluded) of ``metric`` on the (x, y) grid; cells with a
     diverged replicate are marked with their diverged count."""
     import warnings
 
-    plt = _plt()
     x, y = _two_axes(result, x, y)
     vals = np.where(result.ok(), result.metrics[metric], np.nan)
     with warnings.catch_warnings():
@@ -105,7 +94,8 @@ def plot_heatmap(result: SweepResult, path, metric: str = "zc_mean", x: str | No
     ndiv = _reduce_to(result, result.diverged, x, y, lambda a: np.sum(a, -1))
     xv, yv = result.grid_values(x), result.grid_values(y)
     (xl, xs), (yl, ys) = _axis_label(result, x), _axis_label(result, y)
-    fig, ax = plt.subplots(figsize=(6.4, 4.8))
+    fig = _figure(figsize=(6.4, 4.8))
+    ax = fig.subplots()
     im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis", vmin=0, vmax=vmax,
                    extent=_extent(xv * xs, yv * ys))
     fig.colorbar(im, ax=ax, label=_LABELS.get(metric, metric))
@@ -122,7 +112,7 @@ def plot_heatmap(result: SweepResult, path, metric: str = "zc_mean", x: str | No
     ax.set_xlabel(xl)
     ax.set_ylabel(yl)
     ax.set_title(title or f"{result.config.get('controller', '')}: {_LABELS.get(metric, metric)}")
-    return _save(fig, path)
+    return fig
 
 
 def _centres(v):
@@ -146,12 +136,12 @@ def _ticks(ax, xv, yv):
     ax.set_yticklabels([f"{v:.3g}" for v in yv], fontsize=7)
 
 
-def plot_distribution(results: dict, path, metric: str = "zc_mean", bins: int = 30,
+def plot_distribution(results: dict, metric: str = "zc_mean", bins: int = 30,
                       title: str | None = None):
     """Histogram and empirical CDF of ``metric`` over the non-diverged samples of each sweep
     (``results``: {label: SweepResult}); the legend gives n and the number diverged."""
-    plt = _plt()
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+    fig = _figure(figsize=(11, 4.2), constrained_layout=True)
+    ax1, ax2 = fig.subplots(1, 2)
     finite = [np.asarray(r.metrics[metric])[r.ok()] for r in results.values()]
     allv = np.concatenate([f[np.isfinite(f)] for f in finite]) if finite else np.zeros(0)
     edges = np.histogram_bin_edges(allv, bins=bins) if allv.size else bins
@@ -170,10 +160,10 @@ def plot_distribution(results: dict, path, metric: str = "zc_mean", bins: int = 
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.suptitle(title or f"distribution of {_LABELS.get(metric, metric)} (diverged excluded)")
-    return _save(fig, path)
+    return fig
 
 
-def plot_failure_map(result: SweepResult, path, x: str | None = None, y: str | None = None,
+def plot_failure_map(result: SweepResult, x: str | None = None, y: str | None = None,
                      title: str | None = None):
     """Grid sweep: each (x, y) cell coloured by the worst outcome over its replicates (ok,
     saturation, end stop, diverged) with the fraction of replicates that had it. Monte-Carlo
@@ -181,10 +171,10 @@ def plot_failure_map(result: SweepResult, path, x: str | None = None, y: str | N
     from matplotlib.colors import ListedColormap
     from matplotlib.patches import Patch
 
-    plt = _plt()
     cat = failure_category(result)
     cmap = ListedColormap(_CAT_COLORS)
-    fig, ax = plt.subplots(figsize=(6.4, 4.8))
+    fig = _figure(figsize=(6.4, 4.8))
+    ax = fig.subplots()
     names = [n for n, _ in result.spec.grid]
     if len(names) >= 2 and (x is None or (parse_target(x).name in names
                                           and parse_target(y).name in names)):
@@ -223,16 +213,16 @@ def plot_failure_map(result: SweepResult, path, x: str | None = None, y: str | N
     ax.set_xlabel(xl)
     ax.set_ylabel(yl)
     ax.set_title(title or f"{result.config.get('controller', '')}: failure map")
-    return _save(fig, path)
+    return fig
 
 
-def plot_comparison(results: dict, path, metric: str = "zc_mean", title: str | None = None):
+def plot_comparison(results: dict, metric: str = "zc_mean", title: str | None = None):
     """Robustness of several controllers on the same samples ({label: SweepResult}): CDF of
     ``metric``, its mean / median / p95 / max bars, and the failure counts."""
     import warnings
 
-    plt = _plt()
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4.2), constrained_layout=True)
+    fig = _figure(figsize=(14, 4.2), constrained_layout=True)
+    axes = fig.subplots(1, 3)
     labels = list(results)
     stats = {"mean": [], "median": [], "p95": [], "max": []}
     fails = {c: [] for c in CATEGORIES[1:]}
@@ -272,4 +262,4 @@ def plot_comparison(results: dict, path, metric: str = "zc_mean", title: str | N
     axes[2].set_ylabel("samples (worst outcome)")
     axes[2].legend(fontsize=7)
     fig.suptitle(title or "robustness comparison")
-    return _save(fig, path)
+    return fig

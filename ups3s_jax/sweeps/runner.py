@@ -46,10 +46,10 @@ import functools
 import hashlib
 import json
 import math
-import os
 import pathlib
 import shutil
 import time
+import zipfile
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -60,6 +60,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from ..control import (Controller, gains_from_dict, gains_to_dict, get_controller,
                        validate_gains)
 from ..params import Params, default_params, validate_params
+from ..io import atomic_open, atomic_savez, atomic_write_text
 from ..provenance import code_version
 from ..plant import initial_state
 from ..references import Reference, check_reference, paper_motion
@@ -72,6 +73,9 @@ from .spec import (PARAM_FIELDS, SweepSpec, apply_values, parse_target, sample_p
                    validate_points)
 
 __all__ = ["SweepResult", "run_sweep", "load_sweep", "initialize_distributed", "code_version",
+           "SweepInterrupted", "SweepInputs", "SweepPlan", "SweepStore", "LoopState",
+           "resolve_inputs", "plan_sweep", "open_store", "execute_chunks", "gather_results",
+           "refine_results",
            "summarize", "chunk_program"]
 
 CHUNK_DIR = "chunks"
@@ -250,20 +254,43 @@ class SweepResult:
         raise ValueError(f"{target!r} is not a grid axis of this sweep "
                          f"(axes: {[k for k, _ in self.spec.grid]})")
 
+    def to_csv(self, path) -> pathlib.Path:
+        """The per-sample table: sample, grid_index, mc_index, done, process_index, the varied
+        values (a vector target as one column per component) and every metric; SI units, a
+        header line first. Written atomically."""
+        cols = {"sample": np.arange(self.n), "grid_index": self.grid_index,
+                "mc_index": self.mc_index, "done": self.done.astype(int),
+                "process_index": self.process_index}
+        for k, v in self.values.items():
+            v = np.asarray(v, float)
+            if v.ndim == 1:
+                cols[k] = v
+            else:
+                for i in range(v.shape[1]):
+                    cols[f"{k}[{i}]"] = v[:, i]
+        for k, v in self.metrics.items():
+            cols[k] = np.asarray(v, float)
+        with atomic_open(path, "w") as fh:
+            fh.write(",".join(cols) + "\n")
+            np.savetxt(fh, np.column_stack(list(cols.values())), delimiter=",", fmt="%.17g")
+        return pathlib.Path(path)
+
     def save(self, out_dir) -> list[pathlib.Path]:
-        """Write results.npz and summary.json into ``out_dir``."""
+        """Write results.npz (with the sweep's definition and provenance as JSON, entry
+        ``config_json``), samples.csv and summary.json into ``out_dir``."""
         out = pathlib.Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
         arrays = {f"metric/{k}": v for k, v in self.metrics.items()}
         arrays.update({f"value/{k}": v for k, v in self.values.items()})
         arrays.update(sample_index=np.arange(self.n), grid_index=self.grid_index,
-                      mc_index=self.mc_index, process_index=self.process_index, done=self.done)
+                      mc_index=self.mc_index, process_index=self.process_index, done=self.done,
+                      config_json=np.asarray(json.dumps(self.config, default=_json)))
         npz = out / "results.npz"
-        _atomic_savez(npz, arrays)
+        atomic_savez(npz, arrays)
+        csv = self.to_csv(out / "samples.csv")
         summ = out / "summary.json"
-        _atomic_write(summ, json.dumps({**self.config, "summary": self.summary(),
+        atomic_write_text(summ, json.dumps({**self.config, "summary": self.summary(),
                                         "timing": self.timing}, indent=2, default=_json))
-        return [npz, summ]
+        return [npz, csv, summ]
 
 
 def _json(x):
@@ -327,37 +354,7 @@ def summarize(result: SweepResult, list_limit: int = 1000) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------
-# files
-
-
-def _atomic_write(path: pathlib.Path, text: str):
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def _atomic_savez(path: pathlib.Path, arrays: dict):
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
-    os.replace(tmp, path)
-
-
-def _chunk_path(out: pathlib.Path, c: int) -> pathlib.Path:
-    return out / CHUNK_DIR / f"chunk_{c:06d}.npz"
-
-
-def _load_chunk(path: pathlib.Path, expected_index: np.ndarray):
-    try:
-        with np.load(path) as z:
-            data = {k: z[k] for k in z.files}
-    except Exception:  # a damaged file is recomputed
-        return None
-    if not np.array_equal(data.get("sample_index"), expected_index):
-        return None
-    if any(f"metric/{k}" not in data for k in METRICS):
-        return None
-    return data
+# definition and fingerprint
 
 
 def _fingerprint(definition: dict) -> str:
@@ -373,10 +370,6 @@ def _diff(a: dict, b: dict, prefix="") -> list[str]:
         elif json.dumps(a.get(k), default=_json) != json.dumps(b.get(k), default=_json):
             keys.append(prefix + k)
     return keys
-
-
-# ---------------------------------------------------------------------------------------------
-# run
 
 
 def _resolve_gains(controller: Controller, gains):
@@ -411,46 +404,33 @@ def _reference_id(reference: Reference, paper: bool) -> dict:
             "sha256": hashlib.sha256(arr.tobytes()).hexdigest()[:16]}
 
 
-def run_sweep(spec: SweepSpec, controller: str | Controller = "pid", gains=None, *,
-              duration: float = 10.0, reference: Reference | None = None, t_start: float = 1.0,
-              sensors: SensorConfig | None = None, config: RolloutConfig = RolloutConfig(),
-              nominal: Params | None = None, chunk_size: int = 64, out_dir=None,
-              resume: bool = True, max_chunks: int | None = None,
-              progress: Callable[[dict], Any] | None = None, devices=None,
-              gather: bool = True, refine_substeps: int | None = 8) -> SweepResult:
-    """Run every sample of ``spec`` with ``controller`` and return a :class:`SweepResult`.
+# ---------------------------------------------------------------------------------------------
+# stage 1: resolve and validate the inputs
 
-    Args:
-      spec: the :class:`SweepSpec` (grid x Monte-Carlo replicates).
-      controller: name ("pid", "joint", "compound") or a Controller (built from nominal params).
-      gains: its gains (NamedTuple, or a dict / gains-JSON dict); hand-set if None.
-      duration: s, of the paper motion (ignored when ``reference`` is given).
-      reference: a Reference (default: the paper's motion over ``duration``).
-      t_start: s, start of the metric window (default 1 s, SPEC 5; whole-run values are also
-        reported).
-      sensors: nominal SensorConfig (default: the prototype); sensors.* targets vary it.
-      config: RolloutConfig (static: dt, substeps, plant model).
-      nominal: nominal Params (default ``default_params()``); targets vary it per sample.
-      chunk_size: samples per compiled call (fixed; memory is bounded by one chunk).
-      out_dir: folder for config.json, chunk files, results.npz, summary.json (None: in memory).
-      resume: load finished chunks of the same sweep from ``out_dir`` (False: start over).
-      max_chunks: stop after computing this many new chunks (per process): the result is
-        partial (``complete`` False) and a rerun continues where it stopped.
-      progress: called after every chunk with a dict (chunks_done, chunks_total, samples_done,
-        n_samples, elapsed_s, samples_per_s, eta_s, n_diverged, process_index).
-      devices: the local devices to shard a chunk over (default ``jax.local_devices()``).
-      gather: with several processes, gather every process's samples (process_allgather) so
-        the result (and the files written by process 0) hold all of them.
-      refine_substeps: once every sample is done, rerun the samples the step may not resolve -
-        diverged, or a chamber below ``UNRESOLVED_PRESSURE_PA`` - with this many RK4 substeps
-        per tick (same plants and noise keys) and report those results instead, marked in the
-        ``refined_substeps`` metric (0: not rerun). None or 0, or no more substeps than
-        ``config``: no refinement. Single-process runs only (a multi-process run reports the
-        samples and leaves them). Saved in ``out_dir/refined.npz``, loaded again on resume.
-    Raises: ValueError for a bad spec, an invalid sample (naming field and sample) or a
-      different sweep already in ``out_dir``.
-    """
-    t_wall = time.perf_counter()
+
+class SweepInputs(NamedTuple):
+    """Everything a sweep runs with, resolved and validated (:func:`resolve_inputs`)."""
+
+    spec: SweepSpec
+    controller: Controller
+    gains: Any
+    gains_source: str
+    nominal: Params
+    sensors: SensorConfig
+    config: RolloutConfig
+    reference: Reference
+    paper: bool
+    t_start: float
+    chunk_size: int
+    dtype: Any
+
+
+def resolve_inputs(spec: SweepSpec, controller, gains, *, duration: float,
+                   reference: Reference | None, t_start: float, sensors: SensorConfig | None,
+                   config: RolloutConfig, nominal: Params | None, chunk_size,
+                   max_chunks=None) -> SweepInputs:
+    """Defaults filled in and every input checked, every sample included (block by block, so
+    memory stays bounded): ``ValueError`` naming the field, value and sample."""
     nominal = default_params() if nominal is None else nominal
     validate_params(nominal)
     sensors = SensorConfig() if sensors is None else sensors
@@ -459,7 +439,8 @@ def run_sweep(spec: SweepSpec, controller: str | Controller = "pid", gains=None,
             or chunk_size < 1:
         raise ValueError(f"chunk_size = {chunk_size!r} is not allowed: must be an integer >= 1")
     chunk_size = int(chunk_size)
-    if max_chunks is not None and (not isinstance(max_chunks, (int, np.integer)) or max_chunks < 0):
+    if max_chunks is not None and (not isinstance(max_chunks, (int, np.integer))
+                                   or max_chunks < 0):
         raise ValueError(f"max_chunks = {max_chunks!r} is not allowed: must be an integer >= 0")
     config.plant.check()
     if isinstance(controller, str):
@@ -471,154 +452,411 @@ def run_sweep(spec: SweepSpec, controller: str | Controller = "pid", gains=None,
         reference = paper_motion(control_times(duration, config.dt, dtype))
     check_reference(reference, nominal)
     t_last = float(np.asarray(reference.t)[-1])
-    if not np.isfinite(t_start) or t_start > t_last:
+    if not np.isfinite(t_start) or t_start < 0 or t_start > t_last:
         raise ValueError(f"t_start = {t_start!r} s is not allowed: the metric window must start "
                          f"within the run (0 .. {t_last:g} s)")
-
     n = spec.size
-    n_chunks = math.ceil(n / chunk_size)
-
-    # validate every sample before running anything (bounded memory: block by block)
     block = max(chunk_size, _VALIDATION_BLOCK)
     for start in range(0, n, block):
         idx = np.arange(start, min(n, start + block))
         pts = sample_points(spec, idx, nominal, sensors, dtype)
         validate_points(pts["values"], nominal, sensors, idx)
+    return SweepInputs(spec, controller, gains, gains_source, nominal, sensors, config,
+                       reference, paper, float(t_start), chunk_size, dtype)
 
+
+# ---------------------------------------------------------------------------------------------
+# stage 2: plan (definition, fingerprint, chunks of this process)
+
+
+class SweepPlan(NamedTuple):
+    """definition (what config.json records) and its fingerprint; meta = definition +
+    fingerprint + code version + seed; n samples in n_chunks chunks; ``mine`` the chunks this
+    process runs (c % process_count == rank); devices and the batch per call (the chunk size
+    rounded up to the devices)."""
+
+    definition: dict
+    fingerprint: str
+    meta: dict
+    n: int
+    n_chunks: int
+    mine: tuple
+    rank: int
+    n_proc: int
+    devices: tuple
+    batch: int
+
+    def chunk_indices(self, c: int, chunk_size: int) -> np.ndarray:
+        return np.arange(c * chunk_size, min(self.n, (c + 1) * chunk_size))
+
+
+def plan_sweep(inputs: SweepInputs, devices=None) -> SweepPlan:
+    spec, config = inputs.spec, inputs.config
     definition = {
         "spec": spec.to_dict(),
-        "n_samples_total": n,
-        "controller": controller.name,
-        "gains": gains_to_dict(gains),
-        "gains_source": gains_source,
-        "nominal_params": _params_dict(nominal),
-        "sensors": {k: float(v) for k, v in sensors._asdict().items()},
-        "reference": _reference_id(reference, paper),
-        "metric_window_start_s": float(t_start),
-        "rollout": {"dt": config.dt, "substeps": config.substeps, "plant_model": config.plant.model,
-                    "ideal_valve": config.plant.ideal_valve},
-        "chunk_size": chunk_size,
-        "dtype": str(dtype),
+        "n_samples_total": spec.size,
+        "controller": inputs.controller.name,
+        "gains": gains_to_dict(inputs.gains),
+        "gains_source": inputs.gains_source,
+        "nominal_params": _params_dict(inputs.nominal),
+        "sensors": {k: float(v) for k, v in inputs.sensors._asdict().items()},
+        "reference": _reference_id(inputs.reference, inputs.paper),
+        "metric_window_start_s": inputs.t_start,
+        "rollout": {"dt": config.dt, "substeps": config.substeps,
+                    "plant_model": config.plant.model, "ideal_valve": config.plant.ideal_valve},
+        "chunk_size": inputs.chunk_size,
+        "dtype": str(inputs.dtype),
         "reference_planned_with": "nominal parameters",
     }
     fingerprint = _fingerprint(definition)
     meta = {**definition, "fingerprint": fingerprint, "code_version": code_version(),
             "seed": spec.seed}
-
-    # processes and devices
+    n = spec.size
+    n_chunks = math.ceil(n / inputs.chunk_size)
     n_proc, rank = jax.process_count(), jax.process_index()
     devices = tuple(jax.local_devices() if devices is None else devices)
-    program = chunk_program(controller, config, devices)
-    mesh = program.mesh
-    n_dev = len(devices)
-    batch = math.ceil(chunk_size / n_dev) * n_dev
-    mine = [c for c in range(n_chunks) if c % n_proc == rank]
+    batch = math.ceil(inputs.chunk_size / len(devices)) * len(devices)
+    mine = tuple(c for c in range(n_chunks) if c % n_proc == rank)
+    return SweepPlan(definition, fingerprint, meta, n, n_chunks, mine, rank, n_proc, devices,
+                     batch)
 
-    out = None if out_dir is None else pathlib.Path(out_dir)
-    if out is not None:
-        (out / CHUNK_DIR).mkdir(parents=True, exist_ok=True)
-        cfg_path = out / "config.json"
-        if cfg_path.exists() and resume:
+
+# ---------------------------------------------------------------------------------------------
+# stage 3: the store (config.json, chunk files, refined.npz, results)
+
+
+class SweepInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a sweep; ``summary`` says what was saved and how to go on."""
+
+    def __init__(self, summary: str, chunks_saved: int):
+        super().__init__(summary)
+        self.summary = summary
+        self.chunks_saved = chunks_saved
+
+
+def _default_log(message: str) -> None:
+    import sys
+
+    print(f"sweep: {message}", file=sys.stderr, flush=True)
+
+
+def _digest(data: dict) -> str:
+    """sha256 of a chunk's arrays (names, dtypes, shapes, bytes), the fingerprint included."""
+    h = hashlib.sha256()
+    for k in sorted(data):
+        if k == "digest":
+            continue
+        a = np.ascontiguousarray(np.asarray(data[k]))
+        h.update(f"{k}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:16]
+
+
+class SweepStore:
+    """The sweep's folder: config.json, chunks/chunk_NNNNNN.npz, refined.npz, results.
+
+    Every chunk file carries the sweep's fingerprint, its sample indices and a digest of its
+    arrays. A chunk loaded on resume must match all three and its sample values; one that does
+    not (another sweep's, edited, damaged) is recomputed and overwritten, and ``log`` says so by
+    name. Every write is atomic (``ups3s_jax.io``)."""
+
+    def __init__(self, out: pathlib.Path, plan: SweepPlan, log: Callable[[str], Any]):
+        self.out, self.plan, self.log = out, plan, log
+
+    # -- paths
+    @property
+    def chunk_dir(self) -> pathlib.Path:
+        return self.out / CHUNK_DIR
+
+    def chunk_path(self, c: int) -> pathlib.Path:
+        return self.chunk_dir / f"chunk_{c:06d}.npz"
+
+    # -- chunks
+    def load_chunk(self, c: int, idx: np.ndarray, expected_values: Callable[[], dict]):
+        """The chunk's data, or None (missing, or not this sweep's: recomputed, with a
+        message)."""
+        path = self.chunk_path(c)
+        if not path.exists():
+            return None
+        name = f"{CHUNK_DIR}/{path.name}"
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+        except Exception as err:  # noqa: BLE001 - a damaged file of any kind is recomputed
+            self.log(f"{name} is damaged ({type(err).__name__}: {err}); recomputing it")
+            return None
+        found = str(data["fingerprint"]) if "fingerprint" in data else None
+        if found != self.plan.fingerprint:
+            why = "has no sweep fingerprint (written by an older version)" if found is None \
+                else f"belongs to another sweep (fingerprint {found}, this sweep " \
+                     f"{self.plan.fingerprint})"
+            self.log(f"{name} {why}; recomputing it")
+            return None
+        if "digest" not in data or str(data["digest"]) != _digest(data) \
+                or not np.array_equal(data.get("sample_index"), idx) \
+                or any(f"metric/{k}" not in data for k in METRICS):
+            self.log(f"{name} was edited or is incomplete (its contents do not match its "
+                     "digest or sample indices); recomputing it")
+            return None
+        for k, v in expected_values().items():
+            if not np.array_equal(np.asarray(data.get(f"value/{k}")), np.asarray(v)):
+                self.log(f"{name}: its sample values of {k} are not this sweep's; "
+                         "recomputing it")
+                return None
+        return data
+
+    def save_chunk(self, c: int, data: dict) -> None:
+        data = {**data, "fingerprint": np.asarray(self.plan.fingerprint)}
+        data["digest"] = np.asarray(_digest(data))
+        atomic_savez(self.chunk_path(c), data)
+
+    def chunks_on_disk(self) -> int:
+        return len(list(self.chunk_dir.glob("chunk_*.npz")))
+
+    # -- refinement
+    @property
+    def refined_path(self) -> pathlib.Path:
+        return self.out / "refined.npz"
+
+    def load_refined(self, substeps: int) -> dict:
+        """{sample: {metric: value}} saved by an earlier refinement of this sweep with the same
+        substeps; {} if none (a damaged or foreign file is recomputed, with a message)."""
+        path = self.refined_path
+        if not path.exists():
+            return {}
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                found = str(z["fingerprint"]) if "fingerprint" in z.files else None
+                if found != self.plan.fingerprint:
+                    self.log(f"{path.name} belongs to another sweep; recomputing the refinement")
+                    return {}
+                if int(z["substeps"]) != substeps:
+                    return {}
+                return {int(i): {k: z[f"metric/{k}"][j] for k in METRICS}
+                        for j, i in enumerate(z["sample_index"])}
+        except Exception as err:  # noqa: BLE001 - damaged: recompute
+            self.log(f"{path.name} is damaged ({type(err).__name__}: {err}); recomputing the "
+                     "refinement")
+            return {}
+
+    def save_refined(self, substeps: int, have: dict) -> None:
+        order = sorted(have)
+        atomic_savez(self.refined_path, {
+            "fingerprint": np.asarray(self.plan.fingerprint), "substeps": np.asarray(substeps),
+            "sample_index": np.asarray(order, np.int64),
+            **{f"metric/{k}": np.asarray([have[i][k] for i in order]) for k in METRICS}})
+
+
+def _clear(out: pathlib.Path) -> None:
+    shutil.rmtree(out / CHUNK_DIR, ignore_errors=True)
+    for f in ("results.npz", "summary.json", "refined.npz", "samples.csv"):
+        (out / f).unlink(missing_ok=True)
+
+
+def open_store(out_dir, plan: SweepPlan, resume: bool,
+               log: Callable[[str], Any]) -> SweepStore | None:
+    """The folder of the sweep, checked and prepared (None for an in-memory sweep).
+
+    With ``resume`` a config.json of another sweep raises ``ValueError`` naming what differs; a
+    damaged config.json is rewritten (the chunks are checked against the fingerprint anyway);
+    without a config.json but with chunk files, the chunks are checked one by one. Without
+    ``resume`` the folder's results are cleared first. Temporary files left by a killed run are
+    removed (single process only: other processes may be writing theirs)."""
+    if out_dir is None:
+        return None
+    out = pathlib.Path(out_dir)
+    store = SweepStore(out, plan, log)
+    cfg_path = out / "config.json"
+    write_config = plan.rank == 0
+    if plan.rank == 0:
+        store.chunk_dir.mkdir(parents=True, exist_ok=True)
+        if plan.n_proc == 1:
+            for tmp in list(out.glob(".*.tmp")) + list(store.chunk_dir.glob(".*.tmp")):
+                tmp.unlink(missing_ok=True)
+    if resume and cfg_path.exists():
+        try:
             old = json.loads(cfg_path.read_text())
-            if old.get("fingerprint") != fingerprint:
-                changed = _diff({k: old.get(k) for k in definition}, definition)
-                raise ValueError(f"{out} holds a different sweep (fingerprint "
-                                 f"{old.get('fingerprint')} != {fingerprint}; differs in "
-                                 f"{changed[:8]}); use another out_dir or resume=False")
-        else:
-            if not resume and rank == 0:
-                shutil.rmtree(out / CHUNK_DIR, ignore_errors=True)
-                for f in ("results.npz", "summary.json"):
-                    (out / f).unlink(missing_ok=True)
-                (out / CHUNK_DIR).mkdir(parents=True, exist_ok=True)
-            if rank == 0 or not cfg_path.exists():
-                _atomic_write(cfg_path, json.dumps(meta, indent=2, default=_json))
-        if n_proc > 1:
-            from jax.experimental import multihost_utils
+            if not isinstance(old, dict):
+                raise ValueError("not a JSON object")
+        except (ValueError, UnicodeDecodeError) as err:
+            log(f"{cfg_path} is damaged ({err}); rewriting it, and checking every chunk "
+                "against this sweep's fingerprint")
+            old = None
+        if old is not None and old.get("fingerprint") != plan.fingerprint:
+            changed = _diff({k: old.get(k) for k in plan.definition}, plan.definition)
+            raise ValueError(f"{out} holds a different sweep (fingerprint "
+                             f"{old.get('fingerprint')} != {plan.fingerprint}; differs in "
+                             f"{changed[:8]}); use another out_dir or resume=False")
+        write_config = write_config and old is None
+    elif resume:
+        if plan.rank == 0 and store.chunks_on_disk():
+            log(f"{cfg_path} is missing; checking the chunk files in {store.chunk_dir} against "
+                "this sweep's fingerprint")
+    elif plan.rank == 0:
+        _clear(out)
+        store.chunk_dir.mkdir(parents=True, exist_ok=True)
+    if write_config or (plan.rank != 0 and not cfg_path.exists()):
+        atomic_write_text(cfg_path, json.dumps(plan.meta, indent=2, default=_json))
+    if plan.n_proc > 1:
+        from jax.experimental import multihost_utils
 
-            multihost_utils.sync_global_devices(f"ups3s-sweep-start-{fingerprint}")
+        multihost_utils.sync_global_devices(f"ups3s-sweep-start-{plan.fingerprint}")
+    return store
 
-    # per-process buffers
-    local_rows: dict[int, dict] = {}
-    nominal_pad = None
-    t_start_arr = _place(jnp.asarray(t_start, dtype), mesh, P())
-    gains_dev = _place(jax.tree.map(lambda a: jnp.asarray(a, dtype), gains), mesh, P())
-    refs_dev = _place(reference_samples(reference, nominal), mesh, P())
-    computed = loaded = 0
-    first_chunk_s = None
-    t_loop = time.perf_counter()
-    n_div = 0
 
-    def report():
-        if progress is None:
-            return
-        done_c = len(local_rows)
-        samples_done = sum(len(r["sample_index"]) for r in local_rows.values())
-        elapsed = time.perf_counter() - t_loop
-        rate = (computed_samples / elapsed) if computed_samples and elapsed > 0 else float("nan")
-        total_mine = sum(min(n, (c + 1) * chunk_size) - c * chunk_size for c in mine)
-        eta = (total_mine - samples_done) / rate if rate == rate and rate > 0 else float("nan")
-        progress({"chunks_done": done_c, "chunks_total": len(mine), "samples_done": samples_done,
-                  "n_samples": total_mine, "elapsed_s": elapsed, "samples_per_s": rate,
-                  "eta_s": eta, "n_diverged": n_div, "process_index": rank,
-                  "process_count": n_proc})
+# ---------------------------------------------------------------------------------------------
+# stage 4: execute the chunks
 
-    def compute(idx, prog, size=None):
-        """(sample points, {metric: (len(idx),) array}) of the samples ``idx`` run by ``prog``
-        as one call of ``size`` rows (default: the chunk batch; a multiple of the devices)."""
-        nonlocal nominal_pad
-        size = batch if size is None else size
-        pts = sample_points(spec, idx, nominal, sensors, dtype)
+
+class ChunkRunner:
+    """Runs the samples ``idx`` through a chunk program: builds the batch of plants (padded
+    with nominal plants to the call size), places it on the mesh, returns the metrics."""
+
+    def __init__(self, inputs: SweepInputs, plan: SweepPlan):
+        self.inputs, self.plan = inputs, plan
+        self.program = chunk_program(inputs.controller, inputs.config, plan.devices)
+        mesh = self.program.mesh
+        self.mesh = mesh
+        self.t_start = _place(jnp.asarray(inputs.t_start, inputs.dtype), mesh, P())
+        self.gains = _place(jax.tree.map(lambda a: jnp.asarray(a, inputs.dtype), inputs.gains),
+                            mesh, P())
+        self.refs = _place(reference_samples(inputs.reference, inputs.nominal), mesh, P())
+        self.nominal_pad = apply_values({}, inputs.nominal, inputs.sensors, plan.batch)
+
+    def points(self, idx) -> dict:
+        i = self.inputs
+        return sample_points(i.spec, idx, i.nominal, i.sensors, i.dtype)
+
+    def compute(self, idx, program=None, size: int | None = None, pts=None):
+        """(sample points, {metric: (len(idx),)}) of the samples ``idx`` as one call of
+        ``size`` rows (default: the plan's batch; a multiple of the devices)."""
+        i = self.inputs
+        program = self.program if program is None else program
+        size = self.plan.batch if size is None else size
+        pts = self.points(idx) if pts is None else pts
         m = len(idx)
         pad = size - m
-        pb, sb = apply_values(pts["values"], nominal, sensors, m)
+        pb, sb = apply_values(pts["values"], i.nominal, i.sensors, m)
         if pad:  # padding rows: the nominal plant (valid), dropped below
-            if nominal_pad is None:
-                nominal_pad = apply_values({}, nominal, sensors, batch)
-            pb = jax.tree.map(lambda a, b: np.concatenate([a, b[:pad]]), pb, nominal_pad[0])
-            sb = jax.tree.map(lambda a, b: np.concatenate([a, b[:pad]]), sb, nominal_pad[1])
+            pb = jax.tree.map(lambda a, b: np.concatenate([a, b[:pad]]), pb, self.nominal_pad[0])
+            sb = jax.tree.map(lambda a, b: np.concatenate([a, b[:pad]]), sb, self.nominal_pad[1])
         keys = np.concatenate([pts["noise_keys"],
                                np.zeros((pad, pts["noise_keys"].shape[1]), np.uint32)])
-        res = prog(_place(pb, mesh, P("samples")), _place(sb, mesh, P("samples")),
-                   _place(jnp.asarray(keys), mesh, P("samples")), t_start_arr, gains_dev,
-                   refs_dev)
+        mesh = self.mesh
+        res = program(_place(pb, mesh, P("samples")), _place(sb, mesh, P("samples")),
+                      _place(jnp.asarray(keys), mesh, P("samples")), self.t_start, self.gains,
+                      self.refs)
         res = jax.device_get(res)
         return pts, {k: np.asarray(v)[:m] for k, v in res.items()}
 
-    computed_samples = 0
-    for c in mine:
-        idx = np.arange(c * chunk_size, min(n, (c + 1) * chunk_size))
-        if out is not None and resume:
-            data = _load_chunk(_chunk_path(out, c), idx)
-            if data is not None:
-                local_rows[c] = data
-                loaded += 1
-                n_div += int(np.sum(data["metric/diverged"]))
-                continue
-        if max_chunks is not None and computed >= max_chunks:
-            break
-        t_chunk = time.perf_counter()
-        m = len(idx)
-        pts, res = compute(idx, program)
-        data = {"sample_index": idx, "grid_index": pts["grid_index"],
-                "mc_index": pts["mc_index"], "process_index": np.full(m, rank, np.int32)}
-        data.update({f"metric/{k}": res[k] for k in METRICS})
-        data.update({f"value/{k}": v for k, v in pts["values"].items()})
-        if out is not None:
-            _atomic_savez(_chunk_path(out, c), data)
-        local_rows[c] = data
-        computed += 1
-        computed_samples += m
-        n_div += int(np.sum(data["metric/diverged"]))
-        if first_chunk_s is None:
-            first_chunk_s = time.perf_counter() - t_chunk
-        report()
-    loop_s = time.perf_counter() - t_loop
 
-    # assemble (and gather over processes)
+class LoopState(NamedTuple):
+    """The chunk loop's state, passed explicitly from one chunk to the next: rows {chunk: data},
+    chunks computed / loaded, samples computed, diverged count, time of the first chunk."""
+
+    rows: dict
+    computed: int = 0
+    loaded: int = 0
+    computed_samples: int = 0
+    n_diverged: int = 0
+    first_chunk_s: float | None = None
+
+
+def _progress_info(state: LoopState, plan: SweepPlan, inputs: SweepInputs, elapsed: float):
+    samples_done = sum(len(r["sample_index"]) for r in state.rows.values())
+    rate = (state.computed_samples / elapsed) if state.computed_samples and elapsed > 0 \
+        else float("nan")
+    total_mine = sum(len(plan.chunk_indices(c, inputs.chunk_size)) for c in plan.mine)
+    eta = (total_mine - samples_done) / rate if rate == rate and rate > 0 else float("nan")
+    return {"chunks_done": len(state.rows), "chunks_total": len(plan.mine),
+            "samples_done": samples_done, "n_samples": total_mine, "elapsed_s": elapsed,
+            "samples_per_s": rate, "eta_s": eta, "n_diverged": state.n_diverged,
+            "process_index": plan.rank, "process_count": plan.n_proc}
+
+
+def load_saved_chunk(state: LoopState, c: int, runner: ChunkRunner,
+                     store: SweepStore) -> tuple[LoopState, dict | None]:
+    """Chunk ``c`` from the store into the state if it is this sweep's: (new state, None);
+    else (state unchanged, the chunk's sample points, computed while checking it)."""
+    idx = runner.plan.chunk_indices(c, runner.inputs.chunk_size)
+    cache = {}
+
+    def expected():
+        cache["pts"] = runner.points(idx)
+        return cache["pts"]["values"]
+
+    data = store.load_chunk(c, idx, expected)
+    if data is None:
+        return state, cache.get("pts", {})
+    return state._replace(rows={**state.rows, c: data}, loaded=state.loaded + 1,
+                          n_diverged=state.n_diverged
+                          + int(np.sum(data["metric/diverged"]))), None
+
+
+def compute_chunk(state: LoopState, c: int, runner: ChunkRunner, store: SweepStore | None,
+                  pts: dict | None = None) -> LoopState:
+    """Run chunk ``c``, save it (atomically) and add it to the state."""
+    plan = runner.plan
+    idx = plan.chunk_indices(c, runner.inputs.chunk_size)
+    t_chunk = time.perf_counter()
+    pts, res = runner.compute(idx, pts=pts or None)
+    m = len(idx)
+    data = {"sample_index": idx, "grid_index": pts["grid_index"], "mc_index": pts["mc_index"],
+            "process_index": np.full(m, plan.rank, np.int32)}
+    data.update({f"metric/{k}": res[k] for k in METRICS})
+    data.update({f"value/{k}": v for k, v in pts["values"].items()})
+    if store is not None:
+        store.save_chunk(c, data)
+    first = state.first_chunk_s if state.first_chunk_s is not None \
+        else time.perf_counter() - t_chunk
+    return state._replace(rows={**state.rows, c: data}, computed=state.computed + 1,
+                          computed_samples=state.computed_samples + m,
+                          n_diverged=state.n_diverged + int(np.sum(data["metric/diverged"])),
+                          first_chunk_s=first)
+
+
+def execute_chunks(runner: ChunkRunner, store: SweepStore | None, resume: bool,
+                   max_chunks: int | None, progress) -> tuple[LoopState, float]:
+    """Load (resume) or run this process's chunks in order, stopping at the first chunk to
+    compute once ``max_chunks`` new ones are done; (final state, loop wall time). Ctrl-C
+    raises :class:`SweepInterrupted` saying how many chunks are saved."""
+    state = LoopState(rows={})
+    t_loop = time.perf_counter()
+    try:
+        for c in runner.plan.mine:
+            pts = None
+            if store is not None and resume:
+                state, pts = load_saved_chunk(state, c, runner, store)
+                if pts is None:
+                    continue
+            if max_chunks is not None and state.computed >= max_chunks:
+                break
+            state = compute_chunk(state, c, runner, store, pts)
+            if progress is not None:
+                progress(_progress_info(state, runner.plan, runner.inputs,
+                                        time.perf_counter() - t_loop))
+    except KeyboardInterrupt:
+        if store is None:
+            raise SweepInterrupted("interrupted: nothing saved (a sweep without an output "
+                                   "folder)", 0) from None
+        n = store.chunks_on_disk()
+        raise SweepInterrupted(f"interrupted: {n} chunk(s) saved in {store.chunk_dir}; rerun "
+                               "the same command to resume", n) from None
+    return state, time.perf_counter() - t_loop
+
+
+# ---------------------------------------------------------------------------------------------
+# stage 5: gather (over processes) into a SweepResult
+
+
+def gather_results(inputs: SweepInputs, plan: SweepPlan, state: LoopState,
+                   gather: bool) -> tuple[np.ndarray, dict, dict, np.ndarray]:
+    """(done (n,), metrics, values, process_index) of every sample, the other processes'
+    samples included when ``gather`` (multihost ``process_allgather``)."""
+    spec, n, chunk_size = inputs.spec, plan.n, inputs.chunk_size
     fields = ["sample_index", "grid_index", "mc_index", "process_index"] + \
         [f"metric/{k}" for k in METRICS] + [f"value/{k}" for k in spec.targets]
-    rows = [local_rows[c] for c in sorted(local_rows)]
+    rows = [state.rows[c] for c in sorted(state.rows)]
 
     def stacked(name):
         if rows:
@@ -628,10 +866,10 @@ def run_sweep(spec: SweepSpec, controller: str | Controller = "pid", gains=None,
         return np.zeros((0,) + shape, dt)
 
     local = {k: stacked(k) for k in fields}
-    if n_proc > 1 and gather:
+    if plan.n_proc > 1 and gather:
         from jax.experimental import multihost_utils
 
-        width = math.ceil(n_chunks / n_proc) * chunk_size
+        width = math.ceil(plan.n_chunks / plan.n_proc) * chunk_size
         padded = {}
         for k, v in local.items():
             v = v.astype(np.float64) if v.dtype == bool else v
@@ -657,51 +895,22 @@ def run_sweep(spec: SweepSpec, controller: str | Controller = "pid", gains=None,
         metrics[k] = a
     values = {}
     for k in spec.targets:
-        shape = parse_target(k).shape
-        a = np.full((n,) + shape, np.nan)
+        a = np.full((n,) + parse_target(k).shape, np.nan)
         a[idx] = local[f"value/{k}"]
         values[k] = a
     if not done.all():  # fill in the (deterministic) values of the missing samples too
         missing = np.flatnonzero(~done)
-        full_pts = sample_points(spec, missing, nominal, sensors, dtype)["values"]
+        full_pts = sample_points(spec, missing, inputs.nominal, inputs.sensors,
+                                 inputs.dtype)["values"]
         for k in spec.targets:
             values[k][missing] = full_pts[k]
-    gi = np.arange(n) // spec.n_samples
-    mi = np.arange(n) % spec.n_samples
     proc = np.full(n, -1, np.int32)
     proc[idx] = local["process_index"]
-    wall = time.perf_counter() - t_wall
-    timing = {"wall_s": wall, "loop_s": loop_s, "chunks_computed": computed,
-              "chunks_loaded": loaded, "samples_computed": computed_samples,
-              "samples_per_s": computed_samples / loop_s if loop_s > 0 and computed else None,
-              "first_chunk_s": first_chunk_s, "devices": [str(d) for d in devices],
-              "n_local_devices": n_dev, "process_count": n_proc, "batch_per_call": batch}
-    result = SweepResult(spec, metrics, values, gi, mi, proc, done, meta, timing)
-    if refine_substeps and refine_substeps > config.substeps and result.complete:
-        suspect = np.flatnonzero(_needs_refinement(metrics))
-        if n_proc > 1:
-            timing["refinement"] = (f"skipped (multi-process run): {len(suspect)} sample(s) "
-                                    f"to rerun with --substeps {refine_substeps}")
-        else:
-            t_ref = time.perf_counter()
-            # one call shape: the suspects rounded up to the devices, at most a chunk batch
-            size = min(batch, math.ceil(max(len(suspect), 1) / n_dev) * n_dev)
-            refined = _refine(suspect, refine_substeps, out, resume, size,
-                              lambda idx, prog: compute(idx, prog, size)[1],
-                              lambda: chunk_program(controller,
-                                                    config._replace(substeps=refine_substeps),
-                                                    devices))
-            metrics["refined_substeps"] = np.zeros(n)
-            for k in METRICS:
-                metrics[k][suspect] = refined[k]
-            metrics["refined_substeps"][suspect] = refine_substeps
-            timing["refinement"] = {"substeps": int(refine_substeps),
-                                    "samples": int(len(suspect)),
-                                    "wall_s": time.perf_counter() - t_ref}
-            timing["wall_s"] = time.perf_counter() - t_wall
-    if out is not None and rank == 0 and result.complete and (gather or n_proc == 1):
-        result.save(out)
-    return result
+    return done, metrics, values, proc
+
+
+# ---------------------------------------------------------------------------------------------
+# stage 6: refine the samples the step may not resolve
 
 
 def _cavitation_unresolved(metrics) -> np.ndarray:
@@ -717,57 +926,154 @@ def _needs_refinement(metrics) -> np.ndarray:
     return metrics["diverged"].astype(bool) | _cavitation_unresolved(metrics)
 
 
-def _refine(samples, substeps, out, resume, batch, compute, make_program) -> dict:
-    """Metrics of ``samples`` rerun with ``substeps``; rows already in ``out/refined.npz``
-    (same substeps) are loaded, new ones appended there after every batch."""
-    path = None if out is None else out / "refined.npz"
-    have: dict[int, dict] = {}
-    if path is not None and resume and path.exists():
-        with np.load(path) as z:
-            if int(z["substeps"]) == substeps:
-                for j, i in enumerate(z["sample_index"]):
-                    have[int(i)] = {k: z[f"metric/{k}"][j] for k in METRICS}
-    todo = [int(i) for i in samples if int(i) not in have]
-    program = make_program() if todo else None
-    for start in range(0, len(todo), batch):
-        idx = np.asarray(todo[start:start + batch], np.int64)
-        res = compute(idx, program)
-        for j, i in enumerate(idx):
-            have[int(i)] = {k: res[k][j] for k in METRICS}
-        if path is not None:
-            order = sorted(have)
-            _atomic_savez(path, {"substeps": np.asarray(substeps),
-                                 "sample_index": np.asarray(order, np.int64),
-                                 **{f"metric/{k}": np.asarray([have[i][k] for i in order])
-                                    for k in METRICS}})
-    return {k: np.asarray([have[int(i)][k] for i in samples]).reshape(len(samples))
-            for k in METRICS}
+def refine_results(metrics: dict, runner: ChunkRunner, store: SweepStore | None,
+                   resume: bool, substeps: int) -> dict:
+    """Rerun the samples :func:`_needs_refinement` selects with ``substeps`` RK4 substeps (same
+    plants and noise keys) and put their metrics in place, with ``refined_substeps`` (n,)
+    marking them; rows already in refined.npz (same sweep and substeps) are loaded, new ones
+    saved after every batch. Returns the timing record. Single-process runs only."""
+    t_ref = time.perf_counter()
+    suspect = np.flatnonzero(_needs_refinement(metrics))
+    n_dev = len(runner.plan.devices)
+    size = min(runner.plan.batch, math.ceil(max(len(suspect), 1) / n_dev) * n_dev)
+    have = store.load_refined(substeps) if (store is not None and resume) else {}
+    todo = [int(i) for i in suspect if int(i) not in have]
+    if todo:
+        inputs = runner.inputs
+        program = chunk_program(inputs.controller, inputs.config._replace(substeps=substeps),
+                                runner.plan.devices)
+        for start in range(0, len(todo), size):
+            idx = np.asarray(todo[start:start + size], np.int64)
+            _, res = runner.compute(idx, program, size)
+            for j, i in enumerate(idx):
+                have[int(i)] = {k: res[k][j] for k in METRICS}
+            if store is not None:
+                store.save_refined(substeps, have)
+    n = len(metrics["diverged"])
+    metrics["refined_substeps"] = np.zeros(n)
+    for k in METRICS:
+        metrics[k][suspect] = np.asarray([have[int(i)][k] for i in suspect]).reshape(
+            len(suspect))
+    metrics["refined_substeps"][suspect] = substeps
+    return {"substeps": int(substeps), "samples": int(len(suspect)),
+            "wall_s": time.perf_counter() - t_ref}
+
+
+# ---------------------------------------------------------------------------------------------
+# run
+
+
+def run_sweep(spec: SweepSpec, controller: str | Controller = "pid", gains=None, *,
+              duration: float = 10.0, reference: Reference | None = None, t_start: float = 1.0,
+              sensors: SensorConfig | None = None, config: RolloutConfig = RolloutConfig(),
+              nominal: Params | None = None, chunk_size: int = 64, out_dir=None,
+              resume: bool = True, max_chunks: int | None = None,
+              progress: Callable[[dict], Any] | None = None, devices=None,
+              gather: bool = True, refine_substeps: int | None = 8,
+              log: Callable[[str], Any] | None = None) -> SweepResult:
+    """Run every sample of ``spec`` with ``controller`` and return a :class:`SweepResult`.
+
+    Args:
+      spec: the :class:`SweepSpec` (grid x Monte-Carlo replicates).
+      controller: name ("pid", "joint", "compound") or a Controller (built from nominal params).
+      gains: its gains (NamedTuple, or a dict / gains-JSON dict); hand-set if None.
+      duration: s, of the paper motion (ignored when ``reference`` is given).
+      reference: a Reference (default: the paper's motion over ``duration``).
+      t_start: s, start of the metric window (default 1 s, SPEC 5; whole-run values are also
+        reported).
+      sensors: nominal SensorConfig (default: the prototype); sensors.* targets vary it.
+      config: RolloutConfig (static: dt, substeps, plant model).
+      nominal: nominal Params (default ``default_params()``); targets vary it per sample.
+      chunk_size: samples per compiled call (fixed; memory is bounded by one chunk).
+      out_dir: folder for config.json, chunk files, results.npz, summary.json (None: in memory).
+      resume: load finished chunks of the same sweep from ``out_dir`` (False: start over).
+      max_chunks: stop after computing this many new chunks (per process): the result is
+        partial (``complete`` False) and a rerun continues where it stopped.
+      progress: called after every chunk with a dict (chunks_done, chunks_total, samples_done,
+        n_samples, elapsed_s, samples_per_s, eta_s, n_diverged, process_index).
+      devices: the local devices to shard a chunk over (default ``jax.local_devices()``).
+      gather: with several processes, gather every process's samples (process_allgather) so
+        the result (and the files written by process 0) hold all of them.
+      log: called with a one-line message when the folder needs attention (a foreign, edited
+        or damaged chunk recomputed, a damaged config.json or refined.npz); default: stderr.
+      refine_substeps: once every sample is done, rerun the samples the step may not resolve -
+        diverged, or a chamber below ``UNRESOLVED_PRESSURE_PA`` - with this many RK4 substeps
+        per tick (same plants and noise keys) and report those results instead, marked in the
+        ``refined_substeps`` metric (0: not rerun). None or 0, or no more substeps than
+        ``config``: no refinement. Single-process runs only (a multi-process run reports the
+        samples and leaves them). Saved in ``out_dir/refined.npz``, loaded again on resume.
+    Raises: ValueError for a bad spec, an invalid sample (naming field and sample) or a
+      different sweep already in ``out_dir``; :class:`SweepInterrupted` (a KeyboardInterrupt)
+      on Ctrl-C, saying how many chunks are saved.
+
+    The stages, each a small function: :func:`resolve_inputs` -> :func:`plan_sweep` ->
+    :func:`open_store` -> :func:`execute_chunks` -> :func:`gather_results` ->
+    :func:`refine_results`.
+    """
+    t_wall = time.perf_counter()
+    log = _default_log if log is None else log
+    inputs = resolve_inputs(spec, controller, gains, duration=duration, reference=reference,
+                            t_start=t_start, sensors=sensors, config=config, nominal=nominal,
+                            chunk_size=chunk_size, max_chunks=max_chunks)
+    plan = plan_sweep(inputs, devices)
+    store = open_store(out_dir, plan, resume, log)
+    runner = ChunkRunner(inputs, plan)
+    state, loop_s = execute_chunks(runner, store, resume, max_chunks, progress)
+    done, metrics, values, proc = gather_results(inputs, plan, state, gather)
+    n = plan.n
+    timing = {"wall_s": time.perf_counter() - t_wall, "loop_s": loop_s,
+              "chunks_computed": state.computed, "chunks_loaded": state.loaded,
+              "samples_computed": state.computed_samples,
+              "samples_per_s": state.computed_samples / loop_s
+              if loop_s > 0 and state.computed else None,
+              "first_chunk_s": state.first_chunk_s, "devices": [str(d) for d in plan.devices],
+              "n_local_devices": len(plan.devices), "process_count": plan.n_proc,
+              "batch_per_call": plan.batch}
+    result = SweepResult(inputs.spec, metrics, values, np.arange(n) // inputs.spec.n_samples,
+                         np.arange(n) % inputs.spec.n_samples, proc, done, plan.meta, timing)
+    if refine_substeps and refine_substeps > inputs.config.substeps and result.complete:
+        if plan.n_proc > 1:
+            n_suspect = int(np.sum(_needs_refinement(metrics)))
+            timing["refinement"] = (f"skipped (multi-process run): {n_suspect} sample(s) "
+                                    f"to rerun with --substeps {refine_substeps}")
+        else:
+            timing["refinement"] = refine_results(metrics, runner, store, resume,
+                                                  int(refine_substeps))
+            timing["wall_s"] = time.perf_counter() - t_wall
+    if store is not None and plan.rank == 0 and result.complete and (gather or plan.n_proc == 1):
+        result.save(store.out)
+    return result
 
 
 def load_sweep(out_dir) -> SweepResult:
     """A finished sweep from ``out_dir/results.npz`` (+ summary.json), or the chunks of an
     unfinished one (``done`` marks what is there)."""
     out = pathlib.Path(out_dir)
-    cfg = json.loads((out / "config.json").read_text())
-    spec = SweepSpec.from_dict(cfg["spec"])
+    cfg_path = out / "config.json"
+    try:
+        cfg = json.loads(cfg_path.read_text())
+        spec = SweepSpec.from_dict(cfg["spec"])
+    except FileNotFoundError:
+        raise ValueError(f"{out}: no sweep there ({cfg_path.name} not found)") from None
+    except (ValueError, UnicodeDecodeError, KeyError, TypeError) as err:
+        raise ValueError(f"{cfg_path}: damaged ({type(err).__name__}: {err})") from None
     n = spec.size
     res_path = out / "results.npz"
     if res_path.exists():
-        with np.load(res_path) as z:
-            metrics = {k[7:]: z[k] for k in z.files if k.startswith("metric/")}
-            values = {k[6:]: z[k] for k in z.files if k.startswith("value/")}
-            timing = {}
-            if (out / "summary.json").exists():
-                timing = json.loads((out / "summary.json").read_text()).get("timing", {})
-            return SweepResult(spec, metrics, values, z["grid_index"], z["mc_index"],
-                               z["process_index"], z["done"].astype(bool), cfg, timing)
+        try:
+            return _load_results(res_path, out, spec, cfg)
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
+            raise ValueError(f"{res_path}: damaged ({type(err).__name__}: {err}); rerun the "
+                             "sweep to rewrite it") from None
     done = np.zeros(n, bool)
     metrics = {k: np.full(n, False if k in BOOL_METRICS else np.nan,
                           bool if k in BOOL_METRICS else np.float64) for k in METRICS}
     values = {k: np.full((n,) + parse_target(k).shape, np.nan) for k in spec.targets}
     proc = np.full(n, -1, np.int32)
     for f in sorted((out / CHUNK_DIR).glob("chunk_*.npz")):
-        with np.load(f) as z:
+        with np.load(f, allow_pickle=False) as z:
+            if "fingerprint" in z.files and str(z["fingerprint"]) != cfg.get("fingerprint"):
+                continue            # another sweep's chunk: a resumed run recomputes it
             idx = z["sample_index"]
             done[idx] = True
             proc[idx] = z["process_index"]
@@ -777,3 +1083,14 @@ def load_sweep(out_dir) -> SweepResult:
                 values[k][idx] = z[f"value/{k}"]
     return SweepResult(spec, metrics, values, np.arange(n) // spec.n_samples,
                        np.arange(n) % spec.n_samples, proc, done, cfg, {})
+
+
+def _load_results(res_path, out, spec, cfg) -> SweepResult:
+    with np.load(res_path, allow_pickle=False) as z:
+        metrics = {k[7:]: z[k] for k in z.files if k.startswith("metric/")}
+        values = {k[6:]: z[k] for k in z.files if k.startswith("value/")}
+        timing = {}
+        if (out / "summary.json").exists():
+            timing = json.loads((out / "summary.json").read_text()).get("timing", {})
+        return SweepResult(spec, metrics, values, z["grid_index"], z["mc_index"],
+                           z["process_index"], z["done"].astype(bool), cfg, timing)

@@ -1,0 +1,104 @@
+"""Outputs carry their provenance, load back, export to CSV, and are written atomically: a
+failed write leaves the earlier file intact and no temporary file (issue 13.6, issue 17 class
+2); the command line checks its output folder before computing and reports file errors in one
+line."""
+
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+jax.config.update("jax_enable_x64", True)
+
+import ups3s_jax as ups  # noqa: E402
+from ups3s_jax import io as uio  # noqa: E402
+from ups3s_jax.provenance import provenance  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def traj():
+    return ups.simulate(ups.default_params(), "pid", duration=0.05)
+
+
+def test_trajectory_round_trip_with_provenance_and_csv(traj, tmp_path):
+    from ups3s_jax.control import PID
+
+    rec = provenance(params=ups.default_params(), controller=PID(), gains=PID().default_gains(),
+                     seed=3, config=ups.RolloutConfig())
+    path = ups.save_trajectory(traj, tmp_path / "t.npz", rec)
+    back = ups.load_trajectory(path)
+    for f in traj._fields:
+        np.testing.assert_array_equal(np.asarray(getattr(back, f)), np.asarray(getattr(traj, f)))
+    meta = ups.read_provenance(path)
+    assert meta["seed"] == 3 and meta["controller"]["name"] == "pid"
+    assert meta["gains"] == {"kp": 30.0, "ki": 400.0, "kd": 0.0}
+    assert meta["config"]["substeps"] == 2 and "bulk_modulus" in meta["params"]
+    assert meta["code_version"]["ups3s"] == ups.__version__
+    csv = ups.trajectory_to_csv(traj, tmp_path / "t.csv")
+    header = csv.read_text().splitlines()[0].split(",")
+    table = np.loadtxt(csv, delimiter=",", skiprows=1)
+    assert header[:4] == ["t_s", "q_roll", "q_pitch", "q_yaw"] and table.shape[0] == 50
+    np.testing.assert_array_equal(table[:, header.index("pressure_a_2")],
+                                  np.asarray(traj.pressure_a)[:, 1])
+    with pytest.raises(ValueError, match="trajectory file .*x.npz: not found"):
+        ups.load_trajectory(tmp_path / "x.npz")
+
+
+def test_a_failed_write_keeps_the_earlier_file_and_leaves_no_temporary(traj, tmp_path,
+                                                                         monkeypatch):
+    path = ups.save_trajectory(traj, tmp_path / "t.npz")
+    good = path.read_bytes()
+
+    def full_disk(fh, **arrays):
+        fh.write(b"half a file")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(np, "savez", full_disk)
+    with pytest.raises(OSError) as err:
+        ups.save_trajectory(traj, path)
+    assert err.value.filename == str(path) and "No space left" in err.value.strerror
+    assert path.read_bytes() == good
+    assert sorted(os.listdir(tmp_path)) == ["t.npz"]
+
+
+def test_check_writable_names_the_folder(tmp_path):
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(OSError) as err:
+        uio.check_writable(tmp_path / "file")
+    assert err.value.filename == str(tmp_path / "file")
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        if os.access(ro, os.W_OK):          # root ignores permissions
+            pytest.skip("running as a user that can write anywhere")
+        with pytest.raises(PermissionError):
+            uio.check_writable(ro / "out")
+    finally:
+        ro.chmod(0o700)
+
+
+def test_cli_reports_file_errors_in_one_line_before_computing(tmp_path, capsys):
+    from ups3s.cli import main
+
+    (tmp_path / "file").write_text("x")
+    rc = main(["simulate", "--controller", "pid", "--duration", "0.05",
+               "--out", str(tmp_path / "file")])
+    err = capsys.readouterr().err
+    assert rc == 1 and err.strip() == f"ups3s simulate: {tmp_path / 'file'}: exists and is not a folder"
+    assert "compiling" not in err                       # refused before the long computation
+    bad = tmp_path / "g.json"
+    bad.write_text('{"controller": "pid", "gains": {"kp": -1}}')
+    rc = main(["simulate", "--controller", "pid", "--gains", str(bad), "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert rc == 1 and "gain kp = -1 is not allowed: must be finite, >= 0 (1/m)" in err
+    assert len(err.strip().splitlines()) == 1
+    rc = main(["simulate", "--controller", "pid", "--duration", "0.05", "--seed", "4", "--csv",
+               "--out", str(tmp_path / "sim")])
+    assert rc == 0
+    meta = ups.read_provenance(tmp_path / "sim" / "pid_trajectory.npz")
+    assert meta["seed"] == 4 and meta["controller"]["name"] == "pid" and "command" in meta
+    assert (tmp_path / "sim" / "pid_trajectory.csv").exists()
+    assert (tmp_path / "sim" / "pid_attitude.png").exists()
