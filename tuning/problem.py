@@ -218,7 +218,7 @@ def make_problem(controller: str | Controller = "compound", horizon: float = 5.0
         sensors = SensorConfig.ideal() if sensors == "ideal" else SensorConfig()
     if reference is None:
         reference = paper_motion(control_times(horizon, config.dt, nominal.stroke.dtype))
-    check_reference(reference, nominal)
+    check_reference(reference, nominal, dt=config.dt)
     if space is None:
         base = controller.default_gains() if gains is None else gains
         space = GainSpace(base, free, bounds, init, scales, bound_mode, controller.name)

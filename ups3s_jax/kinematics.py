@@ -218,7 +218,8 @@ def actuator_displacement(q, p: Params):
     return leg_lengths(q, p) - min_leg_length(p)
 
 
-def forward_kinematics(lengths, p: Params, q_guess=None, iterations: int = 8):
+def forward_kinematics(lengths, p: Params, q_guess=None, iterations: int = 8,
+                       with_residual: bool = False):
     """Forward kinematics: leg lengths (3,) m -> attitude q (3,) rad, the solution near the guess.
 
     Newton's method on l(q) = lengths with the analytic Jacobian dl/dq = J(q) W(q), a fixed number
@@ -226,6 +227,14 @@ def forward_kinematics(lengths, p: Params, q_guess=None, iterations: int = 8):
     from home, 6 iterations reach 1e-12 rad over |roll|, |pitch| <= 0.2 rad; 8 is the default.
     The derivative is taken by the implicit function theorem (``jax.lax.custom_root``), dq/dl =
     (J W)^{-1}, not by differentiating through the iterations.
+
+    Non-convergence (leg lengths no attitude near the guess reaches, e.g. all three 1.0 m when
+    home is 1.18 m): with ``with_residual=True`` it returns ``(q, residual)``, residual =
+    l(q) - lengths (3,) m after the iterations (jit / vmap friendly; the gradient of q is the
+    same implicit one, valid only where the residual is ~0). Called on concrete arrays (outside
+    jit / vmap / grad) without it, a residual above ``max(1e-9 m, 1000 eps |l|)`` raises
+    ``ValueError`` naming the lengths and the residual, instead of returning a meaningless q.
+    Traced calls (the controllers' inner loop) are not checked: ask for the residual there.
     """
     lengths = jnp.asarray(lengths)
     q0 = home_attitude(p).astype(lengths.dtype) if q_guess is None else jnp.asarray(q_guess)
@@ -256,7 +265,27 @@ def forward_kinematics(lengths, p: Params, q_guess=None, iterations: int = 8):
         # g is the linearisation of the residual at the solution: a (3,)->(3,) linear map.
         return solve3(jax.jacfwd(g)(y), y)
 
-    return jax.lax.custom_root(residual, q0, solve, tangent_solve)
+    q = jax.lax.custom_root(residual, q0, solve, tangent_solve)
+    if with_residual:
+        return q, residual(jax.lax.stop_gradient(q))
+    if not isinstance(q, jax.core.Tracer):
+        _check_converged(np.asarray(residual(q)), np.asarray(lengths), np.asarray(q), iterations)
+    return q
+
+
+def _check_converged(res, lengths, q, iterations):
+    """ValueError when the concrete Newton residual shows no solution was found."""
+    eps = np.finfo(res.dtype).eps if np.issubdtype(res.dtype, np.floating) else 2.2e-16
+    tol = max(1e-9, 1000 * eps * float(np.max(np.abs(lengths), initial=1.0)))
+    worst = float(np.max(np.abs(res))) if res.size else 0.0
+    if not np.isfinite(worst) or worst > tol:
+        raise ValueError(
+            f"forward_kinematics did not converge: leg lengths {np.array2string(lengths, precision=6)} m "
+            f"are not reached by any attitude near the guess (after {iterations} Newton "
+            f"iterations |l(q) - lengths| = {worst:.3g} m > {tol:.1g} m; q = "
+            f"{np.array2string(q, precision=4)} rad is meaningless). Check the lengths (the home "
+            "leg length is home_leg_lengths(p)), or pass with_residual=True to get the residual "
+            "instead of this error")
 
 
 def stroke_excess(displacement, p: Params):

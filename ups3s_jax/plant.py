@@ -20,17 +20,18 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import hydraulics as hyd
 from .dynamics import forward_dynamics_components, inverse_dynamics, mechanism_terms
 from .kinematics import attitude_rate_components, leg_geometry_components, min_leg_length
 from .linalg import as_vec, materialize, stack_vec, vdot
-from .params import Params
+from .params import Params, piston_areas
 
 __all__ = ["PlantState", "PlantConfig", "PlantOutputs", "plant_rhs", "plant_outputs",
            "initial_state", "finalize_state", "MODELS", "state_components", "state_arrays",
            "plant_rhs_components", "finalize_state_components", "plant_outputs_components",
-           "actuator_displacement_components"]
+           "actuator_displacement_components", "static_force_range", "check_equilibrium"]
 
 MODELS = ("full", "reduced")
 
@@ -224,3 +225,34 @@ def initial_state(q0, p: Params, config: PlantConfig = PlantConfig()) -> PlantSt
     spool, pressure_a, pressure_b = hyd.equilibrium_pressures_and_spool(static_force, p)
     state = PlantState(q0, zero, pressure_a, pressure_b, spool, jnp.zeros_like(spool))
     return finalize_state(state, spool, p, config)
+
+
+def static_force_range(p: Params):
+    """(lowest, highest) force (N) an actuator can hold at rest: A1 P0 - A2 Ps (pulling, chamber A
+    at tank and B at supply pressure) .. A1 Ps - A2 P0 (pushing); -7.6 kN .. 12.6 kN with the
+    defaults. Outside it there is no hold-still operating point (docs/model.md, section 5)."""
+    a1, a2 = piston_areas(p)
+    return a1 * p.tank_pressure - a2 * p.supply_pressure, a1 * p.supply_pressure - a2 * p.tank_pressure
+
+
+def check_equilibrium(q0, p: Params, what: str = "start") -> None:
+    """Raise ``ValueError`` if the plant cannot rest at attitude q0 (3,) rad (concrete values):
+    the leg forces that hold it against gravity and the constant external load of ``p``
+    (``inverse_dynamics(q0, 0, 0, p)``) must lie strictly inside :func:`static_force_range`.
+    Otherwise :func:`initial_state` has no solution (its pressures would be NaN and the rollout
+    would report "diverged at t = 0"); the message names the legs, the forces and the range."""
+    q0 = jnp.asarray(q0)
+    zero = jnp.zeros_like(q0)
+    force = np.asarray(inverse_dynamics(q0, zero, zero, p), np.float64)
+    lo, hi = (float(x) for x in static_force_range(p))
+    bad = ~((force > lo) & (force < hi))
+    if np.any(bad):
+        legs = ", ".join(f"leg {i + 1} {force[i]:.4g} N" for i in np.flatnonzero(bad))
+        raise ValueError(
+            f"no static equilibrium within the actuators' force at the {what} attitude q = "
+            f"{np.array2string(np.asarray(q0), precision=4)} rad: holding it against gravity "
+            f"and the external load (external_force = "
+            f"{np.array2string(np.asarray(p.external_force), precision=4)} N, external_torque = "
+            f"{np.array2string(np.asarray(p.external_torque), precision=4)} N m) needs {legs}, but "
+            f"an actuator can hold only {lo:.4g} .. {hi:.4g} N at rest (A1 P0 - A2 Ps .. "
+            "A1 Ps - A2 P0). Reduce the load or raise supply_pressure / bore_diameter")

@@ -40,6 +40,7 @@ from .params import Params
 
 __all__ = [
     "Reference",
+    "resample",
     "paper_motion",
     "sine_motion",
     "chirp_motion",
@@ -354,6 +355,24 @@ def sea_state_motion(t, key, significant_wave_height=2.0, peak_period=8.0, gamma
     return _harmonic_sum(t, c.omega, c.amplitude, c.phase, jnp.asarray(yaw, t.dtype))
 
 
+def resample(ref: Reference, dt: float) -> Reference:
+    """The reference at t0, t0 + dt, ... <= t_end (the control period's grid), q and qdot
+    linearly interpolated per axis (concrete arrays; dt > 0 s). A reference sampled coarser
+    than the control period must be resampled before a rollout (:func:`check_reference`)."""
+    if not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
+        raise ValueError(f"resample: dt = {dt!r} is not allowed: must be a finite number > 0 s")
+    t = np.asarray(ref.t, np.float64)
+    q, qdot = np.asarray(ref.q, np.float64), np.asarray(ref.qdot, np.float64)
+    n = int(np.floor((t[-1] - t[0]) / dt * (1 + 1e-12))) + 1
+    grid = t[0] + np.arange(n) * dt
+    dtype = jnp.asarray(ref.t).dtype
+
+    def interp(a):
+        return jnp.asarray(np.stack([np.interp(grid, t, a[:, k]) for k in range(3)], -1), dtype)
+
+    return Reference(jnp.asarray(grid, dtype), interp(q), interp(qdot))
+
+
 # ---------------------------------------------------------------------------------------------
 # leg space
 
@@ -376,13 +395,17 @@ def leg_reference(ref: Reference, p: Params):
     return jax.vmap(one)(jnp.asarray(ref.q), jnp.asarray(ref.qdot))
 
 
-def check_reference(ref: Reference, p: Params, what: str = "reference") -> Reference:
+def check_reference(ref: Reference, p: Params, what: str = "reference",
+                    dt: float | None = None) -> Reference:
     """Validate a (concrete) reference; raise ``ValueError`` with a clear message, else return it.
 
     Rejects: wrong shapes (t (N,), q and qdot (N, 3), N >= 1); NaN/inf in t, q or qdot (names the
     field, first sample and time); non-increasing t (names the first offending index and times);
-    any leg leaving [0, S] (via :func:`ups3s_jax.kinematics.check_stroke`: names the leg, the
-    time, the displacement and the excess).
+    with ``dt`` (the control period, s): samples spaced other than dt, since the rollout takes one
+    reference sample per control tick (a reference every 0.1 s would run as 1 ms of physics per
+    sample; the message names the spacing and :func:`resample`); any leg leaving [0, S] (via
+    :func:`ups3s_jax.kinematics.check_stroke`: names the leg, the time, the displacement and the
+    excess).
     """
     t = np.asarray(ref.t)
     q = np.asarray(ref.q)
@@ -406,6 +429,18 @@ def check_reference(ref: Reference, p: Params, what: str = "reference") -> Refer
             k = int(np.argmax(steps <= 0))
             raise ValueError(f"{what}: t must be strictly increasing, but t[{k + 1}] = "
                              f"{t[k + 1]:.6g} s <= t[{k}] = {t[k]:.6g} s")
+        if dt is not None:
+            # the times' own round-off (float32 t: ~1e-6 s at 20 s) is not a wrong spacing
+            tol = 1e-6 * dt + 8 * np.finfo(t.dtype).eps * float(np.max(np.abs(t)))
+            off = np.abs(steps - dt) > tol
+            if np.any(off):
+                k = int(np.argmax(off))
+                raise ValueError(
+                    f"{what}: sampled every {np.median(steps):.6g} s (t[{k + 1}] - t[{k}] = "
+                    f"{steps[k]:.6g} s), but the rollout takes one reference sample per control "
+                    f"period dt = {dt:g} s: its {n} samples would run as {n * dt:.6g} s of "
+                    f"physics labelled {t[-1] - t[0] + np.median(steps):.6g} s. Resample it "
+                    f"first: ups3s_jax.references.resample(reference, {dt:g})")
     r, _ = leg_reference(Reference(jnp.asarray(t), jnp.asarray(q), jnp.asarray(qdot)), p)
     check_stroke(np.asarray(r), t, p, what=what)
     return ref

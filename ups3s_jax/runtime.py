@@ -25,7 +25,8 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["SMALL_WHILE_LOOP_OPTION", "configure_xla", "xla_status", "use_all_cpu_cores",
+__all__ = ["SMALL_WHILE_LOOP_OPTION", "configure_xla", "xla_status", "result_settings",
+           "use_all_cpu_cores",
            "compilation_cache_dir", "enable_compilation_cache", "compilation_cache_status"]
 
 SMALL_WHILE_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold=1000000000"
@@ -67,6 +68,20 @@ def configure_xla(environ=None) -> str:
 def xla_status() -> str:
     """What :func:`configure_xla` did at import, and the XLA_FLAGS now in effect."""
     return f"{_status}; XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
+
+
+def result_settings(environ=None) -> dict:
+    """The process-wide XLA settings that change results, for a sweep's fingerprint.
+
+    The small-while-loop option compiles the rollout loop as one function: the same arithmetic in
+    another order, so results move at round-off (about 1e-14 relative). A sweep records the
+    backend options in effect, so resuming it under another setting is refused by name (its
+    chunks would not be bit-identical) instead of mixing the two. The host device count is not
+    recorded: the chunk layout and every sample's inputs do not depend on it (docs/sweeps.md)."""
+    env = os.environ if environ is None else environ
+    options = [f.split("=", 1)[1] for f in env.get("XLA_FLAGS", "").split()
+               if f.startswith("--xla_backend_extra_options=")]
+    return {"xla_backend_extra_options": options[-1] if options else None}
 
 
 def use_all_cpu_cores(environ=None) -> str:

@@ -8,6 +8,7 @@ attitude, and runs the compiled rollout.
 from __future__ import annotations
 
 import functools
+import os
 
 import jax
 import jax.numpy as jnp
@@ -15,21 +16,77 @@ import numpy as np
 
 from .control import Controller, get_controller, validate_gains
 from .params import Params, validate_params
+from .plant import check_equilibrium
 from .references import Reference, check_reference, paper_motion
 from .rollout import RolloutConfig, Trajectory, reference_samples, run_from_rest
 from .sensors import SensorConfig, validate_sensors
 
-__all__ = ["simulate", "control_times", "compiled_rollout"]
+__all__ = ["simulate", "control_times", "compiled_rollout", "rollout_memory"]
+
+# Memory of one rollout per control step, as a multiple of the Trajectory it returns: the compiled
+# rollout's memory analysis (``compiled_rollout.lower(...).compile().memory_analysis()``, compound
+# controller, float64, N = 1000 / 2000 / 4000 steps) gave 795 / 794 / 793 bytes per step in all
+# (arguments, temporaries and output), of which the Trajectory is 320 (40 floats per step).
+_WORKING_FACTOR = 2.5
+# floats per step of a Trajectory: t, and (N, 3) for every field but t, diverged, first_bad_time
+_TRAJECTORY_FLOATS = 1 + 3 * (len(Trajectory._fields) - 3)
+
+
+def rollout_memory(n_steps: int, dtype=jnp.float64) -> dict:
+    """Estimated memory of one rollout of ``n_steps`` control steps: {"trajectory": bytes of the
+    returned Trajectory, "total": bytes with the rollout's working arrays, "per_step": total /
+    n_steps}. One rollout holds every sample in memory (the scan records each tick)."""
+    per_traj = _TRAJECTORY_FLOATS * jnp.dtype(dtype).itemsize
+    per_step = per_traj * _WORKING_FACTOR
+    return {"trajectory": n_steps * per_traj, "total": n_steps * per_step, "per_step": per_step}
+
+
+def _memory_limit() -> tuple[int | None, str]:
+    """(bytes, where) the rollout's arrays must fit in: the accelerator's memory, or the host's."""
+    try:
+        stats = jax.devices()[0].memory_stats() or {}
+    except Exception:  # noqa: BLE001 -- a backend without memory statistics
+        stats = {}
+    if stats.get("bytes_limit"):
+        return int(stats["bytes_limit"]), f"{jax.devices()[0].device_kind} memory"
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"), "this machine's memory"
+    except (ValueError, OSError, AttributeError):
+        return None, ""
+
+
+def _bytes(n: float) -> str:
+    for unit, size in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6)):
+        if n >= size:
+            return f"{n / size:.3g} {unit}"
+    return f"{n:.0f} B"
 
 
 def control_times(duration: float, dt: float = 1e-3, dtype=None):
-    """Sample times 0, dt, ..., of a ``duration`` s rollout, (N,) with N = round(duration/dt)."""
-    if not np.isfinite(duration) or duration <= 0:
+    """Sample times 0, dt, ..., of a ``duration`` s rollout, (N,) with N = round(duration/dt).
+
+    Raises ``ValueError`` for a non-finite or non-positive duration, one shorter than dt, and
+    one whose rollout could not fit in memory (:func:`rollout_memory` against the device's or
+    the host's memory; the message gives the estimate and the longest duration that fits), so a
+    long duration fails at once with a reason instead of an out-of-memory error mid-run.
+    """
+    if not isinstance(duration, (int, float, np.integer, np.floating)) or isinstance(duration, bool) \
+            or not np.isfinite(duration) or duration <= 0:
         raise ValueError(f"duration = {duration!r} is not allowed: must be a finite number > 0 s")
     n = int(round(duration / dt))
     if n < 1:
         raise ValueError(f"duration = {duration!r} s is shorter than one control period dt = {dt} s")
     dtype = dtype or (jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+    need = rollout_memory(n, dtype)
+    limit, where = _memory_limit()
+    if limit is not None and need["total"] > limit:
+        longest = limit / need["per_step"] * dt
+        raise ValueError(
+            f"duration = {duration:g} s is not allowed here: {n:,} control steps of {dt:g} s, "
+            f"whose rollout needs about {_bytes(need['total'])} ({need['per_step']:.0f} B per "
+            f"step: the {_bytes(need['trajectory'])} trajectory and the rollout's working "
+            f"arrays), more than {where} ({_bytes(limit)}). Use at most about {longest:.3g} s "
+            "here, or simulate in pieces")
     return jnp.arange(n, dtype=dtype) * dt
 
 
@@ -62,8 +119,10 @@ def simulate(p: Params, controller: str | Controller = "pid", gains=None, durati
       config: RolloutConfig (control period, RK4 substeps, plant model).
       disturbance: optional (force (N,3) N, torque (N,3) N m) on the platform.
     Returns: Trajectory; ``traj.diverged`` flags a run that blew up (and when).
-    Raises: ValueError for invalid parameters or gains (naming the field, value and allowed
-      range) or a reference that leaves the stroke.
+    Raises: ValueError for invalid parameters, sensors or gains (naming the field, value and
+      allowed range), a reference that leaves the stroke or is sampled at another step than
+      ``config.dt``, a duration whose rollout cannot fit in memory, and a load no actuator force
+      can hold at the start (no static equilibrium).
     """
     validate_params(p)
     config.plant.check()
@@ -71,7 +130,8 @@ def simulate(p: Params, controller: str | Controller = "pid", gains=None, durati
         controller = get_controller(controller, config.dt)
     if reference is None:
         reference = paper_motion(control_times(duration, config.dt, p.stroke.dtype))
-    check_reference(reference, p)
+    check_reference(reference, p, dt=config.dt)
+    check_equilibrium(reference.q[0], p)
     gains = controller.default_gains() if gains is None else validate_gains(gains)
     key = jax.random.PRNGKey(0) if key is None else key
     sensors = validate_sensors(SensorConfig() if sensors is None else sensors)

@@ -66,6 +66,7 @@ from ..plant import initial_state
 from ..references import Reference, check_reference, paper_motion
 from ..rollout import (UNRESOLVED_PRESSURE_PA, RolloutConfig, reference_samples,
                        run_closed_loop)
+from ..runtime import result_settings
 from ..sensors import SensorConfig
 from ..simulation import control_times
 from .metrics import BOOL_METRICS, METRICS, sample_metrics
@@ -450,11 +451,11 @@ def resolve_inputs(spec: SweepSpec, controller, gains, *, duration: float,
     paper = reference is None
     if paper:
         reference = paper_motion(control_times(duration, config.dt, dtype))
-    check_reference(reference, nominal)
-    t_last = float(np.asarray(reference.t)[-1])
-    if not np.isfinite(t_start) or t_start < 0 or t_start > t_last:
+    check_reference(reference, nominal, dt=config.dt)
+    t_first, t_last = float(np.asarray(reference.t)[0]), float(np.asarray(reference.t)[-1])
+    if not np.isfinite(t_start) or not t_first <= t_start <= t_last:
         raise ValueError(f"t_start = {t_start!r} s is not allowed: the metric window must start "
-                         f"within the run (0 .. {t_last:g} s)")
+                         f"within the run ({t_first:g} .. {t_last:g} s)")
     n = spec.size
     block = max(chunk_size, _VALIDATION_BLOCK)
     for start in range(0, n, block):
@@ -507,6 +508,7 @@ def plan_sweep(inputs: SweepInputs, devices=None) -> SweepPlan:
         "chunk_size": inputs.chunk_size,
         "dtype": str(inputs.dtype),
         "reference_planned_with": "nominal parameters",
+        "xla": result_settings(),     # changes results at ~1e-14 (ups3s_jax/runtime.py)
     }
     fingerprint = _fingerprint(definition)
     meta = {**definition, "fingerprint": fingerprint, "code_version": code_version(),

@@ -157,7 +157,7 @@ def sensitivity(controller: str | Controller = "pid", gains=None, *, duration: f
     dtype = np.asarray(nominal.stroke).dtype
     if reference is None:
         reference = paper_motion(control_times(duration, config.dt, dtype))
-    check_reference(reference, nominal)
+    check_reference(reference, nominal, dt=config.dt)
     refs = reference_samples(reference, nominal)
     key = jax.random.PRNGKey(0) if key is None else key
     strong = lambda tree: jax.tree.map(lambda a: jnp.asarray(a, dtype), tree)  # noqa: E731
