@@ -6,7 +6,7 @@ same controller, same reference, same equilibrium start as ``ups3s_jax``, so tha
 the two can be compared on identical work, and so that the JAX model has an independently written
 twin to be checked against (``tests/test_numpy_peer.py``).
 
-Model (SPEC.md sections 1-5, ``docs/hydraulics_contract.md``)
+Model (docs/model.md sections 0-8, ``docs/hydraulics_contract.md``)
   kinematics   R = Ry(q2) Rx(q1) Rz(q3), omega = W(q) qdot (omega in {N}), A_i = P + R a_i,
                d_i = A_i - B_i, l_i = |d_i|, s_i = d_i / l_i, ldot = J omega, J_i = (R a_i x s_i)^T
   dynamics     seven bodies (platform, 3 barrels, 3 rods), Kane's equations in omega coordinates:
@@ -16,7 +16,7 @@ Model (SPEC.md sections 1-5, ``docs/hydraulics_contract.md``)
   state        y (18,) = [q (3), omega (3), P_A (3), P_B (3), x_v (3), x_v' (3)]
   controller   per-actuator PID on x1 with back-calculation anti-windup and the filtered derivative
                of ``ups3s_jax.sensors.derivative_filter_step``; ideal sensors
-  reference    the paper motion (SPEC 5), r = l(q_ref) - L_min, rdot = J(q_ref) W(q_ref) qdot_ref
+  reference    paper motion (model.md 8), r = l(q_ref) - L_min, rdot = J(q_ref) W(q_ref) qdot_ref
   start        rest in static equilibrium at q_ref(0) (own Newton solve, or a given y0)
 
 Drivers (both return a dict of arrays sampled at the control rate, 1 kHz by default)
@@ -122,7 +122,7 @@ def _to_plain(name, value):
 
 
 def default_params(**changes) -> dict:
-    """The SPEC defaults as a plain dict of floats and (3,) float arrays (same names as the fields
+    """The defaults (model.md 1) as a dict of floats and (3,) float arrays (same names as the fields
     of ``ups3s_jax.Params``); keyword arguments override entries."""
     d = {k: _to_plain(k, v) for k, v in _DEFAULTS.items()}
     for k, v in changes.items():
@@ -163,7 +163,7 @@ def prepare(prm: dict) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------
-# kinematics (SPEC 1)
+# kinematics (docs/model.md section 2)
 
 
 _I1 = np.array([1, 2, 0])
@@ -235,7 +235,7 @@ def min_leg_length(prm):
 
 
 # ---------------------------------------------------------------------------------------------
-# rigid-body dynamics (SPEC 2), Kane's method with closed-form partial velocities
+# rigid-body dynamics (docs/model.md 3), Kane's method with closed-form partial velocities
 
 
 def mass_matrix_and_forces(q, omega, prm, geometry=None, wrench=None):
@@ -399,7 +399,7 @@ def displacement(y, prm):
 
 
 # ---------------------------------------------------------------------------------------------
-# reference (SPEC 5)
+# reference (docs/model.md section 8)
 
 
 def paper_reference(t, yaw=math.pi / 6):

@@ -3,6 +3,7 @@ derived from it (validation, plausibility, --set, the info table, sweep targets,
 
 import dataclasses
 import math
+import pathlib
 import warnings
 
 import jax
@@ -115,8 +116,11 @@ def test_info_table_has_a_unit_on_every_row():
         if line.startswith("  "):
             name = line.split()[0]
             assert f" {rows[name]['unit']} " in line, line
-    assert "| `bulk_modulus` | 7e+08 | Pa | > 0 | [1e7, 3e9] |" in catalog.parameter_table(
-        markdown=True)
+    table = catalog.parameter_table(markdown=True)
+    assert "| `bulk_modulus` | E' | 7e+08 | Pa | > 0 | [1e7, 3e9] |" in table
+    # docs/model.md section 1 holds this very table: the docs and the code cannot drift apart
+    model_md = (pathlib.Path(__file__).resolve().parents[1] / "docs" / "model.md").read_text()
+    assert table in model_md, "regenerate it: catalog.parameter_table(markdown=True)"
 
 
 def test_sweep_targets_come_from_the_descriptions():

@@ -47,7 +47,7 @@ def _meas_ref(q, q_ref, qdot_ref=(0.0, 0.0, 0.0), t=0.0):
 
 
 def test_valve_coefficient_from_defaults():
-    # K_A = (A1^3 + A2^3) / K_Q^2 (SPEC erratum of Eq. 38), by hand from the SPEC 3 numbers:
+    # K_A = (A1^3 + A2^3) / K_Q^2 (erratum of Eq. 38, model.md 9), by hand from the defaults:
     a1 = math.pi * 0.040**2 / 4
     a2 = math.pi * (0.040**2 - 0.025**2) / 4
     kq = (20e-3 / 60) / math.sqrt(3.5e6)
@@ -125,7 +125,7 @@ def test_law_continuous_in_error():
 
 
 def test_blend_direction_erratum():
-    # with the SPEC erratum (1 - w), a clearly negative error retracts (u ~ u- < 0) and a
+    # with the erratum (1 - w) (model.md 9), a clearly negative error retracts (u ~ u- < 0) and a
     # positive one extends (u ~ u+ > 0); the paper's (tanh - 1)/2 weight would give -u- > 0 on
     # retraction. A steep blend (k = 300 1/m: w = 0.0025 at -1 cm) and a soft spring (so the
     # valve does not saturate) make u equal u- to the weight of the other side (< 1 %).
@@ -362,7 +362,7 @@ def test_closed_loop_tracks(closed_loop):
     # docs/tuning.md (hand-set gains) gives z_c mean ~4e-3 (compound) and ~1.1e-2 (joint) rad, peaks ~8e-3 and
     # ~2.3e-2; the bounds leave ~2x for the noise seed and the short window, and are far below
     # the motion's amplitude (0.16 rad roll). Peak leg force: the motion needs a few hundred N;
-    # 2 kN would mean the 9-10 Hz yaw oscillation of SPEC 5 has started (it shows 5-10 kN).
+    # 2 kN would mean the 9-10 Hz yaw oscillation (model.md 8) has started (it shows 5-10 kN).
     for name, zc_mean, zc_peak in (("compound", 8e-3, 1.6e-2), ("joint", 2.2e-2, 4.5e-2)):
         r = closed_loop[name]
         assert not r["diverged"], name

@@ -10,13 +10,12 @@ import pytest
 
 import ups3s_jax as ups
 
-REFERENCE = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "reference_values.json"
+# independent check values, provenance in tests/data/mechanism_reference_values.md
+REFERENCE = pathlib.Path(__file__).resolve().parent / "data" / "mechanism_reference_values.json"
 P = ups.default_params(jnp.float64)
 
 
 def _reference_states():
-    if not REFERENCE.exists():
-        pytest.skip(f"{REFERENCE} not found (shared/ must sit beside the checkout)")
     return [{k: np.asarray(v) for k, v in s.items()} for s in json.loads(REFERENCE.read_text())["states"]]
 
 
@@ -105,7 +104,7 @@ def test_static_leg_forces_at_home_are_equal_by_symmetry():
     q_home = ups.home_attitude(P)
     forces = ups.inverse_dynamics(q_home, jnp.zeros(3), jnp.zeros(3), P)
     np.testing.assert_allclose(forces, forces[0], rtol=1e-12)
-    # centre of mass above P: the legs pull (about -12 N each, SPEC 2)
+    # centre of mass above P: the legs pull (about -12 N each, docs/model.md section 1)
     assert -13.0 < float(forces[0]) < -11.0
 
 

@@ -43,7 +43,8 @@ from ups3s_jax.simulation import simulate
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PEER_PATH = ROOT / "benchmarks" / "numpy_peer.py"
-REFERENCE = ROOT.parent / "shared" / "reference_values.json"
+# independent check values, provenance in tests/data/mechanism_reference_values.md
+REFERENCE = ROOT / "tests" / "data" / "mechanism_reference_values.json"
 
 _spec = importlib.util.spec_from_file_location("numpy_peer", PEER_PATH)
 peer = importlib.util.module_from_spec(_spec)
@@ -95,9 +96,7 @@ def test_params_from_jax_equals_peer_defaults():
 
 
 def test_peer_dynamics_matches_reference_values():
-    # independent check values (Lagrange formulation, checked against MuJoCo), SPEC 2
-    if not REFERENCE.exists():
-        pytest.skip(f"{REFERENCE} not found (shared/ must sit beside the checkout)")
+    # independent check values (Lagrange formulation, checked against MuJoCo; docs/model.md 3)
     for s in json.loads(REFERENCE.read_text())["states"]:
         q, w, wd = (np.asarray(s[k], float) for k in ("q", "omega", "omegadot"))
         np.testing.assert_allclose(peer.leg_lengths(q, PRM), s["leg_lengths"], atol=1e-9)

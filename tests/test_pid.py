@@ -1,4 +1,4 @@
-"""The PID baseline (SPEC 4): saturation, anti-windup and closed-loop tracking."""
+"""The PID baseline (docs/model.md section 7): saturation, anti-windup and closed-loop tracking."""
 
 import jax
 import jax.numpy as jnp

@@ -1,9 +1,9 @@
-"""Differentiable tracking loss of a rollout (SPEC 5: "a tuning loss must be differentiable" and
+"""Differentiable tracking loss of a rollout (model.md 8: "a tuning loss must be differentiable" and
 "must keep yaw in check").
 
 Over the window t >= ``t_start`` (default 0.2 s: the plant starts at rest while the paper motion
 starts at full speed, and the first ~0.2 s are the start transient that no gain removes; the
-reports use the SPEC window from 1 s), with z~ = ``smooth_comprehensive_error`` (eps = 1e-4 rad),
+reports use the window from 1 s), with z~ = ``smooth_comprehensive_error`` (eps = 1e-4 rad),
 E_yaw the yaw error, u the valve input and F the leg forces, and s = ``zc_scale`` (1e-3 rad, the
 order of the hand-set mean z_c, so that every term is O(1)):
 
@@ -34,7 +34,7 @@ yaw over the control period.
 
 (|x|~ = sqrt(x^2 + small^2), smooth.) The force term is a smooth hinge: ~0 while the smooth peak
 leg force stays below ``force_limit`` (2 kN; the hand-set gains stay below 0.5 kN, the yaw
-oscillation of too high a gain drives ~10 kN, SPEC 5), then linear in the excess.
+oscillation of too high a gain drives ~10 kN, model.md 8), then linear in the excess.
 
 Divergence: a rollout that diverged (``traj.diverged``: a non-finite state or one that left the
 physical envelope) or whose loss is not finite gives ``loss = NaN`` and ``diverged = True`` in the

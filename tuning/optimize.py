@@ -22,7 +22,7 @@ state stays exactly as it was (its Adam moments and step count too) and the step
 random draw - sensor noise, plant samples - that the next step replaces). With the default
 ``"backtrack"`` theta also returns to the best evaluated point and that start's step-size
 multiplier ``lr_scale`` is halved, so a start that stepped into an unstable region (the yaw
-oscillation of too high a gain, SPEC 5) does not stay there re-evaluating the same diverging
+oscillation of too high a gain, model.md 8) does not stay there re-evaluating the same diverging
 gains; a finite loss more than ``max_increase`` (default 3) times the best so far is treated the
 same way (backtracked, not counted as skipped). The loss of a step is the loss *at theta before
 the update*; ``best_theta`` is the best *evaluated* point (the final theta of a run is not

@@ -41,7 +41,7 @@ __all__ = ["SIGNED_GAINS", "DEFAULT_FREE", "GainEntry", "GainSpace", "default_fr
 SIGNED_GAINS = ("h_v",)
 
 # Default free sets (tuning the compound controller on the paper motion). v_max is left out: the
-# paper motion never asks for a leg speed above v_min (SPEC 4), so its gradient is zero there.
+# paper motion never asks for a leg speed above v_min (model.md 9), so its gradient is zero there.
 # F_Lmax and the yaw entries of K and C are 0 by hand (no logarithm): free them with an init.
 DEFAULT_FREE = {
     "pid": ("kp", "ki"),

@@ -200,7 +200,7 @@ def make_problem(controller: str | Controller = "compound", horizon: float = 5.0
       free, bounds, init, scales, bound_mode: the :class:`GainSpace` (free=None: the controller's
         default free set).
       gains: the gains the fixed ones keep and the free ones start from (default hand-set).
-      sensors: "ideal" (no noise: a deterministic, smooth loss), "prototype" (the SPEC 5
+      sensors: "ideal" (no noise: a deterministic, smooth loss), "prototype" (the paper's
         accuracies; the tuner draws a fresh noise key every step) or a SensorConfig.
       reference: a Reference (default ``paper_motion`` over ``horizon``).
       nominal: the nominal Params (default ``default_params()``).

@@ -2,7 +2,7 @@
 plot, the gains JSON, and the robust (held-out plant) comparison.
 
 The evaluation (``evaluate``) is ``ups3s_jax.simulate`` on the paper motion with the prototype
-sensors and key PRNGKey(0) by default (the same run as ``ups3s simulate``), and reports the SPEC 5
+sensors and key PRNGKey(0) by default (the same run as ``ups3s simulate``), and reports model.md 8's
 figures: mean and peak z_c from 1 s (after the start transient), peak |yaw error| from 1 s and the
 peak |leg force| over the whole run. A diverged run is reported as diverged, with NaN figures.
 """

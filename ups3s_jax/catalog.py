@@ -216,12 +216,13 @@ def parameter_table(params: Params | None = None, sensors: SensorConfig | None =
     def value_text(r):
         return format_value(np.asarray(r["value"]))
 
-    if markdown:
-        lines = ["| leaf | value | unit | allowed | plausible | description |",
-                 "|---|---:|---|---|---|---|"]
+    if markdown:   # the defaults table of docs/model.md, section 1 (a test keeps them equal)
+        lines = ["| leaf | symbol | default | unit | allowed | plausible | description | source |",
+                 "|---|---|---:|---|---|---|---|---|"]
         for r in rows:
-            lines.append(f"| `{r['name']}` | {value_text(r)} | {r['unit']} | {r['allowed']} | "
-                         f"{r['plausible']} | {r['description']} |")
+            lines.append(f"| `{r['name']}` | {r['symbol']} | {value_text(r)} | {r['unit']} | "
+                         f"{r['allowed']} | {r['plausible']} | {r['description']} | "
+                         f"{r['source']} |")
         return "\n".join(lines)
     order = {g: k for k, g in enumerate(dict.fromkeys(r["group"] for r in rows))}
     lines = []

@@ -1,4 +1,4 @@
-"""Rigid-body dynamics of the 3UPS/S mechanism by Kane's method (SPEC 2; paper Eq. 8-9, Appendix).
+"""Rigid-body dynamics of the 3UPS/S mechanism by Kane's method (model.md 3; Eq. 8-9, Appendix).
 
 Generalised speeds are the platform angular velocity omega in {N} (Eq. 7). Seven bodies carry
 mass and inertia: the platform W_u and, per leg, the barrel L_d and the rod L_u. Kane's equations

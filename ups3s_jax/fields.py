@@ -146,7 +146,8 @@ def format_value(value, unit: str = "") -> str:
     """A value as the messages print it: 6 significant digits, arrays as lists, with the unit."""
     arr = np.asarray(value)
     if arr.dtype.kind in "fiuc" and arr.size <= 12:
-        text = (np.array2string(arr, precision=6, separator=", ") if arr.ndim else f"{arr.item():.6g}")
+        text = (np.array2string(arr, precision=6, separator=", ") if arr.ndim
+                else f"{arr.item():.6g}")
     else:
         text = repr(value)
     return f"{text} {unit}" if unit and unit != "-" else text

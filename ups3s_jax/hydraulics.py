@@ -1,4 +1,4 @@
-"""Hydraulic actuators: valve, chambers, friction, end stops (SPEC section 3; paper Eq. 10-18).
+"""Hydraulic actuators: valve, chambers, friction, end stops (model.md 4; Eq. 10-18).
 
 The formulas are those of ``docs/hydraulics_contract.md`` (binding; the NumPy peer implements the
 same). Per actuator, SI units, absolute pressures:
@@ -12,7 +12,7 @@ broadcasts against each other and against the parameter leaves) give outputs of 
 work under ``jit``, ``vmap`` and ``grad`` and in float32 or float64 (the result dtype follows the
 usual promotion of the inputs and the ``Params`` leaves).
 
-Regularisation (SPEC 3): the ideal orifice law ``K_Q max(x_v, 0) sqrt(|dp|) sign(dp)`` of Eq. (10)
+Regularisation (model.md 4): the orifice law ``K_Q max(x_v, 0) sqrt(|dp|) sign(dp)`` of Eq. (10)
 has a kink in x_v and an infinite slope at dp = 0. The contract replaces it by
 
   * smooth positive part  ``pos(x) = (x + sqrt(x^2 + lap^2)) / 2`` (each land open lap/2 at x_v = 0,
@@ -152,7 +152,7 @@ def leakage_flow(pressure_a, pressure_b, p: Params):
 
 
 def chamber_volumes(displacement, p: Params):
-    """(V_A, V_B) in m^3: ``V_A = V_A0 + A1 x1``, ``V_B = V_B0 + A2 (S - x1)`` (SPEC 3).
+    """(V_A, V_B) in m^3: ``V_A = V_A0 + A1 x1``, ``V_B = V_B0 + A2 (S - x1)`` (Eq. 13).
 
     ``displacement`` x1 in m, any shape. Not clamped (contract formula): the volumes stay positive
     for -V_A0/A1 < x1 < S + V_B0/A2 (-32 mm .. S + 52 mm with the defaults), far beyond the ~1 mm

@@ -1,4 +1,4 @@
-"""Kinematics of the 3UPS/S mechanism (SPEC section 1; paper Eq. 1-7).
+"""Kinematics of the 3UPS/S mechanism (docs/model.md section 2; paper Eq. 1-7).
 
 Conventions: q = (roll q1 about n1, pitch q2 about n2, yaw q3 about n3), R(q) = Ry(q2) Rx(q1) Rz(q3)
 maps {A} components to {N}; omega is the platform angular velocity in {N}, omega = W(q) qdot.
@@ -147,13 +147,13 @@ def _stack_scalars(values):
 
 
 def rotation_matrix(q):
-    """R(q) = Ry(q2) Rx(q1) Rz(q3), (3,) rad -> (3, 3); maps {A} components to {N} (SPEC 1, Eq. 3
+    """R(q) = Ry(q2) Rx(q1) Rz(q3), (3,) rad -> (3, 3); maps {A} components to {N} (Eq. 3
     transposed: the paper prints R^T in a row-vector convention)."""
     return stack_mat(rotation_components(as_vec(q)))
 
 
 def angular_velocity_map(q):
-    """W(q), (3,) rad -> (3, 3): omega = W(q) qdot, omega in {N} (SPEC 1, Eq. 7).
+    """W(q), (3,) rad -> (3, 3): omega = W(q) qdot, omega in {N} (Eq. 7).
 
     Columns: Ry(q2) e1, e2, Ry(q2) Rx(q1) e3. Singular only at |roll| = pi/2.
     """
@@ -181,7 +181,7 @@ class LegGeometry(NamedTuple):
 
 
 def leg_geometry(q, p: Params) -> LegGeometry:
-    """Upper arms R a_i, leg vectors, lengths and unit vectors at q (SPEC 1, Eq. 5-6)."""
+    """Upper arms R a_i, leg vectors, lengths and unit vectors at q (Eq. 5-6)."""
     g = leg_geometry_components(as_vec(q), p)
     return LegGeometry(_stack_legs(g.upper_arm), _stack_legs(g.leg_vector), g.length,
                        _stack_legs(g.direction))
@@ -193,7 +193,7 @@ def leg_lengths(q, p: Params):
 
 
 def leg_jacobian(q, p: Params):
-    """J(q), (3,) rad -> (3, 3) m: ldot = J omega, row i = (R a_i x s_i)^T (SPEC 1).
+    """J(q), (3,) rad -> (3, 3) m: ldot = J omega, row i = (R a_i x s_i)^T (model.md 2).
 
     The mapping matrix of Kane's equation (Eq. 8, A4) is M = J^T.
     """
@@ -206,7 +206,7 @@ def home_leg_lengths(p: Params):
 
 
 def min_leg_length(p: Params):
-    """L_min = l_home - S/2 per leg, (3,) m (home is mid-stroke, SPEC 3): x1_i = l_i - L_min,i.
+    """L_min = l_home - S/2 per leg, (3,) m (home is mid-stroke, model.md 0): x1_i = l_i - L_min,i.
 
     The three values are equal for the symmetric defaults (120 degree legs); a swept geometry may
     make them differ, and each leg then has its own mid-stroke home."""

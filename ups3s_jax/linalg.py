@@ -16,7 +16,7 @@ array (..., 3) / (..., 3, 3) into components and ``stack_vec`` / ``stack_mat`` s
 The array helpers at the end (``det3``, ``inv3``, ``solve3``, ``matmul``, ``matvec``, ``vecmat``,
 ``dot3``) are the same operations on arrays (..., 3) / (..., 3, 3), written through the component
 forms. 3x3 systems are solved by the adjugate (Cramer's rule): the matrices solved here (H, J, W,
-J W) are well conditioned in the workspace (SPEC 1), where it is as accurate as LU.
+J W) are well conditioned in the workspace (model.md 2), where it is as accurate as LU.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Tracking metrics of the paper (Section 5, Eq. 52-53; SPEC 5).
+"""Tracking metrics of the paper (Section 5, Eq. 52-53; docs/model.md section 8).
 
 Inputs are "trajectory-like": any object with attributes ``t`` (N,) s, ``q`` (N, 3) rad,
 ``q_ref`` (N, 3) rad and, for the speed metrics, ``qdot_ref`` (N, 3) rad/s (the rollout's
@@ -11,7 +11,7 @@ Conventions
   (attitudes stay within a few tenths of a radian of home).
 - z_c = sqrt(E_R^2 + E_P^2) (Eq. 52, roll and pitch only); v_c = sqrt(qdot1_ref^2 + qdot2_ref^2)
   (Eq. 53). Yaw is not in z_c, so every summary also reports the per-axis errors, yaw included.
-- windows: SPEC 5 asks for the whole run *and* the window from 1 s (the plant starts at rest
+- windows: model.md 8 asks for the whole run *and* the window from 1 s (the plant starts at rest
   while the reference starts at full speed). :func:`error_summary` takes one window (default
   t >= 1 s); :func:`error_report` returns both, labelled.
 - divergence: a trajectory whose ``diverged`` flag is set, or whose q has any NaN/inf, gives NaN
@@ -214,7 +214,7 @@ def error_summary(traj, t_start=1.0, t_end=None) -> ErrorSummary:
     """Mean, peak and RMS of z_c and per-axis errors over the window t_start <= t <= t_end.
 
     Args: traj (t, q, q_ref, optional diverged); t_start s (None: from the first sample;
-    default 1 s, after the start-up transient, SPEC 5); t_end s (None: to the last sample).
+    default 1 s, after the start-up transient, model.md 8); t_end s (None: to the last sample).
     Both bounds are static (Python floats or None). Returns: :class:`ErrorSummary`. A diverged
     run gives NaN statistics and ``diverged=True``.
     """
@@ -248,7 +248,7 @@ def _error_summary(t, q, q_ref, flag, t_start, t_end) -> ErrorSummary:
 
 
 class ErrorReport(NamedTuple):
-    """Both windows SPEC 5 asks for: ``whole_run`` (all samples) and ``after_transient``
+    """Both windows model.md 8 asks for: ``whole_run`` (all samples) and ``after_transient``
     (t >= t_start, default 1 s). Each is an :class:`ErrorSummary`."""
 
     whole_run: ErrorSummary

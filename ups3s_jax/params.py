@@ -2,8 +2,9 @@
 
 Every number is a leaf of :class:`Params`, so ``jax.vmap`` / ``jax.grad`` / sharding work on any of
 them (bulk modulus, payload mass, friction, ...). Units are SI throughout; each field declares its
-unit, shape, allowed and plausible range (``ups3s_jax.fields``). Quantities derived from the leaves (piston areas, home leg length, minimum leg
-length, ...) are functions of the leaves, never stored, so a sweep of a leaf carries through.
+unit, shape, allowed and plausible range (``ups3s_jax.fields``). Quantities derived from the
+leaves (piston areas, home leg length, minimum leg length, ...) are functions of the leaves,
+never stored, so a sweep of a leaf carries through.
 """
 
 from __future__ import annotations
@@ -29,6 +30,12 @@ __all__ = [
 ]
 
 
+# where the defaults come from (docs/model.md sections; the paper gives geometry only)
+_MASS = "project's choice: the paper gives no mass properties (section 3)"
+_HYDRAULIC = "project's choice: the paper gives no hydraulic data (section 4)"
+_SMOOTHING = "project's choice: smoothing of the model (section 4)"
+
+
 @dataclasses.dataclass(frozen=True)
 class Params:
     """All constants of the plant, one leaf per field (scalars unless a shape is given).
@@ -52,104 +59,106 @@ class Params:
     """
 
     upper_radius: Any = leaf("m", "geometry", "radius R1 of the upper (spherical) joints in {A}",
-        allowed=POSITIVE, plausible=(0.05, 5.0), symbol="R1", source="paper Sec. 5")
+        allowed=POSITIVE, plausible=(0.05, 5.0), symbol="R1", source="paper, Section 5")
     lower_radius: Any = leaf("m", "geometry", "radius R2 of the lower (universal) joints in {N}",
-        allowed=POSITIVE, plausible=(0.05, 5.0), symbol="R2", source="paper Sec. 5")
+        allowed=POSITIVE, plausible=(0.05, 5.0), symbol="R2", source="paper, Section 5")
     joint_height: Any = leaf("m", "geometry", "height h of the central spherical joint P above O",
-        allowed=POSITIVE, plausible=(0.1, 10.0), symbol="h", source="paper Sec. 5")
+        allowed=POSITIVE, plausible=(0.1, 10.0), symbol="h", source="paper, Section 5")
     joint_angles: Any = leaf("rad", "geometry", "angular positions eta of the three legs",
-        shape=(3,), plausible=(-2 * math.pi, 2 * math.pi), symbol="eta", source="paper Sec. 2")
+        shape=(3,), plausible=(-2 * math.pi, 2 * math.pi), symbol="eta",
+        source="paper, Section 2 (the printed Eq. 1 is corrected, section 9)")
     home_yaw: Any = leaf("rad", "geometry", "yaw of the home pose q_home = (0, 0, home_yaw)",
-        plausible=(-math.pi, math.pi), source="paper Sec. 5 (initial rotation pi/6)")
+        plausible=(-math.pi, math.pi), source="paper, Section 5 (its initial rotation angle pi/6)")
     gravity: Any = leaf("m/s^2", "mass", "magnitude g of gravity, acting along -n3",
         allowed=POSITIVE, plausible=(0.1, 30.0), symbol="g", source="standard gravity")
     platform_mass: Any = leaf("kg", "mass", "mass of the platform with its payload",
-        allowed=POSITIVE, plausible=(1.0, 1e5), source="chosen (docs/model.md, section 1)")
+        allowed=POSITIVE, plausible=(1.0, 1e5), source=_MASS)
     platform_com: Any = leaf("m", "mass", "platform centre of mass from P, components in {A}",
-        shape=(3,), allowed=Range(-1.0, 1.0), plausible=(-0.5, 0.5), source="chosen")
+        shape=(3,), allowed=Range(-1.0, 1.0), plausible=(-0.5, 0.5), source=_MASS)
     platform_inertia: Any = leaf("kg m^2", "mass",
         "principal moments of the platform about its centre of mass in {A}", shape=(3,),
-        allowed=POSITIVE, plausible=(0.001, 1e5), source="chosen")
+        allowed=POSITIVE, plausible=(0.001, 1e5), source=_MASS)
     barrel_mass: Any = leaf("kg", "mass", "mass of each leg's lower part L_d (barrel)",
-        allowed=POSITIVE, plausible=(0.01, 1000.0), source="chosen")
+        allowed=POSITIVE, plausible=(0.01, 1000.0), source=_MASS)
     barrel_com_offset: Any = leaf("m", "mass", "barrel centre of mass at B_i + offset s_i",
-        allowed=NON_NEGATIVE, plausible=(0.0, 3.0), source="chosen")
+        allowed=NON_NEGATIVE, plausible=(0.0, 3.0), source=_MASS)
     barrel_inertia_transverse: Any = leaf("kg m^2", "mass",
         "barrel moment of inertia about a transverse axis through its centre of mass",
-        allowed=POSITIVE, plausible=(1e-6, 1000.0), source="chosen")
+        allowed=POSITIVE, plausible=(1e-6, 1000.0), source=_MASS)
     barrel_inertia_axial: Any = leaf("kg m^2", "mass", "barrel moment of inertia about its axis",
-        allowed=POSITIVE, plausible=(1e-7, 100.0), source="chosen")
+        allowed=POSITIVE, plausible=(1e-7, 100.0), source=_MASS)
     rod_mass: Any = leaf("kg", "mass", "mass of each leg's upper part L_u (rod)", allowed=POSITIVE,
-        plausible=(0.01, 1000.0), source="chosen")
+        plausible=(0.01, 1000.0), source=_MASS)
     rod_com_offset: Any = leaf("m", "mass", "rod centre of mass at A_i - offset s_i",
-        allowed=NON_NEGATIVE, plausible=(0.0, 3.0), source="chosen")
+        allowed=NON_NEGATIVE, plausible=(0.0, 3.0), source=_MASS)
     rod_inertia_transverse: Any = leaf("kg m^2", "mass",
         "rod moment of inertia about a transverse axis through its centre of mass",
-        allowed=POSITIVE, plausible=(1e-6, 1000.0), source="chosen")
+        allowed=POSITIVE, plausible=(1e-6, 1000.0), source=_MASS)
     rod_inertia_axial: Any = leaf("kg m^2", "mass", "rod moment of inertia about its axis",
-        allowed=POSITIVE, plausible=(1e-8, 100.0), source="chosen")
+        allowed=POSITIVE, plausible=(1e-8, 100.0), source=_MASS)
     external_force: Any = leaf("N", "load", "constant force on the platform centre of mass, in {N}",
-        shape=(3,), plausible=(-1e5, 1e5), source="none by default (load uncertainty)")
+        shape=(3,), plausible=(-1e5, 1e5), source="none by default; swept as load uncertainty")
     external_torque: Any = leaf("N m", "load", "constant torque on the platform, in {N}",
-        shape=(3,), plausible=(-1e4, 1e4), source="none by default (load uncertainty)")
+        shape=(3,), plausible=(-1e4, 1e4), source="none by default; swept as load uncertainty")
     bore_diameter: Any = leaf("m", "hydraulics", "cylinder bore D; cap-side area A1 = pi D^2/4",
-        allowed=POSITIVE, plausible=(0.005, 0.5), symbol="D", source="chosen (40 mm)")
+        allowed=POSITIVE, plausible=(0.005, 0.5), symbol="D", source=_HYDRAULIC)
     rod_diameter: Any = leaf("m", "hydraulics", "piston rod d; annulus area A2 = pi (D^2 - d^2)/4",
-        allowed=POSITIVE, plausible=(0.002, 0.5), symbol="d", source="chosen (25 mm)")
+        allowed=POSITIVE, plausible=(0.002, 0.5), symbol="d", source=_HYDRAULIC)
     stroke: Any = leaf("m", "geometry", "actuator stroke S; x1 = l - L_min, L_min = l_home - S/2",
-        allowed=POSITIVE, plausible=(0.01, 5.0), symbol="S", source="chosen")
+        allowed=POSITIVE, plausible=(0.01, 5.0), symbol="S", source=_HYDRAULIC)
     supply_pressure: Any = leaf("Pa", "hydraulics", "supply pressure Ps (absolute)",
-        allowed=POSITIVE, plausible=(1e6, 5e7), symbol="Ps", source="chosen (10.1 MPa)")
+        allowed=POSITIVE, plausible=(1e6, 5e7), symbol="Ps", source=_HYDRAULIC)
     tank_pressure: Any = leaf("Pa", "hydraulics", "tank (return) pressure P0 (absolute)",
-        allowed=POSITIVE, plausible=(1e4, 2e6), symbol="P0", source="chosen (0.1 MPa)")
+        allowed=POSITIVE, plausible=(1e4, 2e6), symbol="P0", source=_HYDRAULIC)
     oil_density: Any = leaf("kg/m^3", "hydraulics",
         "oil density rho (kept for reference: K_Q holds sqrt(2/rho))", allowed=POSITIVE,
-        plausible=(600.0, 1200.0), symbol="rho", source="mineral oil")
+        plausible=(600.0, 1200.0), symbol="rho", source="mineral hydraulic oil")
     bulk_modulus: Any = leaf("Pa", "hydraulics",
         "effective bulk modulus E' of the oil, both chambers", allowed=POSITIVE,
         plausible=(1e7, 3e9), symbol="E'",
-        source="chosen (7e8 nominal, 2e8 .. 1.4e9 studied)")
+        source=_HYDRAULIC)
     dead_volume_a: Any = leaf("m^3", "hydraulics",
         "chamber A volume at the stroke end that empties it", allowed=POSITIVE,
-        plausible=(1e-8, 0.01), symbol="V_A0", source="chosen")
+        plausible=(1e-8, 0.01), symbol="V_A0", source=_HYDRAULIC)
     dead_volume_b: Any = leaf("m^3", "hydraulics",
         "chamber B volume at the stroke end that empties it", allowed=POSITIVE,
-        plausible=(1e-8, 0.01), symbol="V_B0", source="chosen")
+        plausible=(1e-8, 0.01), symbol="V_B0", source=_HYDRAULIC)
     valve_flow_gain: Any = leaf("m^3/(s sqrt(Pa))", "hydraulics",
         "flow gain K_Q: each land passes K_Q |x_v| sqrt(dp)", allowed=POSITIVE,
-        plausible=(1e-10, 1e-4), symbol="K_Q", source="20 L/min at 3.5 MPa per land")
+        plausible=(1e-10, 1e-4), symbol="K_Q",
+        source="project's choice: rated 20 L/min at 3.5 MPa per land (section 4)")
     spool_natural_frequency: Any = leaf("Hz", "hydraulics",
         "natural frequency of the second-order spool dynamics", allowed=POSITIVE,
-        plausible=(1.0, 1000.0), source="chosen (60 Hz)")
+        plausible=(1.0, 1000.0), source=_HYDRAULIC)
     spool_damping: Any = leaf("-", "hydraulics", "damping ratio of the spool dynamics",
-        allowed=Range(0.0, 10.0, low_open=True), plausible=(0.05, 5.0), source="chosen (0.7)")
+        allowed=Range(0.0, 10.0, low_open=True), plausible=(0.05, 5.0), source=_HYDRAULIC)
     laminar_pressure: Any = leaf("Pa", "regularisation",
         "transition pressure p_cr of the regularised orifice law", allowed=POSITIVE,
-        plausible=(100.0, 2e6), symbol="p_cr", source="chosen (docs/model.md, section 4)")
+        plausible=(100.0, 2e6), symbol="p_cr", source=_SMOOTHING)
     spool_lap: Any = leaf("-", "regularisation",
         "opening scale of the smooth positive part of x_v (centre leakage)", allowed=POSITIVE,
-        plausible=(1e-6, 0.1), source="chosen (docs/model.md, section 4)")
+        plausible=(1e-6, 0.1), source=_SMOOTHING)
     internal_leakage: Any = leaf("m^3/(s Pa)", "hydraulics",
         "laminar cross-piston leakage coefficient A -> B (0: none)", allowed=NON_NEGATIVE,
-        plausible=(0.0, 1e-9), symbol="C_L", source="none (paper Eq. 13)")
+        plausible=(0.0, 1e-9), symbol="C_L", source="none, as the paper's Eq. 13 assumes")
     viscous_friction: Any = leaf("N s/m", "friction",
         "viscous friction coefficient C_v of each actuator", allowed=NON_NEGATIVE,
-        plausible=(0.0, 1e6), symbol="C_v", source="chosen")
+        plausible=(0.0, 1e6), symbol="C_v", source=_HYDRAULIC)
     coulomb_friction: Any = leaf("N", "friction", "Coulomb friction force F_c of each actuator",
-        allowed=NON_NEGATIVE, plausible=(0.0, 1e5), symbol="F_c", source="chosen")
+        allowed=NON_NEGATIVE, plausible=(0.0, 1e5), symbol="F_c", source=_HYDRAULIC)
     coulomb_velocity: Any = leaf("m/s", "regularisation",
         "velocity scale of the tanh-smoothed Coulomb friction", allowed=POSITIVE,
-        plausible=(1e-6, 0.1), source="chosen")
+        plausible=(1e-6, 0.1), source=_SMOOTHING)
     end_stop_stiffness: Any = leaf("N/m", "end stops", "stiffness of the end stops outside [0, S]",
-        allowed=POSITIVE, plausible=(1e4, 1e10), source="chosen")
+        allowed=POSITIVE, plausible=(1e4, 1e10), source=_HYDRAULIC)
     end_stop_damping: Any = leaf("N s/m", "end stops", "damping of the end stops while in contact",
-        allowed=NON_NEGATIVE, plausible=(0.0, 1e8), source="chosen")
+        allowed=NON_NEGATIVE, plausible=(0.0, 1e8), source=_HYDRAULIC)
     end_stop_smoothing: Any = leaf("m", "regularisation",
         "length scale of the smooth end-stop contact onset", allowed=POSITIVE,
-        plausible=(1e-7, 0.01), source="chosen")
+        plausible=(1e-7, 0.01), source=_SMOOTHING)
     cavitation_pressure: Any = leaf("Pa", "regularisation",
         "pressure scale below which the effective bulk modulus falls to zero", allowed=POSITIVE,
-        plausible=(1000.0, 1e6), symbol="p_cav", source="chosen (docs/model.md, section 4)")
+        plausible=(1000.0, 1e6), symbol="p_cav", source=_SMOOTHING)
 
     def replace(self, **changes) -> "Params":
         """A copy with some leaves replaced (unknown names raise ``TypeError``)."""
@@ -236,13 +245,13 @@ def home_attitude(p: Params):
 
 
 def lower_joints(p: Params):
-    """B_i = (R2 cos eta_i, R2 sin eta_i, 0) in {N}, shape (3 legs, 3) m (SPEC 1, Eq. 1)."""
+    """B_i = (R2 cos eta_i, R2 sin eta_i, 0) in {N}, shape (3 legs, 3) m (Eq. 1)."""
     c, s = jnp.cos(p.joint_angles), jnp.sin(p.joint_angles)
     return jnp.stack([p.lower_radius * c, p.lower_radius * s, jnp.zeros_like(c)], axis=-1)
 
 
 def upper_joints_platform(p: Params):
-    """a_i = (R1 cos eta_i, R1 sin eta_i, 0) in {A}, shape (3 legs, 3) m (SPEC 1, Eq. 2)."""
+    """a_i = (R1 cos eta_i, R1 sin eta_i, 0) in {A}, shape (3 legs, 3) m (Eq. 2)."""
     c, s = jnp.cos(p.joint_angles), jnp.sin(p.joint_angles)
     return jnp.stack([p.upper_radius * c, p.upper_radius * s, jnp.zeros_like(c)], axis=-1)
 
@@ -312,7 +321,8 @@ def _check_coupled(v: dict) -> None:
     l_home = np.sqrt(np.sum((a - b) ** 2, -1) + v["joint_height"][..., None] ** 2)
     l_min = np.min(l_home, -1)
     if np.any(v["stroke"] / 2 >= l_min):
-        _fail("stroke", v["stroke"], f"< 2 * home leg length = {format_value(2 * np.min(l_min), 'm')}")
+        _fail("stroke", v["stroke"],
+              f"< 2 * home leg length = {format_value(2 * np.min(l_min), 'm')}")
     for part, cap in (("barrel_com_offset", "barrel"), ("rod_com_offset", "rod")):
         if np.any(v[part] >= l_min):
             _fail(part, v[part], f"< home leg length = {format_value(np.min(l_min), 'm')} "

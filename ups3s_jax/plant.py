@@ -1,4 +1,4 @@
-"""The plant: three valve-controlled asymmetric cylinders on the 3UPS/S mechanism (SPEC 2-3).
+"""The plant: three valve-controlled asymmetric cylinders on the 3UPS/S mechanism (model.md 3-5).
 
 State (a pytree, :class:`PlantState`), per actuator quantities have shape (3,):
   q (3,) rad attitude, omega (3,) rad/s angular velocity in {N},
@@ -254,5 +254,5 @@ def check_equilibrium(q0, p: Params, what: str = "start") -> None:
             f"and the external load (external_force = "
             f"{np.array2string(np.asarray(p.external_force), precision=4)} N, external_torque = "
             f"{np.array2string(np.asarray(p.external_torque), precision=4)} N m) needs {legs}, but "
-            f"an actuator can hold only {lo:.4g} .. {hi:.4g} N at rest (A1 P0 - A2 Ps .. "
+            f"an actuator can hold only {lo:.0f} .. {hi:.0f} N at rest (A1 P0 - A2 Ps .. "
             "A1 Ps - A2 P0). Reduce the load or raise supply_pressure / bore_diameter")

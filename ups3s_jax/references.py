@@ -1,4 +1,4 @@
-"""Reference attitude trajectories for the 3UPS/S platform (SPEC 4-5).
+"""Reference attitude trajectories for the 3UPS/S platform (docs/model.md section 8).
 
 A reference is a :class:`Reference` ``(t, q, qdot)`` sampled at given times (the rollout samples at
 1 kHz): ``t`` (N,) s, ``q`` (N, 3) rad = (roll, pitch, yaw) in the convention of
@@ -12,7 +12,7 @@ default is derived from the whole time array (``chirp_motion``'s default duratio
 defaults are wrapped in ``stop_gradient`` so ``jax.jvp`` in ``t`` still gives ``qdot``.
 
 Generators
-  paper_motion       SPEC 5 / paper Section 5 test motion, yaw constant.
+  paper_motion       the paper's Section 5 test motion (model.md 8), yaw constant.
   sine_motion        offset + sum of sines per axis.
   chirp_motion       linear chirp f0 -> f1 over a duration (roll and/or pitch).
   smoothed_step      C^2 quintic ramp from the offset to offset + step.
@@ -20,7 +20,7 @@ Generators
   reference_from_function   any q(t), qdot by forward-mode autodiff.
 
 Leg space
-  leg_reference      r = l(q_ref) - L_min, rdot = J(q_ref) W(q_ref) qdot_ref (SPEC 4).
+  leg_reference      r = l(q_ref) - L_min, rdot = J(q_ref) W(q_ref) qdot_ref (model.md 7).
   check_reference    reject NaN/inf, non-increasing t, or a leg leaving [0, S].
 """
 
@@ -59,7 +59,7 @@ __all__ = [
 HOME_YAW = math.pi / 6
 GRAVITY = 9.81
 
-# SPEC 5: roll = 0.1222 sin(0.1 2 pi t) + 0.03487 sin(0.4 2 pi t),
+# paper Sec. 5: roll = 0.1222 sin(0.1 2 pi t) + 0.03487 sin(0.4 2 pi t),
 #         pitch = 0.0873 sin(0.1 2 pi t) + 0.05234 sin(0.25 2 pi t); yaw constant.
 # Rows = harmonic, columns = (roll, pitch, yaw).
 PAPER_AMPLITUDES = ((0.1222, 0.0873, 0.0), (0.03487, 0.05234, 0.0))
@@ -141,14 +141,14 @@ def sine_motion(t, amplitude, frequency_hz, phase=0.0, offset=None) -> Reference
 
 @jax.jit
 def paper_motion(t, yaw=HOME_YAW) -> Reference:
-    """The test motion of the paper (Section 5, SPEC 5).
+    """The test motion of the paper (Section 5; docs/model.md 8).
 
     roll  q1 = 0.1222 sin(0.1 2 pi t) + 0.03487 sin(0.4 2 pi t)
     pitch q2 = 0.0873 sin(0.1 2 pi t) + 0.05234 sin(0.25 2 pi t)
     yaw   q3 = yaw (default pi/6, the home yaw)
 
     Args: t (N,) s; yaw rad. Returns: Reference, qdot analytic. The motion starts at q_home at full
-    speed (qdot(0) = (0.100, 0.0877, 0) rad/s), so a plant at rest has a transient (SPEC 5).
+    speed (qdot(0) = (0.100, 0.0877, 0) rad/s), so a plant at rest has a transient (model.md 8).
     Peak speeds |qdot| ~ 0.16 rad/s roll, 0.14 rad/s pitch; period 20 s.
     """
     t = _times(t)
@@ -379,7 +379,7 @@ def resample(ref: Reference, dt: float) -> Reference:
 
 @jax.jit
 def leg_reference(ref: Reference, p: Params):
-    """Actuator displacement reference and its rate (SPEC 4), vmapped over the samples.
+    """Actuator displacement reference and its rate (model.md 7), vmapped over the samples.
 
     r_i(t) = l_i(q_ref(t)) - L_min,   rdot = J(q_ref) W(q_ref) qdot_ref   (ldot = J omega, Eq. 7).
 

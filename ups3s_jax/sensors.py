@@ -1,8 +1,8 @@
-"""Sensor models (SPEC 4-5): actuator displacement transducers, inclinometer, velocity estimate.
+"""Sensor models (model.md 8): actuator displacement transducers, inclinometer, velocity estimate.
 
-The controller sees only what sensors give (SPEC 4): the displacement x1 of each actuator
+The controller sees only what sensors give (model.md 7): the displacement x1 of each actuator
 (velocity by a filtered derivative) and, for the outer loop, an attitude. The prototype's sensors
-(SPEC 5): displacement accuracy 0.02 % of stroke, inclinometer +-1.67e-3 rad.
+(paper Sec. 5): displacement accuracy 0.02 % of stroke, inclinometer +-1.67e-3 rad.
 
 Choices (defaults of :class:`SensorConfig`, stroke S = 0.45 m):
 - displacement_resolution = 0.02 % S = 9e-5 m: the quantisation step of the transducer.
@@ -11,7 +11,7 @@ Choices (defaults of :class:`SensorConfig`, stroke S = 0.45 m):
 - inclinometer_noise_std = 1.67e-3 / 3 = 5.567e-4 rad: the +-1.67e-3 rad read the same way.
 - inclinometer_resolution = 0 (no quantisation; its resolution is not stated).
 - velocity_filter_cutoff_hz = 50 Hz: above the paper motion (<= 0.4 Hz) and the hydraulic modes
-  the loop must damp (~10 Hz yaw, ~43 Hz roll/pitch, SPEC 5) yet low enough that the
+  the loop must damp (~10 Hz yaw, ~43 Hz roll/pitch, model.md 8) yet low enough that the
   quantisation step differentiated at 1 kHz (9e-5 m / 1 ms = 0.09 m/s spikes) is attenuated
   (the filter's first-sample gain is 1 - exp(-2 pi 50 / 1000) = 0.27).
 
@@ -45,7 +45,7 @@ __all__ = [
     "derivative_filter_gain",
 ]
 
-_STROKE = 0.45  # m, SPEC 3 default stroke (the defaults below are fractions of it)
+_STROKE = 0.45  # m, default stroke (model.md 1) (the defaults below are fractions of it)
 
 
 class SensorConfig(NamedTuple):
@@ -99,7 +99,7 @@ class SensorConfig(NamedTuple):
 
     @classmethod
     def prototype(cls) -> "SensorConfig":
-        """The defaults (SPEC 5 prototype accuracies), spelled out."""
+        """The defaults (the prototype's accuracies, paper Sec. 5), spelled out."""
         return cls()
 
 
@@ -161,7 +161,7 @@ def measure_attitude(q, key, cfg: SensorConfig = SensorConfig()):
       cfg: SensorConfig (inclinometer_noise_std, inclinometer_resolution).
     Returns: (..., 3) rad. An inclinometer senses gravity, so it cannot see yaw: component 2 is
     returned unchanged (the controller gets yaw from forward kinematics of the measured leg
-    lengths, SPEC 4). Gradient: identity.
+    lengths, model.md 8). Gradient: identity.
     """
     q = jnp.asarray(q)
     if not jnp.issubdtype(q.dtype, jnp.floating):

@@ -1,4 +1,4 @@
-"""``simulate``: the convenience entry for one closed-loop rollout (SPEC 6).
+"""``simulate``: the convenience entry for one closed-loop rollout (docs/model.md section 10).
 
 It builds the reference (the paper's motion by default), rejects a reference that leaves the
 stroke before simulating, starts the plant at rest in static equilibrium at the reference's first
@@ -113,7 +113,7 @@ def simulate(p: Params, controller: str | Controller = "pid", gains=None, durati
       p: plant parameters (validated first).
       controller: a name ("pid", ...) or a Controller; gains: its gains (hand-set if None).
       duration: s (ignored when ``reference`` is given).
-      reference: a Reference; default the paper's roll/pitch motion (SPEC 5) over ``duration``.
+      reference: a Reference; default the paper motion (model.md 8) over ``duration``.
       key: PRNG key for sensor noise (default PRNGKey(0): reproducible).
       sensors: SensorConfig (default: the prototype's accuracies).
       config: RolloutConfig (control period, RK4 substeps, plant model).

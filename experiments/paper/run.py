@@ -1,12 +1,12 @@
 """The paper's experiment (Section 5) in simulation: PID, joint-only and compound impedance
 control on the roll/pitch test motion, Figs. 10-14 as PNG and the table of mean and peak z_c
-(Markdown and JSON) beside the paper's measured values (SPEC 5).
+(Markdown and JSON) beside the paper's measured values (Fig. 13).
 
     python -m experiments.paper.run [--duration 20] [--out out/paper] [--gains FILE ...]
     ups3s paper                      (the same)
 
 z_c statistics are given for the whole run and for the window from 1 s on: the plant starts at
-rest while the reference starts at full speed (SPEC 5).
+rest while the reference starts at full speed (model.md 8).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-# Fig. 13 of the paper, read off the text (SPEC 5): rad
+# Fig. 13 of the paper, read off the text (Section 5): rad
 PAPER_MEASURED = {
     "pid": {"zc_mean": 0.01, "zc_peak": 0.02},
     "compound": {"zc_mean": 0.005, "zc_peak": 0.01},

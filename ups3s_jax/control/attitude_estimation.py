@@ -2,7 +2,7 @@
 
 The paper obtained the platform attitude for the outer loop from the measured leg lengths with a
 neural network instead of a numerical forward kinematics. This module reproduces that as a
-feature (SPEC 1: Newton FK is the project default) and compares the two.
+feature (Newton FK is the default, docs/model.md 2) and compares the two.
 
 Network (pure JAX; parameters a pytree):
     x = (l - l_home) / l_scale                          (l_scale = 0.1 m)

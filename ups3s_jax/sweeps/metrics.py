@@ -2,11 +2,11 @@
 
 For a trajectory of N samples at the control period dt (s):
 
-  zc_mean, zc_peak, zc_rms   rad, z_c (Eq. 52) over the window t >= t_start (default 1 s, SPEC 5)
+  zc_mean, zc_peak, zc_rms   rad, z_c (Eq. 52) over t >= t_start (default 1 s; model.md 8)
   zc_mean_whole, zc_peak_whole  rad, z_c over the whole run
   zc_smooth_mean             rad, mean of metrics.smooth_comprehensive_error over the window
                              (the differentiable z_c of the sensitivity analysis, eps = 1e-4 rad)
-  yaw_error_peak, yaw_error_rms  rad, yaw error over the window (z_c ignores yaw, SPEC 5)
+  yaw_error_peak, yaw_error_rms  rad, yaw error over the window (z_c ignores yaw, model.md 8)
   peak_leg_force             N, max |actuator force| over the run
   peak_pressure, min_pressure  Pa (absolute), max / min chamber pressure (both chambers, all legs)
   saturation_time            s, time during which at least one valve command has |u| >= 1

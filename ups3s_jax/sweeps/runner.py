@@ -981,7 +981,7 @@ def run_sweep(spec: SweepSpec, controller: str | Controller = "pid", gains=None,
       gains: its gains (NamedTuple, or a dict / gains-JSON dict); hand-set if None.
       duration: s, of the paper motion (ignored when ``reference`` is given).
       reference: a Reference (default: the paper's motion over ``duration``).
-      t_start: s, start of the metric window (default 1 s, SPEC 5; whole-run values are also
+      t_start: s, start of the metric window (default 1 s, model.md 8; whole-run values are also
         reported).
       sensors: nominal SensorConfig (default: the prototype); sensors.* targets vary it.
       config: RolloutConfig (static: dt, substeps, plant model).

@@ -1,0 +1,134 @@
+"""Getting started: simulate -> tune -> sweep -> analyse, on short horizons (a few minutes on a
+2-core CPU). Run from the repository root:
+
+    python experiments/getting_started.py [--out out/getting_started]
+
+Each step prints what it did; the files land in ``--out``. The long versions of each step are
+the commands ``ups3s simulate | tune | sweep`` (README.md) and docs/tuning.md, docs/sweeps.md.
+
+1. simulate: the compound impedance controller on the paper motion (docs/model.md section 8),
+   hand-set gains, a 3 s run; the tracking errors over the whole run and from 1 s.
+2. tune: a few Adam steps on the compound controller's gains, gradients through the whole closed
+   loop (ideal sensors: a smooth, deterministic loss); before/after losses.
+3. sweep: the tuned and the hand-set gains on the same Monte-Carlo plant samples of the
+   project's plant-uncertainty table (``ups3s_jax/sweeps/uncertainty.py``).
+4. analyse: per-sample tracking statistics and their spread (``ups3s_jax.metrics``,
+   ``SweepResult.summary``), and the sensitivity of the tracking error to every plant parameter
+   at the nominal point (one reverse pass). ``analyse_linear`` is the hook for the linear
+   analysis (issue 15's ``ups3s_jax`` module, when it lands: eigenvalues / frequency response of
+   the loop linearised at the operating point).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)  # float64 for validation
+
+import numpy as np  # noqa: E402
+
+import ups3s_jax as ups  # noqa: E402
+import ups3s_jax.sweeps as sw  # noqa: E402
+from ups3s_jax.control import gains_to_dict  # noqa: E402
+from ups3s_jax.sweeps import uncertainty  # noqa: E402
+
+CONTROLLER = "compound"
+
+
+def simulate_step(duration: float = 3.0):
+    """1. One closed-loop rollout with the hand-set gains."""
+    p = ups.default_params()
+    traj = ups.simulate(p, CONTROLLER, duration=duration)
+    report = ups.error_report(traj, t_start=1.0)
+    for label, s in (("whole run", report.whole_run), ("from 1 s", report.after_transient)):
+        print(f"  [{label}] z_c mean {float(s.zc_mean):.3e} rad, peak {float(s.zc_peak):.3e} rad,"
+              f" yaw error peak {float(s.err_peak[2]):.3e} rad")
+    print(f"  peak leg force {float(np.max(np.abs(np.asarray(traj.actuator_force)))):.0f} N")
+    return traj
+
+
+def tune_step(steps: int = 6, horizon: float = 1.5):
+    """2. Gradient-based tuning of the controller's gains (nominal plant, ideal sensors)."""
+    from tuning import Tuner, make_problem
+
+    problem = make_problem(CONTROLLER, horizon=horizon, sensors="ideal")
+    result = Tuner(problem, total_steps=steps, n_starts=1).run()
+    losses = np.asarray(result.history["loss"])[:, 0]
+    print(f"  loss {losses[0]:.4g} (hand-set) -> best {result.best_loss:.4g} after {steps} "
+          f"steps, {result.wall_s:.0f} s wall (compile included)")
+    return result.best_gains
+
+
+def sweep_step(gains, n_samples: int = 8, duration: float = 2.0):
+    """3. The hand-set and the tuned gains on the same plant samples (load rows of the table)."""
+    spec = sw.SweepSpec(distributions=uncertainty.distributions("load"), n_samples=n_samples,
+                        seed=0)
+    results = {}
+    for label, g in (("hand-set", None), ("tuned", gains)):
+        results[label] = sw.run_sweep(spec, CONTROLLER, g, duration=duration, t_start=1.0,
+                                      chunk_size=n_samples, refine_substeps=0)
+    return results
+
+
+def analyse_step(results: dict, duration: float = 2.0):
+    """4. Spread of the per-sample metrics, and the sensitivity at the nominal point."""
+    table = {}
+    for label, res in results.items():
+        zc = res.metrics["zc_mean"][~res.diverged]
+        table[label] = {"n": int(res.n), "diverged": int(res.diverged.sum()),
+                        "zc_mean_median_rad": float(np.median(zc)) if zc.size else None,
+                        "zc_mean_worst_rad": float(np.max(zc)) if zc.size else None}
+        print(f"  {label:8s}: mean z_c from 1 s, median {table[label]['zc_mean_median_rad']:.3e}"
+              f" rad, worst {table[label]['zc_mean_worst_rad']:.3e} rad over {zc.size} "
+              f"samples ({table[label]['diverged']} diverged)")
+    sens = sw.sensitivity(CONTROLLER, duration=duration, t_start=1.0)
+    print("  largest elasticities d log z / d log p at the nominal point:")
+    for row in sens.rows[:5]:
+        print(f"    {row['name']:<24s} {row['normalized']:+.3f}  ({row['group']})")
+    table["sensitivity_top5"] = [(r["name"], r["normalized"]) for r in sens.rows[:5]]
+    table["linear"] = analyse_linear()
+    return table
+
+
+def analyse_linear():
+    """Hook for the linear analysis (issue 15): linearise the closed loop at the operating point
+    and report its modes and margins. Returns None until that module is on main."""
+    try:
+        from ups3s_jax import linear  # noqa: F401  (the analysis helper's module, when it lands)
+    except ImportError:
+        print("  linear analysis: not available yet (ups3s_jax.linear)")
+        return None
+    return None   # replace with e.g. linear.closed_loop_modes(...) once it exists
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="out/getting_started", help="output folder")
+    parser.add_argument("--steps", type=int, default=6, help="tuning steps (6)")
+    parser.add_argument("--samples", type=int, default=8, help="sweep samples (8)")
+    args = parser.parse_args(argv)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    print("1. simulate")
+    simulate_step()
+    print("2. tune")
+    gains = tune_step(args.steps)
+    print("3. sweep")
+    results = sweep_step(gains, args.samples)
+    print("4. analyse")
+    table = analyse_step(results)
+    table["tuned_gains"] = gains_to_dict(gains)
+    path = out / "getting_started.json"
+    path.write_text(json.dumps(table, indent=2, default=float) + "\n")
+    print(f"wrote {path} ({time.perf_counter() - t0:.0f} s wall)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
