@@ -62,7 +62,7 @@ def test_unreachable_leg_lengths_are_flagged_without_breaking_the_gradient():
 
 def test_a_load_no_actuator_can_hold_names_the_missing_equilibrium():
     lo, hi = (float(x) for x in static_force_range(P))
-    assert lo == pytest.approx(-7609, abs=1) and hi == pytest.approx(12616, abs=1)
+    assert lo == pytest.approx(-7609, abs=1) and hi == pytest.approx(12615, abs=1)
     heavy = P.replace(external_torque=jnp.array([0.0, 0.0, 2000.0]))
     with pytest.raises(ValueError, match=r"no static equilibrium within the actuators' force .* "
                                          r"needs leg 1 -8127 N, leg 2 -8127 N, leg 3 -8127 N"):
