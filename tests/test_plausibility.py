@@ -40,6 +40,12 @@ def test_a_duration_that_cannot_fit_in_memory_says_how_much_it_needs():
         ups.simulate(P, "pid", duration=1e7)
     need = ups.simulation.rollout_memory(1000, jnp.float32)
     assert need["trajectory"] == 1000 * 40 * 4
+    # a sweep holds a chunk of rollouts at once: the chunk is checked before anything runs
+    limit = ups.simulation._memory_limit()[0]
+    duration = 2 * limit / (800 * 64) * 1e-3          # s: two 64-sample chunks' worth
+    with pytest.raises(ValueError, match=r"a batch of 64 rollouts .* Use a chunk_size of at most"):
+        sw.run_sweep(sw.SweepSpec(grid={"bulk_modulus": [7e8]}), "pid", duration=duration,
+                     chunk_size=64)
 
 
 def test_unreachable_leg_lengths_are_flagged_without_breaking_the_gradient():

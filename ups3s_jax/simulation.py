@@ -21,7 +21,8 @@ from .references import Reference, check_reference, paper_motion
 from .rollout import RolloutConfig, Trajectory, reference_samples, run_from_rest
 from .sensors import SensorConfig, validate_sensors
 
-__all__ = ["simulate", "control_times", "compiled_rollout", "rollout_memory"]
+__all__ = ["simulate", "control_times", "compiled_rollout", "rollout_memory",
+           "check_rollout_memory"]
 
 # Memory of one rollout per control step, as a multiple of the Trajectory it returns: the compiled
 # rollout's memory analysis (``compiled_rollout.lower(...).compile().memory_analysis()``, compound
@@ -62,6 +63,32 @@ def _bytes(n: float) -> str:
     return f"{n:.0f} B"
 
 
+def check_rollout_memory(n_steps: int, dt: float, dtype, batch: int = 1) -> None:
+    """Raise ``ValueError`` if ``batch`` rollouts of ``n_steps`` control steps, held at once
+    (a sweep's chunk runs them as one vmapped call), cannot fit in the device's or the host's
+    memory (:func:`rollout_memory`); the message gives the estimate and what would fit."""
+    need = rollout_memory(n_steps, dtype)
+    limit, where = _memory_limit()
+    total = need["total"] * batch
+    if limit is None or total <= limit:
+        return
+    duration = n_steps * dt
+    steps = f"{n_steps:,} control steps of {dt:g} s"
+    if batch == 1:
+        raise ValueError(
+            f"duration = {duration:g} s is not allowed here: {steps}, whose rollout needs about "
+            f"{_bytes(total)} ({need['per_step']:.0f} B per step: the "
+            f"{_bytes(need['trajectory'])} trajectory and the rollout's working arrays), more "
+            f"than {where} ({_bytes(limit)}). Use at most about "
+            f"{limit / need['per_step'] * dt:.3g} s here, or simulate in pieces")
+    fits = int(limit // need["total"])
+    raise ValueError(
+        f"a batch of {batch} rollouts of {duration:g} s ({steps} each) needs about "
+        f"{_bytes(total)} ({need['per_step']:.0f} B per step and sample), more than {where} "
+        f"({_bytes(limit)}). Use a chunk_size of at most {fits} here"
+        + ("" if fits >= 1 else " (none fits: shorten the duration)"))
+
+
 def control_times(duration: float, dt: float = 1e-3, dtype=None):
     """Sample times 0, dt, ..., of a ``duration`` s rollout, (N,) with N = round(duration/dt).
 
@@ -77,16 +104,7 @@ def control_times(duration: float, dt: float = 1e-3, dtype=None):
     if n < 1:
         raise ValueError(f"duration = {duration!r} s is shorter than one control period dt = {dt} s")
     dtype = dtype or (jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
-    need = rollout_memory(n, dtype)
-    limit, where = _memory_limit()
-    if limit is not None and need["total"] > limit:
-        longest = limit / need["per_step"] * dt
-        raise ValueError(
-            f"duration = {duration:g} s is not allowed here: {n:,} control steps of {dt:g} s, "
-            f"whose rollout needs about {_bytes(need['total'])} ({need['per_step']:.0f} B per "
-            f"step: the {_bytes(need['trajectory'])} trajectory and the rollout's working "
-            f"arrays), more than {where} ({_bytes(limit)}). Use at most about {longest:.3g} s "
-            "here, or simulate in pieces")
+    check_rollout_memory(n, dt, dtype)
     return jnp.arange(n, dtype=dtype) * dt
 
 

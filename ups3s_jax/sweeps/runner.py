@@ -62,13 +62,12 @@ from ..control import (Controller, gains_from_dict, gains_to_dict, get_controlle
 from ..params import Params, default_params, validate_params
 from ..io import atomic_open, atomic_savez, atomic_write_text
 from ..provenance import code_version
-from ..plant import initial_state
 from ..references import Reference, check_reference, paper_motion
 from ..rollout import (UNRESOLVED_PRESSURE_PA, RolloutConfig, reference_samples,
-                       run_closed_loop)
+                       run_from_rest)
 from ..runtime import result_settings
 from ..sensors import SensorConfig
-from ..simulation import control_times
+from ..simulation import check_rollout_memory, control_times
 from .metrics import BOOL_METRICS, METRICS, sample_metrics
 from .spec import (PARAM_FIELDS, SweepSpec, apply_values, parse_target, sample_points,
                    validate_points)
@@ -108,8 +107,7 @@ def initialize_distributed(coordinator_address: str | None = None, num_processes
 # the compiled chunk program
 
 def _one_sample(p, s, k, t_start, gains, refs, controller, config):
-    state0 = initial_state(refs.q[0], p, config.plant)
-    traj = run_closed_loop(p, controller, gains, refs, state0, k, s, config)
+    traj = run_from_rest(p, controller, gains, refs, k, s, config)
     return sample_metrics(traj, p.stroke, t_start, config.dt)
 
 
@@ -518,6 +516,8 @@ def plan_sweep(inputs: SweepInputs, devices=None) -> SweepPlan:
     n_proc, rank = jax.process_count(), jax.process_index()
     devices = tuple(jax.local_devices() if devices is None else devices)
     batch = math.ceil(inputs.chunk_size / len(devices)) * len(devices)
+    # a chunk holds `batch` rollouts at once: refuse one that cannot fit before anything runs
+    check_rollout_memory(int(inputs.reference.t.shape[0]), config.dt, inputs.dtype, batch)
     mine = tuple(c for c in range(n_chunks) if c % n_proc == rank)
     return SweepPlan(definition, fingerprint, meta, n, n_chunks, mine, rank, n_proc, devices,
                      batch)
