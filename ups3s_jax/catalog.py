@@ -225,12 +225,14 @@ def parameter_table(params: Params | None = None, sensors: SensorConfig | None =
                          f"{r['source']} |")
         return "\n".join(lines)
     order = {g: k for k, g in enumerate(dict.fromkeys(r["group"] for r in rows))}
+    wn, wv, wu = (max(len(f(r)) for r in rows)
+                  for f in (lambda r: r["name"], value_text, lambda r: r["unit"]))
     lines = []
     group = None
     for r in sorted(rows, key=lambda r: order[r["group"]]):   # stable: declaration order within
         if r["group"] != group:
             group = r["group"]
             lines.append(f"{group}")
-        lines.append(f"  {r['name']:<34s} {value_text(r):>22s} {r['unit']:<17s} "
+        lines.append(f"  {r['name']:<{wn}s} {value_text(r):>{wv}s} {r['unit']:<{wu}s} "
                      f"{r['description']}")
     return "\n".join(lines)
