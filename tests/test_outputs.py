@@ -3,7 +3,6 @@ failed write leaves the earlier file intact and no temporary file (issue 13.6, i
 2); the command line checks its output folder before computing and reports file errors in one
 line."""
 
-import json
 import os
 
 import jax

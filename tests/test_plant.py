@@ -9,7 +9,7 @@ import pytest
 
 import ups3s_jax as ups
 from ups3s_jax import hydraulics as hyd
-from ups3s_jax.control import PID, PIDGains, get_controller
+from ups3s_jax.control import PID
 from ups3s_jax.plant import PlantConfig, initial_state, plant_rhs
 from ups3s_jax.references import paper_motion, sine_motion
 from ups3s_jax.rollout import RolloutConfig

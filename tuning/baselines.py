@@ -185,14 +185,11 @@ def format_comparison_table(results: list[dict]) -> str:
 
 def plot_comparison(results: list[dict], path) -> pathlib.Path:
     """Best loss vs rollouts spent (log y), Adam and Nelder-Mead, one panel per result."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from ups3s_jax.plotting import save_figure, subplots
 
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig, axes = plt.subplots(1, len(results), figsize=(5.5 * len(results), 4), squeeze=False)
+    fig, axes = subplots(1, len(results), figsize=(5.5 * len(results), 4), squeeze=False)
     for ax, r in zip(axes[0], results):
         ax.semilogy(*r["adam_curve"], "o-", ms=3, label="Adam (gradient)")
         ax.semilogy(*r["nm_curve"], "-", label="Nelder-Mead")
@@ -203,6 +200,5 @@ def plot_comparison(results: list[dict], path) -> pathlib.Path:
         ax.grid(alpha=0.3, which="both")
         ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, 110, bbox_inches=None)
     return path

@@ -23,6 +23,7 @@ import pathlib
 import time
 
 from ups3s_jax.control import save_gains
+from ups3s_jax.io import atomic_write_text
 from ups3s_jax.rollout import RolloutConfig
 
 __all__ = ["gradient_free_study", "nominal_vs_robust", "main"]
@@ -54,11 +55,11 @@ def gradient_free_study(controllers=("compound", "pid"), horizon: float = 2.0, s
             f"Nelder-Mead best {r['rows'][-1]['nelder_mead']:.4g} at {r['budget']} rollouts "
             f"({r['wall_s']:.0f} s)")
     table = format_comparison_table(results)
-    (out / "gradient_vs_gradient_free.md").write_text(table + "\n")
+    atomic_write_text(out / "gradient_vs_gradient_free.md", table + "\n")
     plot = plot_comparison(results, out / "gradient_vs_gradient_free.png")
     slim = [{k: v for k, v in r.items() if k not in ("adam_curve", "nm_curve", "adam_best_theta",
                                                       "nm_best_theta")} for r in results]
-    (out / "gradient_vs_gradient_free.json").write_text(json.dumps(slim, indent=2, default=str))
+    atomic_write_text(out / "gradient_vs_gradient_free.json", json.dumps(slim, indent=2, default=str))
     return {"table": table, "results": results, "plot": plot}
 
 
@@ -96,8 +97,8 @@ def nominal_vs_robust(controller: str = "compound", horizon: float = 2.0, steps:
     # the step does to them
     stats = robust_comparison(ev, candidates, plants, refine_substeps=0)
     table = format_robust_table(stats)
-    (out / f"nominal_vs_robust_{controller}.md").write_text(table + "\n")
-    (out / f"nominal_vs_robust_{controller}.json").write_text(json.dumps(stats, indent=2))
+    atomic_write_text(out / f"nominal_vs_robust_{controller}.md", table + "\n")
+    atomic_write_text(out / f"nominal_vs_robust_{controller}.json", json.dumps(stats, indent=2))
     recommended = [k for k in candidates if k.startswith("robust")][0]
     save_gains(out / f"nominal_vs_robust_{controller}_gains.json", ev.controller,
                candidates[recommended], candidates=candidates, recommended=recommended)
@@ -108,7 +109,7 @@ def nominal_vs_robust(controller: str = "compound", horizon: float = 2.0, steps:
         stats_fine = robust_comparison(fine, candidates, plants)
         result["table_fine"] = format_robust_table(stats_fine)
         result["stats_fine"] = stats_fine
-        (out / f"nominal_vs_robust_{controller}_substeps{check_substeps}.md").write_text(
+        atomic_write_text(out / f"nominal_vs_robust_{controller}_substeps{check_substeps}.md", 
             f"Same gains and held-out plants, RK4 with {check_substeps} substeps per tick\n\n"
             + result["table_fine"] + "\n")
     return result

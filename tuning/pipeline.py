@@ -21,6 +21,9 @@ import time
 import jax
 import numpy as np
 
+from ups3s_jax.io import atomic_write_text
+from ups3s_jax.provenance import provenance
+
 from .config import TuneConfig
 from .optimize import Tuner
 from .problem import make_problem
@@ -33,15 +36,12 @@ __all__ = ["run_tune", "plot_before_after"]
 
 def plot_before_after(trajs: dict, path, t_start: float = 1.0) -> pathlib.Path:
     """z_c(t) and yaw error(t) of several {label: trajectory} runs, one figure."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from ups3s_jax.plotting import save_figure, subplots
 
     from ups3s_jax.metrics import comprehensive_error
 
     path = pathlib.Path(path)
-    fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    fig, axes = subplots(2, 1, figsize=(9, 6), sharex=True)
     for label, traj in trajs.items():
         t = np.asarray(traj.t)
         axes[0].plot(t, np.asarray(comprehensive_error(traj)), lw=1, label=label)
@@ -56,8 +56,7 @@ def plot_before_after(trajs: dict, path, t_start: float = 1.0) -> pathlib.Path:
         ax.legend(fontsize=8)
     fig.suptitle("hand-set vs tuned gains, paper motion (dotted: start of the reported window)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, 110, bbox_inches=None)
     return path
 
 
@@ -141,7 +140,10 @@ def run_tune(cfg: TuneConfig, log=print, progress: bool = True) -> dict:
                                              "horizon_s": cfg.horizon, "steps": res.steps,
                                              "starts": int(res.n_skipped.shape[0]),
                                              "sensors": cfg.sensors,
-                                             "plant_samples": cfg.robust.samples}}))
+                                             "plant_samples": cfg.robust.samples},
+                                  "provenance": provenance(controller=problem.controller,
+                                                           gains=res.best_gains, seed=cfg.seed,
+                                                           config=_jsonable(cfg))}))
     files.append(plot_loss_curves({problems[n].controller.name: results[n].history
                                    for n, _, _, _ in jobs}, out / "loss_curve.png"))
     files.append(plot_before_after(trajs, out / "tracking_before_after.png"))
@@ -166,10 +168,11 @@ def run_tune(cfg: TuneConfig, log=print, progress: bool = True) -> dict:
                                            results[name].best_gains}, plants)
             robust_stats.update(stats)
         table += "\n\n" + format_robust_table(robust_stats)
-    (out / "table.md").write_text(table + "\n")
+    atomic_write_text(out / "table.md", table + "\n")
     files.append(out / "table.md")
     wall = time.perf_counter() - t_all
-    summary = {"config": _jsonable(cfg), "rows": rows, "wall_s": wall,
+    summary = {"config": _jsonable(cfg), "provenance": provenance(seed=cfg.seed),
+               "rows": rows, "wall_s": wall,
                "tuning": {problems[n].controller.name: {
                    "best_loss": results[n].best_loss, "best_start": results[n].best_start,
                    "best_gains": problems[n].space.describe(results[n].best_theta),
@@ -183,7 +186,7 @@ def run_tune(cfg: TuneConfig, log=print, progress: bool = True) -> dict:
     if robust_stats:
         for s in robust_stats.values():
             s.pop("per_sample", None)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_default))
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=_default))
     files.append(out / "summary.json")
     return {"table": table, "rows": rows, "files": files, "wall_s": wall, "results": results,
             "problems": problems, "robust": robust_stats}

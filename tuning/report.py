@@ -9,36 +9,29 @@ peak |leg force| over the whole run. A diverged run is reported as diverged, wit
 
 from __future__ import annotations
 
-import json
 import math
 import pathlib
-import sys
-import time
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ups3s_jax.progress import ProgressBar as _Bar
+
 __all__ = ["ProgressBar", "evaluate", "format_table", "plot_loss_curves", "write_gains",
            "robust_comparison", "format_robust_table"]
 
 
-class ProgressBar:
-    """``progress(step, total, info)`` callback printing one line updated in place with \\r:
-    label, bar, step/total, current loss (best start), best loss so far, non-finite (skipped)
-    and backtracked steps and
-    elapsed time. No dependency beyond the standard library."""
+class ProgressBar(_Bar):
+    """``progress(step, total, info)`` callback of the tuner, drawn by the one progress bar
+    (:class:`ups3s_jax.progress.ProgressBar`, stderr, with an ETA): step/total, current loss
+    (best start), best loss so far, non-finite (skipped) and backtracked steps."""
 
     def __init__(self, label: str = "", width: int = 24, stream=None):
-        self.label = label
-        self.width = width
-        self.stream = stream or sys.stdout
-        self._t0 = time.perf_counter()
+        super().__init__(label, width, stream)
 
     def __call__(self, step: int, total: int, info: dict):
-        frac = step / max(total, 1)
-        n = int(round(frac * self.width))
         loss = np.asarray(info.get("loss", np.nan), float)
         best = np.asarray(info.get("best_loss", np.nan), float)
         skipped = int(np.sum(info.get("skipped", 0)))
@@ -46,14 +39,10 @@ class ProgressBar:
         cur = float(np.nanmin(loss)) if np.any(np.isfinite(loss)) else math.nan
         bst = float(np.nanmin(np.where(np.isfinite(best), best, np.nan))) \
             if np.any(np.isfinite(best)) else math.nan
-        elapsed = time.perf_counter() - self._t0
-        line = (f"\r{self.label} [{'#' * n}{'.' * (self.width - n)}] {step}/{total} "
-                f"loss {cur:.4g} best {bst:.4g} non-finite {skipped} backtracked {back} "
-                f"{elapsed:5.0f} s")
-        self.stream.write(line)
+        self.update(step, total, "steps", rate=f"loss {cur:.4g} best {bst:.4g}",
+                    extra=f"non-finite {skipped} backtracked {back}")
         if step >= total:
-            self.stream.write("\n")
-        self.stream.flush()
+            self.finish()
 
 
 def evaluate(controller, gains, duration: float = 10.0, sensors=None, key=None, p=None,
@@ -104,14 +93,11 @@ def format_table(rows: list[dict], duration: float, t_start: float = 1.0) -> str
 
 def plot_loss_curves(histories: dict, path) -> pathlib.Path:
     """Loss per step (best start, and best so far) for each {label: history}; log y."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from ups3s_jax.plotting import save_figure, subplots
 
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = subplots(figsize=(7, 4))
     for label, h in histories.items():
         loss = np.asarray(h["loss"], float)
         if loss.ndim == 2:
@@ -129,8 +115,7 @@ def plot_loss_curves(histories: dict, path) -> pathlib.Path:
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, 110, bbox_inches=None)
     return path
 
 

@@ -120,6 +120,7 @@ def cmd_simulate(args) -> int:
     import ups3s_jax as ups
     from ups3s_jax.control import get_controller, load_gains
     from ups3s_jax.plotting import plot_trajectory, save_figures
+    from ups3s_jax.progress import ProgressBar
     from ups3s_jax.provenance import provenance
     from ups3s_jax.trajectory_io import save_trajectory, trajectory_to_csv
 
@@ -138,8 +139,13 @@ def cmd_simulate(args) -> int:
         raise ValueError(f"--seed = {args.seed} is not allowed: must be an integer >= 0")
     out = _writable(pathlib.Path(args.out))
     _compiling_notice()
+    bar = ProgressBar(f"simulate {controller.name}")
+    bar.update(0, 1, "run", extra=f"{args.duration:g} s of paper motion")
     traj = ups.simulate(p, controller, gains=gains, duration=args.duration, sensors=sensors,
                         config=config, key=jax.random.PRNGKey(args.seed))
+    traj.q.block_until_ready()
+    bar.update(1, 1, "run")
+    bar.finish()
     print_summary(controller.name, traj)
     record = provenance(params=p, sensors=sensors, controller=controller,
                         gains=controller.default_gains() if gains is None else gains,
@@ -166,7 +172,7 @@ def cmd_paper(args) -> int:
     print(f"ups3s paper: PID, joint-only and compound impedance on the paper motion, "
           f"{args.duration:g} s each")
     _compiling_notice("the rollouts")
-    result = run_paper(args.out, args.duration, gains_files=args.gains)
+    result = run_paper(args.out, args.duration, gains_files=args.gains, progress_bar=True)
     print(result["table"])
     print(f"figures and tables in {args.out}/:")
     for path in result["files"]:

@@ -11,7 +11,7 @@ import pathlib
 
 import numpy as np
 
-__all__ = ["plot_trajectory", "save_figure", "save_figures"]
+__all__ = ["plot_trajectory", "save_figure", "save_figures", "new_figure", "subplots"]
 
 _AXES = ("roll", "pitch", "yaw")
 
@@ -21,6 +21,12 @@ def new_figure(**kwargs):
     from matplotlib.figure import Figure
 
     return Figure(**kwargs)
+
+
+def subplots(*args, figsize=None, **kwargs):
+    """``(fig, axes)`` like ``pyplot.subplots``, on a Figure not registered with pyplot."""
+    fig = new_figure(figsize=figsize)
+    return fig, fig.subplots(*args, **kwargs)
 
 
 def save_figure(fig, path, dpi: int = 110, bbox_inches="tight", **kwargs) -> pathlib.Path:

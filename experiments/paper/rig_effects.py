@@ -17,6 +17,8 @@ import pathlib
 
 import jax
 
+from ups3s_jax.io import atomic_write_text
+
 
 def variants(p):
     import jax.numpy as jnp
@@ -63,7 +65,7 @@ def main(argv=None):
             print(lines[-1], flush=True)
     out = pathlib.Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(lines) + "\n")
+    atomic_write_text(out, "\n".join(lines) + "\n")
     print(f"wrote {out}")
 
 

@@ -12,11 +12,12 @@ rest while the reference starts at full speed (model.md 8).
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import time
 
 import numpy as np
+
+from ups3s_jax.io import atomic_write_text
 
 # Fig. 13 of the paper, read off the text (Section 5): rad
 PAPER_MEASURED = {
@@ -25,15 +26,6 @@ PAPER_MEASURED = {
 }
 CONTROLLER_LABELS = {"pid": "PID", "joint": "joint-only impedance",
                      "compound": "compound impedance"}
-
-
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def _row(name, traj, t_start):
@@ -77,7 +69,8 @@ def _markdown(rows, duration, t_start):
 def _figures(trajs, out, t_start):
     from ups3s_jax.metrics import binned_error_vs_speed, command_speed, comprehensive_error
 
-    plt = _pyplot()
+    from ups3s_jax.plotting import save_figure, subplots
+
     paths = []
     styles = {"pid": ("tab:red", "PID"), "joint": ("tab:green", "joint-only impedance"),
               "compound": ("tab:blue", "compound impedance")}
@@ -88,12 +81,10 @@ def _figures(trajs, out, t_start):
     def save(fig, name):
         fig.tight_layout()
         path = out / name
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
+        paths.append(save_figure(fig, path, 110, bbox_inches=None))
 
     for fig_no, axis, label in ((10, 0, "roll"), (11, 1, "pitch")):
-        fig, ax = plt.subplots(figsize=(8, 4))
+        fig, ax = subplots(figsize=(8, 4))
         ax.plot(t, q_ref[:, axis], "k--", lw=1, label="command")
         for name in ("pid", "compound"):
             if name in trajs:
@@ -106,7 +97,7 @@ def _figures(trajs, out, t_start):
         ax.grid(alpha=0.3)
         save(fig, f"fig{fig_no}_{label}_tracking.png")
 
-    fig, ax = plt.subplots(figsize=(6, 6))
+    fig, ax = subplots(figsize=(6, 6))
     ax.plot(q_ref[:, 1], q_ref[:, 0], "k--", lw=1, label="command")
     for name in ("pid", "compound"):
         if name in trajs:
@@ -119,7 +110,7 @@ def _figures(trajs, out, t_start):
     ax.grid(alpha=0.3)
     save(fig, "fig12_pitch_roll_plane.png")
 
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig, ax = subplots(figsize=(8, 4))
     for name, traj in trajs.items():
         ax.plot(t, np.asarray(comprehensive_error(traj)), color=styles[name][0], lw=1,
                 label=styles[name][1])
@@ -131,7 +122,7 @@ def _figures(trajs, out, t_start):
     ax.grid(alpha=0.3)
     save(fig, "fig13_comprehensive_error.png")
 
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig, ax = subplots(figsize=(8, 4))
     for name, traj in trajs.items():
         keep = np.asarray(traj.t) >= t_start
         ax.scatter(np.asarray(command_speed(traj))[keep], np.asarray(comprehensive_error(traj))[keep],
@@ -149,7 +140,8 @@ def _figures(trajs, out, t_start):
 
 
 def run_paper(out_dir="out/paper", duration: float = 20.0, controllers=("pid", "joint", "compound"),
-              gains_files=(), t_start: float = 1.0, progress=print) -> dict:
+              gains_files=(), t_start: float = 1.0, progress=print,
+              progress_bar: bool = False) -> dict:
     """Run the three controllers on the nominal plant; write figures and the table.
 
     Args:
@@ -161,7 +153,9 @@ def run_paper(out_dir="out/paper", duration: float = 20.0, controllers=("pid", "
 
     jax.config.update("jax_enable_x64", True)
     import ups3s_jax as ups
-    from ups3s_jax.control import get_controller, load_gains, read_gains_file
+    from ups3s_jax.control import (gains_to_dict, get_controller, load_gains, read_gains_file,
+                                   strict_json)
+    from ups3s_jax.provenance import controller_record, provenance
 
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -174,20 +168,34 @@ def run_paper(out_dir="out/paper", duration: float = 20.0, controllers=("pid", "
         overrides[named] = load_gains(path, get_controller(named))
     p = ups.default_params()
     trajs, rows = {}, []
-    for name in controllers:
+    from ups3s_jax.progress import ProgressBar
+
+    bar = ProgressBar("paper", enabled=progress_bar)
+    for i, name in enumerate(controllers):
+        bar.update(i, len(controllers), "controllers", extra=f"running {name}")
         t0 = time.perf_counter()
         traj = ups.simulate(p, name, gains=overrides.get(name), duration=duration)
         traj.q.block_until_ready()
         trajs[name] = traj
         rows.append(_row(name, traj, t_start))
         rows[-1]["gains"] = "tuned (" + str(gains_files) + ")" if name in overrides else "hand-set"
+        bar.update(i + 1, len(controllers), "controllers", extra=f"{name} done")
+        bar.finish()
         progress(f"  {CONTROLLER_LABELS[name]}: {time.perf_counter() - t0:.1f} s "
                  f"(mean z_c from {t_start:g} s = {rows[-1]['zc_mean']:.2e} rad)")
     files = _figures(trajs, out, t_start)
     table = _markdown(rows, duration, t_start)
-    (out / "table.md").write_text(table)
-    (out / "table.json").write_text(json.dumps({"duration_s": duration, "window_start_s": t_start,
-                                                "rows": rows}, indent=2))
+    atomic_write_text(out / "table.md", table)
+    record = provenance(params=p, seed=0, config=ups.RolloutConfig(),
+                        controllers={name: controller_record(get_controller(name))
+                                     for name in controllers},
+                        gains_used={name: gains_to_dict(overrides[name]) if name in overrides else
+                               gains_to_dict(get_controller(name).default_gains())
+                               for name in controllers},
+                        gains_files=[str(g) for g in gains_files or ()])
+    atomic_write_text(out / "table.json", strict_json({
+        "duration_s": duration, "window_start_s": t_start, "rows": rows,
+        "provenance": record}))
     files += [out / "table.md", out / "table.json"]
     return {"rows": rows, "files": files, "table": table}
 

@@ -21,6 +21,8 @@ import pathlib
 import platform
 import time
 
+from ups3s_jax.io import atomic_write_text
+
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -81,7 +83,7 @@ def main(argv=None):
                 "n_diverged": s["n_diverged"], "n_end_stop": s["n_end_stop"],
                 "n_saturated": s["n_saturated"], "zc_mean": s["metrics"]["zc_mean"],
                 "zc_peak": s["metrics"]["zc_peak"]}
-            res_path.write_text(json.dumps(report, indent=2))
+            atomic_write_text(res_path, json.dumps(report, indent=2))
             print(json.dumps(report["sweeps"][name], indent=1))
     report.setdefault("sensitivity", {})
     for name in (a.controllers if a.sensitivity_controllers is None
@@ -93,7 +95,7 @@ def main(argv=None):
         report["sensitivity"][name] = {**r.as_dict(), "wall_s_incl_compile": wall,
                                        "duration_s": a.sensitivity_duration,
                                        "loadavg_before": load0, "table": r.table()}
-        res_path.write_text(json.dumps(report, indent=2))
+        atomic_write_text(res_path, json.dumps(report, indent=2))
         print(f"sensitivity {name}: loss {r.loss:.4e} rad, {wall:.0f} s")
         print(r.table(15))
     md = ["# Sweep benchmark", ""]
@@ -105,7 +107,7 @@ def main(argv=None):
     for name, r in report["sensitivity"].items():
         md += ["", f"## Sensitivity {name} ({r['duration_s']:g} s, loss {r['loss']:.4e} rad)", "",
                r["table"]]
-    (out / "benchmark.md").write_text("\n".join(md) + "\n")
+    atomic_write_text(out / "benchmark.md", "\n".join(md) + "\n")
     print(f"wrote {res_path} and {out / 'benchmark.md'}")
     if a.study:
         from experiments.robustness.run import run_study

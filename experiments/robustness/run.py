@@ -19,6 +19,8 @@ import json
 import pathlib
 import time
 
+from ups3s_jax.io import atomic_write_text
+
 
 def _label(name, tuned_from=None, taken=()):
     """Label of a run: the controller name, or for a gains JSON written by ``ups3s tune``
@@ -140,8 +142,8 @@ def run_study(out_dir="out/robustness", duration=20.0, n_bulk=7, n_payload=7, mc
             md += [f"### Sensitivity, {label} ({sensitivity_duration:g} s, ideal sensors, "
                    f"loss = mean smooth z_c from {t_start:g} s = {res.loss:.4e} rad)", "",
                    res.table(), ""]
-    (out / "robustness.md").write_text("\n".join(md))
-    (out / "robustness.json").write_text(json.dumps(report, indent=2))
+    atomic_write_text(out / "robustness.md", "\n".join(md))
+    atomic_write_text(out / "robustness.json", json.dumps(report, indent=2))
     files += [out / "robustness.md", out / "robustness.json"]
     return {"report": report, "markdown": "\n".join(md), "files": files}
 

@@ -11,8 +11,6 @@ Diverged samples never enter a histogram, CDF or mean: they are counted in the l
 
 from __future__ import annotations
 
-import pathlib
-
 import numpy as np
 
 from .runner import SweepResult

@@ -30,13 +30,19 @@ Files (``out_dir``)
   config.json        everything that defines the sweep (spec, controller, gains, nominal
                      parameters, sensors, reference, window, chunk size, dtype) + fingerprint,
                      code version and git commit
-  chunks/chunk_NNNNNN.npz   one per finished chunk (written atomically: temp file + rename)
-  refined.npz        the samples rerun with ``refine_substeps`` (see :func:`run_sweep`)
-  results.npz        all samples (when the sweep is complete)
+  chunks/chunk_NNNNNN.npz   one per finished chunk, carrying the sweep's fingerprint, its
+                     sample indices and a digest of its arrays
+  refined.npz        the samples rerun with ``refine_substeps`` (see :func:`run_sweep`), with
+                     the fingerprint
+  results.npz        all samples (when the sweep is complete), with the definition and
+                     provenance as JSON (entry ``config_json``)
+  samples.csv        the same per-sample table as CSV
   summary.json       config + the summary statistics + timing
-  On a rerun with the same definition the finished chunks are loaded and only the missing ones
-  run; a different definition in the same folder raises ``ValueError`` (use a new folder or
-  ``resume=False`` to start over).
+  Every file is written atomically (``ups3s_jax.io``). On a rerun with the same definition the
+  finished chunks are loaded and only the missing ones run; a chunk that is not this sweep's
+  (another fingerprint, edited, damaged) is recomputed with a message naming it; a different
+  definition in config.json raises ``ValueError`` (use a new folder or ``resume=False`` to
+  start over).
 """
 
 from __future__ import annotations
