@@ -101,3 +101,16 @@ def test_cli_reports_file_errors_in_one_line_before_computing(tmp_path, capsys):
     assert meta["seed"] == 4 and meta["controller"]["name"] == "pid" and "command" in meta
     assert (tmp_path / "sim" / "pid_trajectory.csv").exists()
     assert (tmp_path / "sim" / "pid_attitude.png").exists()
+
+
+def test_spec_file_errors_name_the_file(tmp_path):
+    from ups3s_jax.sweeps.options import spec_from_options
+
+    (tmp_path / "s.json").write_text('{"grid": {}, "n_samples": 2, "sead": 1}')
+    (tmp_path / "b.json").write_bytes(b"\xff\xfe\x00")
+    for path, text in ((tmp_path / "none.json", "not found"), (tmp_path, "is a directory"),
+                       (tmp_path / "b.json", "not a text"),
+                       (tmp_path / "s.json", "unknown key(s) ['sead']")):
+        with pytest.raises(ValueError) as err:
+            spec_from_options(path)
+        assert str(err.value).startswith(f"spec file {path}: ") and text in str(err.value)

@@ -56,6 +56,24 @@ def _parse_overrides(pairs, p, sensors=None):
     return apply_assignments(pairs, p, sensors, plausibility="ignore")  # simulate warns
 
 
+def _controller_and_config(args):
+    """(controller, gains or None, RolloutConfig) from --controller, --gains, --model,
+    --ideal-valve and --substeps."""
+    import ups3s_jax as ups
+    from ups3s_jax.control import get_controller, load_gains
+
+    controller = get_controller(args.controller)
+    gains = load_gains(args.gains, controller) if args.gains else None
+    config = ups.RolloutConfig(plant=ups.PlantConfig(model=args.model,
+                                                     ideal_valve=args.ideal_valve))
+    if args.substeps is not None:
+        if args.substeps < 1:
+            raise ValueError(f"--substeps = {args.substeps} is not allowed: must be an "
+                             "integer >= 1")
+        config = config._replace(substeps=args.substeps)
+    return controller, gains, config
+
+
 def _compiling_notice(what: str = "the rollout") -> None:
     print(f"compiling {what} (first run ~30 s; later runs load it from the cache)",
           file=sys.stderr, flush=True)
@@ -118,7 +136,6 @@ def cmd_simulate(args) -> int:
     import jax
 
     import ups3s_jax as ups
-    from ups3s_jax.control import get_controller, load_gains
     from ups3s_jax.plotting import plot_trajectory, save_figures
     from ups3s_jax.progress import ProgressBar
     from ups3s_jax.provenance import provenance
@@ -126,15 +143,7 @@ def cmd_simulate(args) -> int:
 
     sensors = ups.SensorConfig.ideal() if args.ideal_sensors else ups.SensorConfig()
     p, sensors = _parse_overrides(args.set, ups.default_params(), sensors)
-    controller = get_controller(args.controller)
-    gains = load_gains(args.gains, controller) if args.gains else None
-    config = ups.RolloutConfig(plant=ups.PlantConfig(model=args.model,
-                                                     ideal_valve=args.ideal_valve))
-    if args.substeps is not None:
-        if args.substeps < 1:
-            raise ValueError(f"--substeps = {args.substeps} is not allowed: must be an "
-                             "integer >= 1")
-        config = config._replace(substeps=args.substeps)
+    controller, gains, config = _controller_and_config(args)
     if args.seed < 0:
         raise ValueError(f"--seed = {args.seed} is not allowed: must be an integer >= 0")
     out = _writable(pathlib.Path(args.out))
@@ -197,7 +206,6 @@ def cmd_sweep(args) -> int:
 
         initialize_distributed(args.coordinator, args.num_processes, args.process_id)
     import ups3s_jax as ups
-    from ups3s_jax.control import get_controller, load_gains
     from ups3s_jax.sweeps.options import print_summary as print_sweep_summary
     from ups3s_jax.sweeps.options import spec_from_options
     from ups3s_jax.plotting import save_figure
@@ -209,14 +217,7 @@ def cmd_sweep(args) -> int:
     rank = jax.process_index()
     spec = spec_from_options(args.spec, args.grid, args.dist, args.standard_grid,
                              args.standard_mc, args.n_samples, args.seed)
-    controller = get_controller(args.controller)
-    gains = load_gains(args.gains, controller) if args.gains else None
-    config = ups.RolloutConfig(plant=ups.PlantConfig(model=args.model,
-                                                     ideal_valve=args.ideal_valve))
-    if args.substeps is not None:
-        if args.substeps < 1:
-            raise ValueError(f"--substeps = {args.substeps} is not allowed: must be >= 1")
-        config = config._replace(substeps=args.substeps)
+    controller, gains, config = _controller_and_config(args)
     if args.refine_substeps < 0:
         raise ValueError(f"--refine-substeps = {args.refine_substeps} is not allowed: must "
                          f"be >= 0 (0: no refinement)")

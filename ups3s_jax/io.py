@@ -17,7 +17,7 @@ import tempfile
 import numpy as np
 
 __all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_savez", "atomic_open",
-           "check_writable"]
+           "check_writable", "read_json_object"]
 
 
 @contextlib.contextmanager
@@ -64,6 +64,34 @@ def atomic_savez(path, arrays: dict, compressed: bool = False) -> pathlib.Path:
     with atomic_open(path, "wb") as fh:
         (np.savez_compressed if compressed else np.savez)(fh, **arrays)
     return pathlib.Path(path)
+
+
+def read_json_object(path, what: str = "file") -> dict:
+    """The JSON object in ``path``; ``ValueError`` "<what> <path>: <what is wrong>" for a
+    missing, unreadable, empty, binary, non-JSON or non-object file."""
+    import json
+
+    p = pathlib.Path(path)
+    try:
+        raw = p.read_bytes()
+    except FileNotFoundError:
+        raise ValueError(f"{what} {p}: not found") from None
+    except IsADirectoryError:
+        raise ValueError(f"{what} {p}: is a directory, not a JSON file") from None
+    except OSError as err:
+        raise ValueError(f"{what} {p}: cannot be read ({err.strerror or err})") from None
+    if not raw.strip():
+        raise ValueError(f"{what} {p}: is empty")
+    try:
+        data = json.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise ValueError(f"{what} {p}: is not a text (JSON) file") from None
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{what} {p}: is not valid JSON ({err.msg} at line {err.lineno}, "
+                         f"column {err.colno})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{what} {p}: expected a JSON object, got {type(data).__name__}")
+    return data
 
 
 def check_writable(folder) -> pathlib.Path:

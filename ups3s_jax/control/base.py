@@ -351,26 +351,10 @@ def read_gains_file(path) -> GainsFile:
     """Parse a gains file (``path`` or ``path#label``) without a controller: ``ValueError``
     naming the file for a missing, unreadable, non-JSON or malformed file."""
     text_path, _, label = str(path).partition("#")
+    from ..io import read_json_object
+
     p = pathlib.Path(text_path)
-    try:
-        raw = p.read_bytes()
-    except FileNotFoundError:
-        raise ValueError(f"gains file {p}: not found") from None
-    except IsADirectoryError:
-        raise ValueError(f"gains file {p}: is a directory, not a JSON file") from None
-    except OSError as err:
-        raise ValueError(f"gains file {p}: cannot be read ({err.strerror or err})") from None
-    if not raw.strip():
-        raise ValueError(f"gains file {p}: is empty")
-    try:
-        data = json.loads(raw.decode("utf-8"))
-    except UnicodeDecodeError:
-        raise ValueError(f"gains file {p}: is not a text (JSON) file") from None
-    except json.JSONDecodeError as err:
-        raise ValueError(f"gains file {p}: is not valid JSON ({err.msg} at line {err.lineno}, "
-                         f"column {err.colno})") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"gains file {p}: expected a JSON object, got {type(data).__name__}")
+    data = read_json_object(p, "gains file")
     named = data.get("controller")
     if named is not None and not isinstance(named, str):
         raise ValueError(f"gains file {p}: key 'controller' = {named!r} is not allowed: must be "

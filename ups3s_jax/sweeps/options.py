@@ -81,26 +81,10 @@ def parse_dist_arg(text: str):
 def read_spec_file(path) -> dict:
     """The JSON object of a sweep spec file ({grid, distributions, n_samples, seed});
     ``ValueError`` naming the file for a missing, unreadable or malformed one."""
+    from ..io import read_json_object
+
     p = pathlib.Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ValueError(f"spec file {p}: not found") from None
-    except IsADirectoryError:
-        raise ValueError(f"spec file {p}: is a directory, not a JSON file") from None
-    except UnicodeDecodeError:
-        raise ValueError(f"spec file {p}: is not a text (JSON) file") from None
-    except OSError as err:
-        raise ValueError(f"spec file {p}: cannot be read ({err.strerror or err})") from None
-    if not text.strip():
-        raise ValueError(f"spec file {p}: is empty")
-    try:
-        base = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise ValueError(f"spec file {p}: is not valid JSON ({err.msg} at line {err.lineno}, "
-                         f"column {err.colno})") from None
-    if not isinstance(base, dict):
-        raise ValueError(f"spec file {p}: expected a JSON object, got {type(base).__name__}")
+    base = read_json_object(p, "spec file")
     unknown = sorted(set(base) - {"grid", "distributions", "n_samples", "seed"})
     if unknown:
         raise ValueError(f"spec file {p}: unknown key(s) {unknown}")
