@@ -229,6 +229,8 @@ def cmd_sweep(args) -> int:
               f"{len(jax.local_devices())} local device(s) x {jax.process_count()} "
               f"process(es); out {args.out}")
         print(describe(spec))
+    if rank == 0:
+        _compiling_notice("the sweep's chunk program")
     bar = ProgressBar(f"sweep {controller.name}") if (rank == 0 and not args.no_progress) \
         else None
     try:
