@@ -3,6 +3,14 @@
     python -m tuning.compare gradient-free [--controllers compound,pid] [--horizon 2] [--steps 20]
     python -m tuning.compare robust [--controller compound] [--horizon 2] [--steps 12]
                                     [--samples 4] [--validation 16]
+    python -m tuning.compare methods [--problems compound,pid,rich,robust] [--budget 120]
+                                     [--seeds 3] [--budgets rich=90] [--out benchmarks/results]
+
+methods: every method of tuning/methods.py (adam, lbfgs, gauss-newton, nelder-mead, cma-es) at
+equal wall time per run (compile excluded and reported) on (i) the 7-gain compound problem, (ii)
+PID, (iii) the 50+-parameter controller, (iv) robust compound (4 fresh plant samples per step,
+scored on the fixed held-out plants over 10 s); stochastic runs over 3 seeds (median, spread).
+Writes tuning_methods.md / .json / .png (best loss against wall time).
 
 gradient-free: for each controller, Adam (tuner, hand-set start) for ``steps`` steps against
 Nelder-Mead given the same number of forward-rollout equivalents (tuning/baselines.py explains
@@ -26,7 +34,8 @@ from ups3s_jax.control import save_gains
 from ups3s_jax.io import atomic_write_text
 from ups3s_jax.rollout import RolloutConfig
 
-__all__ = ["gradient_free_study", "nominal_vs_robust", "main"]
+__all__ = ["gradient_free_study", "nominal_vs_robust", "methods_study", "main",
+           "METHOD_PROBLEMS"]
 
 
 def gradient_free_study(controllers=("compound", "pid"), horizon: float = 2.0, steps: int = 20,
@@ -115,6 +124,264 @@ def nominal_vs_robust(controller: str = "compound", horizon: float = 2.0, steps:
     return result
 
 
+# ------------------------------------------------------------------------- methods benchmark
+
+# The four problems of ``python -m tuning.compare methods`` (name: make_problem arguments; the
+# horizon is set by the study). "rich" is the 50+-parameter controller family.
+RICH_CONTROLLER = "compound_ff"
+METHOD_PROBLEMS = {
+    "compound": dict(controller="compound", sensors="ideal"),
+    "pid": dict(controller="pid", sensors="ideal"),
+    "rich": dict(controller=RICH_CONTROLLER, sensors="ideal"),
+    "robust": dict(controller="compound", sensors="ideal", n_plant_samples=4),
+}
+
+
+def _method_values():
+    from .methods import CMAES, LBFGS, Adam, GaussNewton, NelderMead
+
+    return {"adam": Adam(), "lbfgs": LBFGS(), "gauss-newton": GaussNewton(),
+            "nelder-mead": NelderMead(), "cma-es": CMAES()}
+
+
+def _curve(res, points: int = 200):
+    """(elapsed_s, best_loss) downsampled to at most ``points`` (JSON-able lists)."""
+    import numpy as np
+
+    t = np.asarray(res.history["elapsed_s"], float)
+    b = np.asarray(res.history["best_loss"], float)
+    if t.size > points:
+        idx = np.unique(np.linspace(0, t.size - 1, points).astype(int))
+        t, b = t[idx], b[idx]
+    return t.tolist(), b.tolist()
+
+
+def _time_to(res, level: float) -> float:
+    """Wall seconds (compile excluded) at which the best loss first reached ``level`` (inf:
+    never)."""
+    import math
+
+    import numpy as np
+
+    b = np.asarray(res.history["best_loss"], float)
+    hit = np.flatnonzero(b <= level)
+    return float(res.history["elapsed_s"][hit[0]]) if hit.size else math.inf
+
+
+def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
+                  budget_s: float = 120.0, seeds: int = 3, horizon: float = 2.0,
+                  validation: int = 16, eval_duration: float = 10.0,
+                  out="benchmarks/results", log=print, budgets: dict | None = None) -> dict:
+    """Every method on every problem at equal wall time (``budget_s`` per run, compile
+    excluded and reported; ``budgets`` {problem: s} overrides per problem). Stochastic runs
+    (CMA-ES everywhere; every method on the robust problem, whose plant draws depend on the
+    seed) are repeated over ``seeds`` seeds: median and spread. Writes
+    ``tuning_methods.md``, ``.json`` and ``.png`` in ``out``. Held-out scoring: the robust
+    problem's final gains on ``validation`` fixed plant samples over ``eval_duration`` s
+    (mean, 95th percentile); the rich controller against the 7-gain compound one on the
+    ``eval_duration`` s paper motion (tuning.report.evaluate: nominal plant, prototype
+    sensors)."""
+    import math
+
+    import numpy as np
+
+    from .methods import tune
+    from .problem import make_problem
+    from .report import evaluate, robust_comparison, write_json
+    from .robust import validation_plants
+
+    methods = methods or list(_method_values())
+    values = _method_values()
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    study = {"budget_s": budget_s, "budgets": budgets or {}, "seeds": seeds,
+             "horizon_s": horizon, "problems": {}}
+    best_gains = {}
+    for pname in problems:
+        spec = dict(METHOD_PROBLEMS[pname])
+        problem = make_problem(horizon=horizon, grad_mode="auto", **spec)
+        budget = (budgets or {}).get(pname, budget_s)
+        programs: dict = {}
+        runs = []
+        stochastic_problem = problem.n_plant_samples > 0
+        for mname in methods:
+            method = values[mname]
+            if stochastic_problem and mname in ("lbfgs", "nelder-mead"):
+                continue        # their fixed-batch (SAA) runs are left out to fit the time
+            n_seeds = seeds if (method.stochastic or stochastic_problem) else 1
+            for seed in range(n_seeds):
+                t0 = time.perf_counter()
+                res = tune(problem, method, max_time_s=budget, seed=seed, programs=programs)
+                wall = time.perf_counter() - t0
+                t, b = _curve(res)
+                run = {"method": mname, "seed": seed, "best_loss": res.best_loss,
+                       "start_loss": res.start_loss, "n_evals": res.n_evals,
+                       "n_failed": res.n_failed, "stop_reason": res.stop_reason,
+                       "compile_s": res.compile_s, "wall_s": wall,
+                       "tuning_s": float(res.history["elapsed_s"][-1])
+                       if res.n_evals else 0.0, "status": res.status,
+                       "gains": problem.space.describe(res.best_theta), "curve": [t, b],
+                       "terms": res.terms}
+                runs.append((run, res))
+                log(f"{pname:9s} {mname:13s} seed {seed}: best {res.best_loss:.5g} "
+                    f"(start {res.start_loss:.4g}), {res.n_evals} evals, {res.n_failed} "
+                    f"failed, {run['tuning_s']:.0f} s + compile "
+                    f"{sum(res.compile_s.values()):.0f} s; {res.stop_reason}")
+        finite = [r["best_loss"] for r, _ in runs if math.isfinite(r["best_loss"])]
+        best_any = min(finite) if finite else math.nan
+        rows = []
+        for mname in methods:
+            mine = [(r, res) for r, res in runs if r["method"] == mname]
+            if not mine:
+                continue
+            losses = np.array([r["best_loss"] for r, _ in mine], float)
+            t1 = np.array([_time_to(res, best_any * 1.01) for _, res in mine])
+            rows.append({"method": mname, "n_runs": len(mine),
+                         "median": float(np.median(losses)), "min": float(np.min(losses)),
+                         "max": float(np.max(losses)),
+                         "evals_median": float(np.median([r["n_evals"] for r, _ in mine])),
+                         "failed_median": float(np.median([r["n_failed"] for r, _ in mine])),
+                         "time_to_1pct_median_s": float(np.median(t1)),
+                         "compile_s": sum(v[2] for k, v in programs.items()
+                                          if _program_of(mname, k))})
+        entry = {"budget_s": budget, "free": problem.space.names,
+                 "n_free": problem.space.size,
+                 "grad_mode": problem.effective_grad_mode, "best_any": best_any,
+                 "compile_s": {k: v[2] for k, v in programs.items()}, "rows": rows,
+                 "runs": [r for r, _ in runs]}
+        # held-out scoring
+        if stochastic_problem:
+            ev = make_problem(problem.controller, horizon=eval_duration, space=problem.space,
+                              sensors="ideal")
+            plants = validation_plants(validation, ev.nominal)
+            cands = {"hand-set": problem.controller.default_gains()}
+            for r, res in runs:
+                if res.ok:
+                    cands[f"{r['method']} seed {r['seed']}"] = res.best_gains
+            stats = robust_comparison(ev, cands, plants)
+            for st in stats.values():
+                st.pop("per_sample", None)
+            entry["held_out"] = stats
+            for row in rows:
+                mine = [v for k, v in stats.items() if k.startswith(row["method"] + " ")]
+                row["held_out_p95_median"] = float(np.median([v["p95"] for v in mine]))
+                row["held_out_mean_median"] = float(np.median([v["mean"] for v in mine]))
+        else:
+            ok = [(r, res) for r, res in runs if res.ok]
+            if ok:
+                r, res = min(ok, key=lambda x: x[0]["best_loss"])
+                best_gains[pname] = (problem.controller, res.best_gains, r["method"])
+        study["problems"][pname] = entry
+        write_json(out / "tuning_methods.json", study)
+        log(format_methods_table({pname: entry}))
+    # rich vs compound on the 10 s evaluation
+    if "rich" in best_gains and "compound" in best_gains:
+        ev_rows = {}
+        for pname in ("compound", "rich"):
+            ctrl, gains, mname = best_gains[pname]
+            for label, g in (("hand-set", ctrl.default_gains()), (f"tuned ({mname})", gains)):
+                _, row = evaluate(ctrl, g, eval_duration)
+                ev_rows[f"{ctrl.name} {label}"] = row
+        study["rich_vs_compound"] = ev_rows
+    write_json(out / "tuning_methods.json", study)
+    table = format_methods_table(study["problems"], study.get("rich_vs_compound"),
+                                 eval_duration)
+    (out / "tuning_methods.md").write_text(table + "\n")
+    plot_methods(study, out / "tuning_methods.png")
+    return {"table": table, "study": study}
+
+
+def _program_of(method: str, program: str) -> bool:
+    return {"adam": program.startswith("adam"), "lbfgs": program == "fg",
+            "gauss-newton": program in ("gn", "f"), "nelder-mead": program == "f",
+            "cma-es": program.startswith("f_batch") or program == "f"}[method]
+
+
+def format_methods_table(problems: dict, rich_vs_compound: dict | None = None,
+                         eval_duration: float = 10.0) -> str:
+    """Markdown: per problem, best loss (median [min, max] over runs) at equal wall time, the
+    evaluations spent, the wall time to reach within 1 % of the best loss any run reached, and
+    the compile time of the programs each method uses (not counted in the budget)."""
+    import math
+
+    lines = []
+    for pname, e in problems.items():
+        lines.append(f"### {pname}: {e['n_free']} free parameters, {e['budget_s']:g} s per run "
+                     f"(compile excluded), {e['grad_mode']}-mode gradients; best loss any "
+                     f"run reached {e['best_any']:.5g}")
+        lines.append("")
+        held = any("held_out_p95_median" in r for r in e["rows"])
+        lines.append("| method | runs | best loss, median [min, max] | evaluations | failed | "
+                     "s to within 1 % of best | compile s |"
+                     + (" held-out mean z_c | held-out p95 z_c |" if held else ""))
+        lines.append("|---|---:|---|---:|---:|---:|---:|" + ("---:|---:|" if held else ""))
+        for r in e["rows"]:
+            t1 = r["time_to_1pct_median_s"]
+            lines.append(f"| {r['method']} | {r['n_runs']} | {r['median']:.5g} "
+                         f"[{r['min']:.5g}, {r['max']:.5g}] | {r['evals_median']:.0f} | "
+                         f"{r['failed_median']:.0f} | "
+                         f"{'never' if not math.isfinite(t1) else f'{t1:.1f}'} | "
+                         f"{r['compile_s']:.0f} |"
+                         + (f" {r.get('held_out_mean_median', math.nan):.3e} | "
+                            f"{r.get('held_out_p95_median', math.nan):.3e} |" if held else ""))
+        if "held_out" in e:
+            hs = e["held_out"].get("hand-set")
+            if hs:
+                lines.append(f"| hand-set | | | | | | | {hs['mean']:.3e} | {hs['p95']:.3e} |")
+        lines.append("")
+    if rich_vs_compound:
+        lines.append(f"### rich vs 7-gain compound: {eval_duration:g} s paper motion, nominal "
+                     "plant, prototype sensors, from t = 1 s")
+        lines.append("")
+        lines.append("| controller | mean z_c (rad) | peak z_c (rad) | peak yaw error (rad) | "
+                     "RMS yaw-rate error (rad/s) | peak leg force (N) |")
+        lines.append("|---|---:|---:|---:|---:|---:|")
+        for label, r in rich_vs_compound.items():
+            if r.get("diverged"):
+                lines.append(f"| {label} | diverged | | | | |")
+                continue
+            lines.append(f"| {label} | {r['zc_mean']:.3e} | {r['zc_peak']:.3e} | "
+                         f"{r['yaw_peak']:.3e} | {r['yaw_rate_rms']:.3e} | "
+                         f"{r['force_peak']:.0f} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot_methods(study: dict, path) -> pathlib.Path:
+    """Best loss so far against wall seconds (compile excluded), one panel per problem, one
+    colour per method, one line per seed; log y."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    path = pathlib.Path(path)
+    probs = study["problems"]
+    fig, axes = plt.subplots(1, max(len(probs), 1), figsize=(5 * max(len(probs), 1), 4),
+                             squeeze=False)
+    colours = {}
+    for ax, (pname, e) in zip(axes[0], probs.items()):
+        for run in e["runs"]:
+            t, b = (np.asarray(x, float) for x in run["curve"])
+            b = np.where(np.isfinite(b), b, np.nan)
+            if not np.any(np.isfinite(b)):
+                continue
+            c = colours.setdefault(run["method"], f"C{len(colours)}")
+            ax.semilogy(np.maximum(t, 1e-2), b, color=c, lw=1,
+                        label=run["method"] if run["seed"] == 0 else None)
+        ax.set_xscale("log")
+        ax.set_xlabel("wall s (compile excluded)")
+        ax.set_ylabel("best loss so far")
+        ax.set_title(f"{pname} ({e['n_free']} parameters)")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def main(argv=None):
     import jax
 
@@ -139,7 +406,25 @@ def main(argv=None):
     r.add_argument("--check-substeps", dest="check_substeps", type=int, default=8,
                    help="evaluate the held-out set again with this many RK4 substeps (0: not)")
     r.add_argument("--out", default="out/tuning_comparison")
+    m = sub.add_parser("methods", help="every tuning method on four problems at equal wall time")
+    m.add_argument("--problems", default="compound,pid,rich,robust")
+    m.add_argument("--methods", default="adam,lbfgs,gauss-newton,nelder-mead,cma-es")
+    m.add_argument("--budget", type=float, default=120.0, help="wall s per run (compile "
+                   "excluded)")
+    m.add_argument("--budgets", default="", help="per-problem budgets, e.g. rich=90,robust=60")
+    m.add_argument("--seeds", type=int, default=3)
+    m.add_argument("--horizon", type=float, default=2.0)
+    m.add_argument("--validation", type=int, default=16)
+    m.add_argument("--eval-duration", dest="eval_duration", type=float, default=10.0)
+    m.add_argument("--out", default="benchmarks/results")
     a = ap.parse_args(argv)
+    if a.what == "methods":
+        budgets = {k: float(v) for k, v in (x.split("=") for x in a.budgets.split(",") if x)}
+        res = methods_study(a.problems.split(","), a.methods.split(","), a.budget, a.seeds,
+                            a.horizon, a.validation, a.eval_duration, a.out,
+                            budgets=budgets)
+        print(res["table"])
+        return
     if a.what == "gradient-free":
         res = gradient_free_study(a.controllers.split(","), a.horizon, a.steps, a.out,
                                   grad_mode=a.grad_mode)

@@ -4,8 +4,13 @@ A TOML file holds any of these keys (all optional; the values shown are the defa
 
     controller = "compound"       # pid, joint or compound
     horizon = 4.0                 # s of paper motion per tuning rollout
-    steps = 30                    # optimiser steps (each tuned controller)
-    starts = 1                    # multi-start: starts optimised together (vmapped)
+    method = "default"            # default (measured best: docs/tuning.md), adam, lbfgs,
+                                  # gauss-newton, nelder-mead, cma-es
+    max_time_s = 25.0             # wall seconds of tuning per controller, compile excluded
+                                  # (0: no time budget)
+    max_evals = 0                 # objective evaluations per controller (0: no such budget)
+    steps = 30                    # Adam's steps when there is no budget at all
+    starts = 1                    # Adam multi-start: starts optimised together (vmapped)
     start_sigma = 0.3             # spread of the random starts, log space
     seed = 0
     sensors = "prototype"         # prototype (noise + quantisation, fresh key per step) or ideal
@@ -27,6 +32,9 @@ A TOML file holds any of these keys (all optional; the values shown are the defa
     [loss]                        # tuning.loss.LossConfig fields
     [robust]                      # samples (0 = nominal plant), risk (mean | cvar), cvar_alpha,
                                   # validation_samples, and the PlantSampler ranges
+    [constraints]                 # hard limits (augmented Lagrangian, tuning/constraints.py);
+                                  # absent = off: force_max (N), p_min (Pa absolute),
+                                  # saturation_max (s)
 
 Anything else, or a value of the wrong type or range, is refused with a ``ValueError`` that names
 the key, the value and what is allowed.
@@ -40,6 +48,7 @@ import pathlib
 import tomllib
 from typing import Any
 
+from .constraints import CONSTRAINT_NAMES, Constraints, check_constraints
 from .loss import LossConfig, check_loss_config
 from .optimize import SCHEDULES, OptimizerConfig, check_optimizer_config
 from .params import GainSpace
@@ -70,6 +79,9 @@ class TuneConfig:
 
     controller: str = "compound"
     horizon: float = 4.0
+    method: str = "default"
+    max_time_s: float = 25.0
+    max_evals: int = 0
     steps: int = 30
     starts: int = 1
     start_sigma: float = 0.3
@@ -89,12 +101,18 @@ class TuneConfig:
     optimizer: OptimizerConfig = OptimizerConfig()
     loss: LossConfig = LossConfig()
     robust: RobustConfig = RobustConfig()
+    constraints: Constraints = Constraints()
 
+
+METHOD_NAMES = ("default", "adam", "lbfgs", "gauss-newton", "nelder-mead", "cma-es")
 
 _TOP_SCALARS = {
     # key: (kind, check, need)
     "controller": ("choice", CONTROLLER_NAMES),
     "horizon": ("float", lambda v: 0.3 < v <= 60, "a number of seconds in (0.3, 60]"),
+    "method": ("choice", METHOD_NAMES),
+    "max_time_s": ("float", lambda v: v >= 0, "a number of seconds >= 0 (0: no time budget)"),
+    "max_evals": ("int", lambda v: v >= 0, "an integer >= 0 (0: no evaluation budget)"),
     "steps": ("int", lambda v: v >= 1, "an integer >= 1"),
     "starts": ("int", lambda v: v >= 1, "an integer >= 1"),
     "start_sigma": ("float", lambda v: v >= 0, "a number >= 0"),
@@ -108,7 +126,7 @@ _TOP_SCALARS = {
     "checkpoint_every": ("int", lambda v: v >= 0, "an integer >= 0"),
     "resume": ("bool",),
 }
-_TABLES = ("free", "bounds", "init", "pid", "optimizer", "loss", "robust")
+_TABLES = ("free", "bounds", "init", "pid", "optimizer", "loss", "robust", "constraints")
 _ROBUST_KEYS = ("samples", "risk", "cvar_alpha", "validation_samples") + PlantSampler._fields
 
 
@@ -250,6 +268,18 @@ def config_from_dict(values: dict, source: str = "config",
             sampler = _typed_namedtuple(source, "robust", PlantSampler, sampler_values,
                                         check_sampler, base=rc.sampler)
             changes[key] = dataclasses.replace(rc, sampler=sampler, **rchanges)
+        elif key == "constraints":
+            t = _table(source, key, value)
+            vals = {}
+            for k, v in t.items():
+                if k not in CONSTRAINT_NAMES:
+                    raise ValueError(f"{source}: key constraints.{k} is not allowed: "
+                                     f"constraints takes {list(CONSTRAINT_NAMES)}")
+                vals[k] = float(v) if _is_number(v) else v
+            try:
+                changes[key] = check_constraints(dataclasses.replace(cfg.constraints, **vals))
+            except ValueError as err:
+                raise ValueError(f"{source}: key {err}") from None
         else:
             raise ValueError(f"{source}: key {key} is not allowed: allowed keys are {allowed}")
     cfg = dataclasses.replace(cfg, **changes)

@@ -46,6 +46,7 @@ z_c, peak |yaw error|, RMS yaw-rate error and peak |leg force| (over the whole r
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -54,7 +55,8 @@ import jax.numpy as jnp
 from ups3s_jax.metrics import (comprehensive_error, smooth_comprehensive_error, window_mask,
                               window_stats)
 
-__all__ = ["LossConfig", "LossTerms", "trajectory_loss", "smooth_max", "check_loss_config"]
+__all__ = ["LossConfig", "LossTerms", "trajectory_loss", "trajectory_residuals", "smooth_max",
+           "check_loss_config"]
 
 
 class LossConfig(NamedTuple):
@@ -106,7 +108,10 @@ def check_loss_config(cfg: LossConfig, where: str = "loss") -> LossConfig:
 
 class LossTerms(NamedTuple):
     """The loss, its weighted-in terms (unweighted values) and the true figures (window t >=
-    t_start, forces over the whole run); jnp scalars."""
+    t_start, forces and pressures over the whole run); jnp scalars. min_pressure: Pa absolute,
+    the lowest chamber pressure; unresolved: the problem's trust test failed (a chamber below
+    ``ups3s_jax.rollout.UNRESOLVED_PRESSURE_PA``: the rollout's step may not resolve it), set by
+    :class:`tuning.problem.TuningProblem`, which then treats the rollout as a failure."""
 
     loss: jax.Array
     track: jax.Array
@@ -122,6 +127,8 @@ class LossTerms(NamedTuple):
     yaw_rate_rms: jax.Array
     force_peak: jax.Array
     diverged: jax.Array
+    min_pressure: jax.Array
+    unresolved: jax.Array
 
 
 def smooth_max(x, temperature):
@@ -130,9 +137,9 @@ def smooth_max(x, temperature):
     return temperature * jax.scipy.special.logsumexp(x / temperature)
 
 
-def trajectory_loss(traj, cfg: LossConfig = LossConfig()):
-    """(loss, LossTerms) of a rollout ``traj`` (a Trajectory: t, q, q_ref, valve_input,
-    actuator_force, diverged). Differentiable; NaN loss for a diverged run."""
+def _loss_parts(traj, cfg: LossConfig):
+    """The pieces of the loss (module docstring), shared by :func:`trajectory_loss` and
+    :func:`trajectory_residuals` so that both are the same function of the rollout."""
     t = traj.t
     dtype = traj.q.dtype
     mask = window_mask(t, cfg.t_start)
@@ -141,38 +148,88 @@ def trajectory_loss(traj, cfg: LossConfig = LossConfig()):
         x = x if x.ndim == 1 else jnp.mean(x, axis=-1)
         return window_stats(x, mask, empty=0.0).mean
 
-    s2 = cfg.zc_scale**2
     z = smooth_comprehensive_error(traj, cfg.eps)
     e_yaw = traj.q[:, 2] - traj.q_ref[:, 2]
     u = traj.valve_input
-    force = traj.actuator_force
-    track = mean(z**2) / s2
-    yaw = mean(e_yaw**2) / s2
     e_yaw_rate = jnp.diff(e_yaw) / jnp.diff(t)
-    yaw_rate_ms = window_stats(e_yaw_rate**2, mask[1:], empty=0.0).mean
-    yaw_rate = yaw_rate_ms / cfg.yaw_rate_scale**2
     # p-norm of z~ / s >= 0; the tiny offset keeps the p-th root's derivative finite at z~ = 0
     tiny = jnp.finfo(dtype).tiny
     peak = (mean((z / cfg.zc_scale) ** cfg.peak_p) + tiny) ** (2.0 / cfg.peak_p)
-    effort = mean(u**2)
     width = cfg.saturation_width
     u_abs = jnp.sqrt(u**2 + width**2)
     saturation = mean(jax.nn.sigmoid((u_abs - cfg.u_sat) / width))
-    f_abs = jnp.sqrt(force**2 + 1.0)
+    f_abs = jnp.sqrt(traj.actuator_force**2 + 1.0)
     f_smax = smooth_max(f_abs, cfg.force_temperature)
     force_term = jax.nn.softplus((f_smax - cfg.force_limit) / cfg.force_scale)
-    loss = (cfg.w_track * track + cfg.w_yaw * yaw + cfg.w_yaw_rate * yaw_rate
-            + cfg.w_peak * peak + cfg.w_effort * effort
-            + cfg.w_saturation * saturation + cfg.w_force * force_term)
+    return dict(mask=mask, mean=mean, z=z, e_yaw=e_yaw, u=u, e_yaw_rate=e_yaw_rate, peak=peak,
+                saturation=saturation, force_term=force_term)
 
+
+def _terms(traj, cfg: LossConfig, parts, loss):
+    mean, mask = parts["mean"], parts["mask"]
+    s2 = cfg.zc_scale**2
+    e_yaw = parts["e_yaw"]
+    track = mean(parts["z"]**2) / s2
+    yaw = mean(e_yaw**2) / s2
+    yaw_rate_ms = window_stats(parts["e_yaw_rate"]**2, mask[1:], empty=0.0).mean
+    yaw_rate = yaw_rate_ms / cfg.yaw_rate_scale**2
+    effort = mean(parts["u"]**2)
+    if loss is None:
+        loss = (cfg.w_track * track + cfg.w_yaw * yaw + cfg.w_yaw_rate * yaw_rate
+                + cfg.w_peak * parts["peak"] + cfg.w_effort * effort
+                + cfg.w_saturation * parts["saturation"] + cfg.w_force * parts["force_term"])
+    dtype = traj.q.dtype
     zc = window_stats(comprehensive_error(traj), mask, empty=0.0)
     zc_mean, zc_peak = zc.mean, zc.peak
     yaw_peak = window_stats(jnp.abs(e_yaw), mask, empty=0.0).peak
-    force_peak = jnp.max(jnp.abs(force))
+    force_peak = jnp.max(jnp.abs(traj.actuator_force))
+    min_pressure = jnp.minimum(jnp.min(traj.pressure_a), jnp.min(traj.pressure_b))
     diverged = jnp.logical_or(jnp.asarray(traj.diverged, bool), ~jnp.isfinite(loss))
     nan = jnp.asarray(jnp.nan, dtype)
     loss = jnp.where(diverged, nan, loss)
     yaw_rate_rms = jnp.sqrt(yaw_rate_ms)
-    stats = jax.lax.stop_gradient((zc_mean, zc_peak, yaw_peak, yaw_rate_rms, force_peak))
-    return loss, LossTerms(loss, track, yaw, yaw_rate, peak, effort, saturation, force_term,
-                           *stats, diverged)
+    stats = jax.lax.stop_gradient((zc_mean, zc_peak, yaw_peak, yaw_rate_rms, force_peak,
+                                   min_pressure))
+    return LossTerms(loss, track, yaw, yaw_rate, parts["peak"], effort, parts["saturation"],
+                     parts["force_term"], *stats[:5], diverged, stats[5],
+                     jnp.zeros((), bool))
+
+
+def trajectory_loss(traj, cfg: LossConfig = LossConfig()):
+    """(loss, LossTerms) of a rollout ``traj`` (a Trajectory: t, q, q_ref, valve_input,
+    actuator_force, pressures, diverged). Differentiable; NaN loss for a diverged run."""
+    terms = _terms(traj, cfg, _loss_parts(traj, cfg), None)
+    return terms.loss, terms
+
+
+def trajectory_residuals(traj, cfg: LossConfig = LossConfig()):
+    """(residuals (M,), LossTerms) with sum(residuals**2) == the loss of
+    :func:`trajectory_loss` (to round-off): the loss as a sum of squares, for Gauss-Newton /
+    Levenberg-Marquardt (tuning/methods.py).
+
+    Time series (N samples each, zero outside the window of n samples): sqrt(w_track / n) z~ / s,
+    sqrt(w_yaw / n) E_yaw / s, sqrt(w_yaw_rate / n') dE_yaw/dt / r, and sqrt(w_effort / 3n) u
+    (3N entries, only when w_effort > 0); then the scalar terms sqrt(w_peak peak),
+    sqrt(w_saturation saturation) and sqrt(w_force force) (each term >= 0; those of weight 0
+    left out). M = 3N - 1 + (up to 3) (+ 3N). NaN residuals for a diverged run."""
+    parts = _loss_parts(traj, cfg)
+    dtype = traj.q.dtype
+    mask = parts["mask"].astype(dtype)
+    mask_rate = mask[1:]
+    w = jnp.sqrt(mask / jnp.maximum(jnp.sum(mask), 1.0))
+    w_rate = jnp.sqrt(mask_rate / jnp.maximum(jnp.sum(mask_rate), 1.0))
+    res = [math.sqrt(cfg.w_track) * w * parts["z"] / cfg.zc_scale,
+           math.sqrt(cfg.w_yaw) * w * parts["e_yaw"] / cfg.zc_scale,
+           math.sqrt(cfg.w_yaw_rate) * w_rate * parts["e_yaw_rate"] / cfg.yaw_rate_scale]
+    if cfg.w_effort > 0:
+        res.append((math.sqrt(cfg.w_effort / 3.0) * w[:, None] * parts["u"]).reshape(-1))
+    # scalar terms (>= 0) whose weight is on (a zero weight has no square root's derivative)
+    scalars = [jnp.sqrt(wt * parts[k]) for wt, k in ((cfg.w_peak, "peak"),
+                                                     (cfg.w_saturation, "saturation"),
+                                                     (cfg.w_force, "force_term")) if wt > 0]
+    if scalars:
+        res.append(jnp.stack(scalars))
+    r = jnp.concatenate(res)
+    terms = _terms(traj, cfg, parts, jnp.sum(r**2))
+    r = jnp.where(terms.diverged, jnp.asarray(jnp.nan, r.dtype), r)
+    return r, terms

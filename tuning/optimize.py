@@ -158,7 +158,9 @@ class TrainState(NamedTuple):
 class StepInfo(NamedTuple):
     """What one step saw, per start (M,): loss and terms at the theta it started from, the
     gradient's global norm, whether the update was applied (ok), whether the loss and gradient
-    were finite, and whether the start was sent back to its best point (backtracked)."""
+    were finite, and whether the start was sent back to its best point (backtracked); g, g_true:
+    the constraint values (M, k) (tuning/constraints.py). With constraints, loss is the
+    augmented Lagrangian and terms.loss the loss itself."""
 
     theta: Any
     loss: Any
@@ -168,6 +170,8 @@ class StepInfo(NamedTuple):
     finite: Any
     backtracked: Any
     terms: Any
+    g: Any = None
+    g_true: Any = None
 
 
 HISTORY_FIELDS = ("loss", "grad_norm", "ok", "finite", "backtracked", "lr_scale", "zc_mean",
@@ -306,10 +310,18 @@ class Tuner:
                           jnp.full((m,), jnp.inf, theta.dtype), jnp.ones((m,), theta.dtype),
                           jnp.zeros((m,), jnp.int32))
 
-    def _step(self, state: TrainState):
+    def _step(self, state: TrainState, lam=None, mu=None):
+        """One step; ``lam`` (k,) and ``mu`` () are the augmented Lagrangian's multipliers and
+        penalty (tuning/constraints.py) when the problem has constraints (None: zeros and 1,
+        and the step minimises the loss itself: L = loss + 0 exactly)."""
         key, sub = jax.random.split(state.key)
-        vg = jax.vmap(self.problem.value_and_grad, in_axes=(0, None))
-        loss, grad, terms = vg(state.theta, sub)
+        dtype = state.theta.dtype
+        if lam is None:
+            lam = jnp.zeros((self.problem.constraints.size,), dtype)
+        if mu is None:
+            mu = jnp.asarray(1.0, dtype)
+        vg = jax.vmap(self.problem.al_value_and_grad, in_axes=(0, None, None, None))
+        loss, grad, (terms, g, g_true) = vg(state.theta, sub, lam, mu)
         updates, new_opt = jax.vmap(self.optimizer.update)(grad, state.opt_state, state.theta)
         updates = updates * state.lr_scale[:, None]
         new_theta = self.problem.space.project(optax.apply_updates(state.theta, updates))
@@ -340,7 +352,7 @@ class Tuner:
                                best_loss, lr_scale,
                                state.n_backtracked + backtracked.astype(jnp.int32))
         return new_state, StepInfo(state.theta, loss, grad, grad_norm, ok, finite, backtracked,
-                                   terms)
+                                   terms, g, g_true)
 
     # ------------------------------------------------------------------ run
 

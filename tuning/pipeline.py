@@ -3,12 +3,16 @@
 1. build the tuning problem of the chosen controller (paper motion over ``horizon`` s, nominal
    plant or a fresh batch of plant samples per step, loss of tuning/loss.py) and, unless
    ``pid_baseline`` is false, the same problem for the PID;
-2. tune each with the same machinery and budget (``steps`` Adam steps, ``starts`` starts),
-   checkpointing to ``out/checkpoint_<name>.npz`` (``resume`` continues from there);
+2. tune each with :func:`tuning.tune`, the same method and budget (``method``, default the
+   measured best; ``max_time_s`` wall seconds each, compile excluded, and/or ``max_evals``),
+   checkpointing to ``out/checkpoint_<name>.npz`` (``resume`` continues from there); a
+   controller whose tuning found no trusted finite rollout is reported as failed and gets no
+   tuned gains file;
 3. evaluate hand-set and tuned gains on an ``eval_duration`` s paper-motion run with the prototype
    sensors (``tuning.report.evaluate``), and for a robust run also on the fixed held-out plant set;
 4. write ``<name>_tuned_gains.json`` (loadable by ``ups3s simulate --gains`` / ``ups3s paper
-   --gains``), ``loss_curve.png``, before/after tracking plots, ``table.md`` and ``summary.json``.
+   --gains``), ``loss_curve.png``, before/after tracking plots, ``table.md`` and ``summary.json``
+   (strict JSON: non-finite numbers are null).
 """
 
 from __future__ import annotations
@@ -21,14 +25,15 @@ import time
 import jax
 import numpy as np
 
+from ups3s_jax.control import strict_json
 from ups3s_jax.io import atomic_write_text
 from ups3s_jax.provenance import provenance
 
 from .config import TuneConfig
-from .optimize import Tuner
+from .methods import tune
 from .problem import make_problem
 from .report import (ProgressBar, evaluate, format_robust_table, format_table, plot_loss_curves,
-                     robust_comparison, write_gains)
+                     robust_comparison, write_gains, write_json)
 from .robust import validation_plants
 
 __all__ = ["run_tune", "plot_before_after"]
@@ -65,13 +70,31 @@ def _problem(cfg: TuneConfig, name: str, free, bounds, init):
                         init=init or None, bound_mode=cfg.bound_mode, sensors=cfg.sensors,
                         loss=cfg.loss, sampler=cfg.robust.sampler,
                         n_plant_samples=cfg.robust.samples, risk=cfg.robust.risk,
-                        cvar_alpha=cfg.robust.cvar_alpha, grad_mode=cfg.grad_mode)
+                        cvar_alpha=cfg.robust.cvar_alpha, grad_mode=cfg.grad_mode,
+                        constraints=cfg.constraints)
+
+
+def method_from_config(cfg: TuneConfig, problem):
+    """The Method value of ``cfg.method`` ("default": :func:`tuning.methods.default_method`;
+    Adam takes the [optimizer] settings, ``starts``, ``start_sigma`` and ``steps``)."""
+    from .methods import METHODS, Adam, default_method
+
+    o = cfg.optimizer
+    adam = Adam(learning_rate=o.learning_rate, warmup_steps=o.warmup_steps,
+                final_fraction=o.final_fraction, clip_norm=o.clip_norm, b1=o.b1, b2=o.b2,
+                n_starts=cfg.starts, start_sigma=cfg.start_sigma, steps=cfg.steps)
+    name = cfg.method
+    if name == "default":
+        m = default_method(problem)
+        return adam if isinstance(m, Adam) else m
+    return adam if name == "adam" else METHODS[name]()
 
 
 def run_tune(cfg: TuneConfig, log=print, progress: bool = True) -> dict:
     """Run the whole ``ups3s tune`` job (module docstring); returns a summary dict with the
-    table, rows, files, wall times and the tuning results."""
-    import ups3s_jax as ups
+    table, rows, files, wall times, the tuning results and ``status`` ("ok", or "failed" when
+    some controller's tuning found no trusted finite rollout: its gains are then not written
+    as tuned, and the table and summary say so)."""
     from ups3s_jax.plotting import plot_trajectory, save_figures
 
     t_all = time.perf_counter()
@@ -83,71 +106,81 @@ def run_tune(cfg: TuneConfig, log=print, progress: bool = True) -> dict:
     results, problems, files = {}, {}, []
     plant = ("nominal plant" if cfg.robust.samples == 0 else
              f"{cfg.robust.samples} plant samples per step ({cfg.robust.risk})")
+    budget = dict(max_time_s=cfg.max_time_s or None, max_evals=cfg.max_evals or None)
     for name, free, bounds, init in jobs:
         problem = _problem(cfg, name, free, bounds, init)
         problems[name] = problem
-        tuner = Tuner(problem, cfg.steps, cfg.optimizer, n_starts=cfg.starts,
-                      start_sigma=cfg.start_sigma, seed=cfg.seed)
+        method = method_from_config(cfg, problem)
         ckpt = out / f"checkpoint_{problem.controller.name}.npz"
-        log(f"tuning {problem.controller.name}: free {problem.space.names}, {cfg.horizon:g} s "
-            f"horizon, {cfg.steps} steps x {tuner.n_starts} start(s), {cfg.sensors} sensors, "
-            f"{plant}, {cfg.grad_mode}-mode gradients (the first step compiles)")
+        spent = (f"{cfg.max_time_s:g} s" if cfg.max_time_s else "") + \
+            (f"{' / ' if cfg.max_time_s else ''}{cfg.max_evals} evaluations"
+             if cfg.max_evals else "")
+        log(f"tuning {problem.controller.name}: {method.name}, free {problem.space.names}, "
+            f"{cfg.horizon:g} s horizon, budget {spent or f'{cfg.steps} steps'} (compile "
+            f"excluded), {cfg.sensors} sensors, {plant}"
+            + (f", constraints {list(cfg.constraints.active)}" if cfg.constraints.size else "")
+            + " (compiling first: ~20-60 s)")
         bar = ProgressBar(f"  {problem.controller.name:>8s}") if progress else None
-        if cfg.resume and not ckpt.exists():
-            log(f"  resume: no checkpoint {ckpt}; starting fresh")
-        if cfg.resume and ckpt.exists():
-            log(f"  resuming from {ckpt}")
-            res = tuner.resume(ckpt, checkpoint_every=cfg.checkpoint_every, progress=bar)
-        else:
-            res = tuner.run(checkpoint=ckpt, checkpoint_every=cfg.checkpoint_every,
-                            progress=bar)
+        res = tune(problem, method, progress=bar, seed=cfg.seed, checkpoint=ckpt,
+                   resume=cfg.resume, log=log, **budget)
+        if bar is not None:
+            bar.finish()
         files.append(ckpt)
         results[name] = res
-        log(f"  {problem.controller.name}: best loss {res.best_loss:.4g} (start {res.best_start}; "
-            f"hand-set {float(res.history['loss'][0, 0]):.4g}); non-finite (skipped) steps "
-            f"{res.n_skipped.tolist()}, backtracked {res.n_backtracked.tolist()}, "
-            f"{res.wall_s:.0f} s")
-        if tuner.n_starts > 1:
-            lo, med, hi = res.spread["best_loss"]
-            log(f"  spread of the best loss over {tuner.n_starts} starts: min {lo:.4g}, median "
-                f"{med:.4g}, max {hi:.4g}")
+        if res.ok:
+            log(f"  {problem.controller.name}: best loss {res.best_loss:.4g} (hand-set "
+                f"{res.start_loss:.4g}); {res.n_evals} evaluations, {res.n_failed} failed "
+                f"(diverged or unresolved); stopped: {res.stop_reason}; compile "
+                f"{res.compile_total_s:.0f} s, tuning {_tuning_s(res):.0f} s")
+        else:
+            log(f"  {problem.controller.name}: {res.message}. No tuned gains file is written "
+                "for it; try a shorter horizon, tighter bounds or other start gains.")
+        if res.feasibility is not None:
+            log(f"  constraints: {_feasibility_line(res.feasibility)}")
 
-    # evaluation on the nominal plant with the prototype sensors
     log(f"evaluating hand-set and tuned gains: {cfg.eval_duration:g} s paper motion, prototype "
         "sensors")
     rows, trajs = [], {}
     for name, _, _, _ in jobs:
         problem, res = problems[name], results[name]
         ctrl = problem.controller
-        for label, gains, loss in (("hand-set", ctrl.default_gains(),
-                                    float(res.history["loss"][0, 0])),
-                                   ("tuned", res.best_gains, res.best_loss)):
+        cands = [("hand-set", ctrl.default_gains(), res.start_loss)]
+        if res.ok:
+            cands.append(("tuned", res.best_gains, res.best_loss))
+        for label, gains, loss in cands:
             traj, row = evaluate(ctrl, gains, cfg.eval_duration)
             row.update(label=ctrl.name, gains=label, loss=loss)
             rows.append(row)
             trajs[f"{ctrl.name} {label}"] = traj
+        if not res.ok:
+            rows.append({"label": ctrl.name, "gains": "tuning failed", "failed": True,
+                         "message": res.message})
     table = format_table(rows, cfg.eval_duration)
     main = problems[cfg.controller].controller.name
 
-    # files
     for name, _, _, _ in jobs:
         problem, res = problems[name], results[name]
+        if not res.ok:
+            continue
         files.append(write_gains(out / f"{problem.controller.name}_tuned_gains.json",
                                  problem.controller.name, res.best_gains,
-                                 {"tuning": {"loss": res.best_loss,
-                                             "hand_set_loss": float(res.history["loss"][0, 0]),
+                                 {"tuning": {"status": res.status, "loss": res.best_loss,
+                                             "hand_set_loss": res.start_loss,
+                                             "method": repr(res.method),
                                              "free": problem.space.names,
-                                             "horizon_s": cfg.horizon, "steps": res.steps,
-                                             "starts": int(res.n_skipped.shape[0]),
+                                             "horizon_s": cfg.horizon,
+                                             "evaluations": res.n_evals,
                                              "sensors": cfg.sensors,
-                                             "plant_samples": cfg.robust.samples},
+                                             "plant_samples": cfg.robust.samples,
+                                             "feasibility": res.feasibility}},
                                   "provenance": provenance(controller=problem.controller,
                                                            gains=res.best_gains, seed=cfg.seed,
                                                            config=_jsonable(cfg))}))
     files.append(plot_loss_curves({problems[n].controller.name: results[n].history
                                    for n, _, _, _ in jobs}, out / "loss_curve.png"))
     files.append(plot_before_after(trajs, out / "tracking_before_after.png"))
-    for label in ("hand-set", "tuned"):
+    labels = ("hand-set", "tuned") if results[cfg.controller].ok else ("hand-set",)
+    for label in labels:
         files += save_figures(plot_trajectory(
             trajs[f"{main} {label}"], title=f"{main}, {label} gains, {cfg.eval_duration:g} s"),
             out, prefix=f"{main}_{label.replace('-', '_')}_")
@@ -157,47 +190,54 @@ def run_tune(cfg: TuneConfig, log=print, progress: bool = True) -> dict:
             f"{cfg.eval_duration:g} s each")
         robust_stats = {}
         for name, _, _, _ in jobs:
-            problem = problems[name]
+            problem, res = problems[name], results[name]
             ev = make_problem(problem.controller, horizon=cfg.eval_duration,
                               space=problem.space, sensors="prototype")
             plants = validation_plants(cfg.robust.validation_samples, ev.nominal,
                                        cfg.robust.sampler)
-            stats = robust_comparison(ev, {f"{problem.controller.name} hand-set":
-                                           problem.controller.default_gains(),
-                                           f"{problem.controller.name} tuned":
-                                           results[name].best_gains}, plants)
-            robust_stats.update(stats)
+            cands = {f"{problem.controller.name} hand-set": problem.controller.default_gains()}
+            if res.ok:
+                cands[f"{problem.controller.name} tuned"] = res.best_gains
+            robust_stats.update(robust_comparison(ev, cands, plants))
         table += "\n\n" + format_robust_table(robust_stats)
+    status = "ok" if all(r.ok for r in results.values()) else "failed"
+    if status != "ok":
+        table += "\n\n" + "\n".join(f"**{problems[n].controller.name}: {r.message}.**"
+                                    for n, r in results.items() if not r.ok)
     atomic_write_text(out / "table.md", table + "\n")
     files.append(out / "table.md")
     wall = time.perf_counter() - t_all
-    summary = {"config": _jsonable(cfg), "provenance": provenance(seed=cfg.seed),
-               "rows": rows, "wall_s": wall,
+    if robust_stats:
+        for st in robust_stats.values():
+            st.pop("per_sample", None)
+    summary = {"status": status, "config": _jsonable(cfg),
+               "provenance": provenance(seed=cfg.seed), "rows": rows, "wall_s": wall,
                "tuning": {problems[n].controller.name: {
-                   "best_loss": results[n].best_loss, "best_start": results[n].best_start,
-                   "best_gains": problems[n].space.describe(results[n].best_theta),
-                   "hand_set_loss": float(results[n].history["loss"][0, 0]),
-                   "spread": results[n].spread, "n_skipped": results[n].n_skipped.tolist(),
-                   "n_backtracked": results[n].n_backtracked.tolist(),
-                   "steps": results[n].steps, "wall_s": results[n].wall_s,
-                   "gradient_evaluations": results[n].gradient_evaluations}
+                   **results[n].summary(),
+                   "best_gains": (problems[n].space.describe(results[n].best_theta)
+                                  if results[n].ok else None),
+                   "free": problems[n].space.names}
                    for n, _, _, _ in jobs},
                "robust": robust_stats}
-    if robust_stats:
-        for s in robust_stats.values():
-            s.pop("per_sample", None)
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=_default))
-    files.append(out / "summary.json")
+    files.append(write_json(out / "summary.json", summary))
     return {"table": table, "rows": rows, "files": files, "wall_s": wall, "results": results,
-            "problems": problems, "robust": robust_stats}
+            "problems": problems, "robust": robust_stats, "status": status}
 
 
-def _default(x):
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    return str(x)
+def _tuning_s(res) -> float:
+    e = res.history.get("elapsed_s")
+    return float(e[-1]) if e is not None and len(e) else 0.0
+
+
+def _feasibility_line(feas: dict) -> str:
+    parts = []
+    for k, v in feas.items():
+        if k == "feasible":
+            continue
+        val = "n/a" if v["value"] is None else f"{v['value']:.4g}"
+        parts.append(f"{k} {val} {v['unit']} (limit {v['limit']:.4g}: "
+                     f"{'ok' if v['satisfied'] else 'VIOLATED'})")
+    return "; ".join(parts) + ("" if feas["feasible"] else " - NOT feasible")
 
 
 def _jsonable(cfg: TuneConfig) -> dict:
@@ -205,7 +245,8 @@ def _jsonable(cfg: TuneConfig) -> dict:
 
     d = dataclasses.asdict(cfg)
     d["optimizer"] = cfg.optimizer._asdict()
+    d["constraints"] = dataclasses.asdict(cfg.constraints)
     d["loss"] = cfg.loss._asdict()
     d["robust"] = {**{k: v for k, v in dataclasses.asdict(cfg.robust).items() if k != "sampler"},
                    "sampler": cfg.robust.sampler._asdict()}
-    return json.loads(json.dumps(d, default=_default))
+    return json.loads(strict_json(d))

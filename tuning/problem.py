@@ -12,6 +12,21 @@ are vmapped over it and the per-sample losses are aggregated by ``risk``: "mean"
 mean of the worst ceil(cvar_alpha n) samples). Any diverged sample makes the aggregated loss NaN
 (never averaged in; the optimiser skips the step and counts it).
 
+Trusted rollouts only (``trust_pressure``, default ``ups3s_jax.rollout.UNRESOLVED_PRESSURE_PA``
+= -10 kPa absolute): a rollout whose lowest chamber pressure falls below it may not be resolved
+by the fixed RK4 step (docs/model.md section 6; the sweeps rerun such samples finer). The tuner
+must not learn from it - a robust tuner that found gains whose loss looks low *because* the
+step mis-integrates a soft-oil sample would be optimising an artefact - so such a rollout is a
+failure exactly like a diverged one: NaN loss, ``LossTerms.unresolved`` set, and in a batch the
+whole batch is a failure (never averaged in, never dropped from the average: dropping would
+reward gains that make hard samples unresolved). ``trust_pressure=None`` switches the test off.
+
+Constraints (``constraints``, tuning/constraints.py): the objective also returns the scaled
+constraint values g (k,) (the worst over a batch of plants); ``al_objective`` is the augmented
+Lagrangian that the methods minimise when constraints are on; ``gauss_newton`` returns
+(L, J^T J, J^T r) of the residual form (tuning/loss.py ``trajectory_residuals``) with the
+penalty's residuals appended, for Levenberg-Marquardt.
+
 Gradients (``grad_mode``): "forward" (default) is forward-mode (``jax.jacfwd``, one JVP tangent
 per free gain, batched); "reverse" is ``jax.grad`` through the scan with the rollout's
 rematerialisation. Both are exact derivatives of the same loss. With a handful of free gains the
@@ -33,17 +48,21 @@ import jax.numpy as jnp
 from ups3s_jax.control import Controller, get_controller
 from ups3s_jax.params import Params, default_params, validate_params
 from ups3s_jax.references import Reference, check_reference, paper_motion
-from ups3s_jax.rollout import RolloutConfig, reference_samples, run_from_rest
+from ups3s_jax.rollout import (UNRESOLVED_PRESSURE_PA, RolloutConfig, reference_samples,
+                               run_from_rest)
 from ups3s_jax.sensors import SensorConfig
 from ups3s_jax.simulation import control_times
 
-from .loss import LossConfig, LossTerms, check_loss_config, trajectory_loss
+from .constraints import Constraints, check_constraints, constraint_values
+from .loss import (LossConfig, LossTerms, check_loss_config, trajectory_loss,
+                   trajectory_residuals)
 from .params import GainSpace
 from .robust import PlantSampler, check_sampler, sample_plants
 
 __all__ = ["TuningProblem", "make_problem", "aggregate_terms", "GRAD_MODES", "RISKS"]
 
-GRAD_MODES = ("forward", "reverse")
+GRAD_MODES = ("forward", "reverse", "auto")
+AUTO_FORWARD_MAX = 16
 RISKS = ("mean", "cvar")
 
 
@@ -51,17 +70,19 @@ def aggregate_terms(losses, terms: LossTerms, risk: str = "mean", cvar_alpha: fl
     """Per-sample (B,) losses and LossTerms -> (loss, LossTerms) of the batch: loss by ``risk``,
     the terms' means, the peaks' maxima, zc_mean's mean; NaN loss if any sample diverged."""
     diverged = jnp.any(terms.diverged)
+    unresolved = jnp.any(terms.unresolved)
     if risk == "cvar":
         k = max(1, math.ceil(cvar_alpha * losses.shape[0]))
         agg = jnp.mean(jnp.sort(losses)[-k:])
     else:
         agg = jnp.mean(losses)
-    agg = jnp.where(diverged, jnp.asarray(jnp.nan, losses.dtype), agg)
+    agg = jnp.where(diverged | unresolved, jnp.asarray(jnp.nan, losses.dtype), agg)
     m = jnp.mean
     out = LossTerms(agg, m(terms.track), m(terms.yaw), m(terms.yaw_rate), m(terms.peak),
                     m(terms.effort), m(terms.saturation), m(terms.force), m(terms.zc_mean),
                     jnp.max(terms.zc_peak), jnp.max(terms.yaw_peak),
-                    jnp.sqrt(m(terms.yaw_rate_rms**2)), jnp.max(terms.force_peak), diverged)
+                    jnp.sqrt(m(terms.yaw_rate_rms**2)), jnp.max(terms.force_peak), diverged,
+                    jnp.min(terms.min_pressure), unresolved)
     return agg, out
 
 
@@ -73,7 +94,8 @@ class TuningProblem:
     Reference (N samples); nominal: Params; sensors: SensorConfig; config: RolloutConfig;
     loss_config: LossConfig; sampler: PlantSampler; n_plant_samples: 0 = nominal plant only;
     risk: "mean" | "cvar"; cvar_alpha: fraction of worst samples for "cvar"; grad_mode:
-    "forward" | "reverse".
+    "forward" | "reverse" | "auto" (forward up to ``AUTO_FORWARD_MAX`` free gains, reverse
+    above); constraints: Constraints; trust_pressure: Pa or None (module docstring).
     """
 
     controller: Controller
@@ -88,6 +110,8 @@ class TuningProblem:
     risk: str = "mean"
     cvar_alpha: float = 0.25
     grad_mode: str = "forward"
+    constraints: Constraints = Constraints()
+    trust_pressure: float | None = UNRESOLVED_PRESSURE_PA
 
     def __post_init__(self):
         if self.grad_mode not in GRAD_MODES:
@@ -103,6 +127,7 @@ class TuningProblem:
                              "(0, 1]")
         check_loss_config(self.loss_config)
         check_sampler(self.sampler)
+        check_constraints(self.constraints)
         refs = reference_samples(self.reference, self.nominal)
         object.__setattr__(self, "_refs", refs)
 
@@ -128,28 +153,84 @@ class TuningProblem:
         return run_from_rest(p, self.controller, gains, self._refs, key, self.sensors,
                              self.config)
 
+    @property
+    def effective_grad_mode(self) -> str:
+        """"forward" or "reverse" ("auto" resolved by the number of free gains)."""
+        if self.grad_mode == "auto":
+            return "forward" if self.space.size <= AUTO_FORWARD_MAX else "reverse"
+        return self.grad_mode
+
+    def _trust(self, loss, terms: LossTerms):
+        if self.trust_pressure is None:
+            return loss, terms
+        unresolved = terms.min_pressure < self.trust_pressure
+        loss = jnp.where(unresolved, jnp.asarray(jnp.nan, loss.dtype), loss)
+        return loss, terms._replace(loss=loss, unresolved=unresolved)
+
+    def plant_eval(self, theta, p: Params, key, residuals: bool = False):
+        """(loss, LossTerms, g (k,), g_true (k,)) on one plant; with ``residuals`` the first
+        entry is the residual vector (NaN where the rollout is not trusted)."""
+        traj = self.rollout(theta, p, key)
+        if residuals:
+            r, terms = trajectory_residuals(traj, self.loss_config)
+            _, terms = self._trust(terms.loss, terms)
+            r = jnp.where(terms.unresolved, jnp.asarray(jnp.nan, r.dtype), r)
+            first = r
+        else:
+            loss, terms = trajectory_loss(traj, self.loss_config)
+            first, terms = self._trust(loss, terms)
+        g, g_true = constraint_values(traj, self.constraints, self.loss_config)
+        return first, terms, g, g_true
+
     def plant_loss(self, theta, p: Params, key):
         """(loss, LossTerms) on one plant."""
-        return trajectory_loss(self.rollout(theta, p, key), self.loss_config)
+        loss, terms, _, _ = self.plant_eval(theta, p, key)
+        return loss, terms
+
+    def _batch(self, theta, plants: Params, key, residuals: bool = False):
+        b = jax.tree.leaves(plants)[0].shape[0]
+        keys = jax.random.split(key, b)
+        first, terms, g, g_true = jax.vmap(
+            lambda th, p, k: self.plant_eval(th, p, k, residuals),
+            in_axes=(None, 0, 0))(theta, plants, keys)
+        losses = terms.loss
+        agg, out = aggregate_terms(losses, terms, self.risk, self.cvar_alpha)
+        g_max = jnp.max(g, axis=0)
+        gt_max = jnp.max(g_true, axis=0)
+        if self.constraints.p_min is not None:        # the worst sample is the lowest pressure
+            i = self.constraints.active.index("p_min")
+            gt_max = gt_max.at[i].set(jnp.min(g_true[:, i]))
+        if residuals:
+            if self.risk != "mean":
+                raise ValueError(f"risk = {self.risk!r} has no sum-of-squares form: "
+                                 "Gauss-Newton needs risk 'mean'")
+            r = first.reshape(-1) / jnp.sqrt(jnp.asarray(b, first.dtype))
+            r = jnp.where(jnp.isnan(agg), jnp.asarray(jnp.nan, r.dtype), r)
+            return r, out, g_max, gt_max
+        return agg, out, g_max, gt_max
 
     def loss_on(self, theta, plants: Params, key):
         """(loss, LossTerms) aggregated over a fixed batch of plants (leading axis B)."""
-        b = jax.tree.leaves(plants)[0].shape[0]
-        keys = jax.random.split(key, b)
-        losses, terms = jax.vmap(self.plant_loss, in_axes=(None, 0, 0))(theta, plants, keys)
-        return aggregate_terms(losses, terms, self.risk, self.cvar_alpha)
+        agg, out, _, _ = self._batch(theta, plants, key)
+        return agg, out
+
+    def evaluate(self, theta, key, residuals: bool = False):
+        """(loss or residuals, LossTerms, g, g_true): nominal plant, or a fresh plant batch
+        drawn from ``key``."""
+        k_plants, k_noise = jax.random.split(key)
+        if self.n_plant_samples == 0:
+            return self.plant_eval(theta, self.nominal, k_noise, residuals)
+        plants = sample_plants(k_plants, self.n_plant_samples, self.nominal, self.sampler)
+        return self._batch(theta, plants, k_noise, residuals)
 
     def objective(self, theta, key):
         """(loss, LossTerms): nominal plant, or a fresh plant batch drawn from ``key``."""
-        k_plants, k_noise = jax.random.split(key)
-        if self.n_plant_samples == 0:
-            return self.plant_loss(theta, self.nominal, k_noise)
-        plants = sample_plants(k_plants, self.n_plant_samples, self.nominal, self.sampler)
-        return self.loss_on(theta, plants, k_noise)
+        loss, terms, _, _ = self.evaluate(theta, key)
+        return loss, terms
 
     def value_and_grad(self, theta, key):
         """(loss, grad (n,), LossTerms) by ``grad_mode``."""
-        if self.grad_mode == "forward":
+        if self.effective_grad_mode == "forward":
             def f(th):
                 loss, terms = self.objective(th, key)
                 return loss, terms
@@ -157,6 +238,45 @@ class TuningProblem:
             return terms.loss, grad, terms
         (loss, terms), grad = jax.value_and_grad(self.objective, has_aux=True)(theta, key)
         return loss, grad, terms
+
+    # ------------------------------------------------------------------ augmented Lagrangian
+
+    def al_objective(self, theta, key, lam, mu):
+        """(L, (LossTerms, g, g_true)): the augmented Lagrangian of tuning/constraints.py with
+        multipliers lam (k,) and penalty mu (); L = the loss when there are no constraints."""
+        loss, terms, g, g_true = self.evaluate(theta, key)
+        pen = jnp.sum(jnp.maximum(0.0, lam + mu * g) ** 2 - lam**2) / (2.0 * mu)
+        return loss + pen, (terms, g, g_true)
+
+    def al_value_and_grad(self, theta, key, lam, mu):
+        """(L, grad (n,), (LossTerms, g, g_true)) of :meth:`al_objective` by ``grad_mode``."""
+        if self.effective_grad_mode == "forward":
+            def f(th):
+                val, aux = self.al_objective(th, key, lam, mu)
+                return val, (val, aux)
+            grad, (val, aux) = jax.jacfwd(f, has_aux=True)(theta)
+            return val, grad, aux
+        (val, aux), grad = jax.value_and_grad(self.al_objective, has_aux=True)(theta, key, lam,
+                                                                              mu)
+        return val, grad, aux
+
+    def al_residuals(self, theta, key, lam, mu):
+        """(residuals (M + k,), (LossTerms, g, g_true)): the loss's residuals and the penalty's
+        max(0, lam + mu g) / sqrt(2 mu), so that sum(r^2) - sum(lam^2) / (2 mu) = L."""
+        r, terms, g, g_true = self.evaluate(theta, key, residuals=True)
+        r_c = jnp.maximum(0.0, lam + mu * g) / jnp.sqrt(2.0 * mu)
+        return jnp.concatenate([r, r_c]), (terms, g, g_true)
+
+    def gauss_newton(self, theta, key, lam, mu):
+        """(L, J^T J (n, n), J^T r (n,), (LossTerms, g, g_true)): Gauss-Newton pieces of the
+        residual form, J = d residuals / d theta by forward mode (``jax.jacfwd``: one tangent per
+        free gain, batched). The residual vector itself (3N + ...) never leaves the program."""
+        def f(th):
+            r, aux = self.al_residuals(th, key, lam, mu)
+            return r, (r, aux)
+        jac, (r, aux) = jax.jacfwd(f, has_aux=True)(theta)
+        val = jnp.sum(r**2) - jnp.sum(lam**2) / (2.0 * mu)
+        return val, jac.T @ jac, jac.T @ r, aux
 
     # ------------------------------------------------------------------ compiled entries
 
@@ -182,6 +302,8 @@ class TuningProblem:
                 "sampler": [list(x) if isinstance(x, tuple) else x for x in self.sampler],
                 "n_plant_samples": self.n_plant_samples, "risk": self.risk,
                 "cvar_alpha": self.cvar_alpha, "grad_mode": self.grad_mode,
+                "constraints": dataclasses.asdict(self.constraints),
+                "trust_pressure": self.trust_pressure,
                 "dtype": str(self.reference.t.dtype)}
 
 
@@ -191,7 +313,9 @@ def make_problem(controller: str | Controller = "compound", horizon: float = 5.0
                  nominal: Params | None = None, config: RolloutConfig = RolloutConfig(),
                  loss: LossConfig = LossConfig(), sampler: PlantSampler = PlantSampler(),
                  n_plant_samples: int = 0, risk: str = "mean", cvar_alpha: float = 0.25,
-                 grad_mode: str = "forward", space: GainSpace | None = None) -> TuningProblem:
+                 grad_mode: str = "forward", space: GainSpace | None = None,
+                 constraints: Constraints = Constraints(),
+                 trust_pressure: float | None = UNRESOLVED_PRESSURE_PA) -> TuningProblem:
     """Build a :class:`TuningProblem`.
 
     Args:
@@ -204,7 +328,8 @@ def make_problem(controller: str | Controller = "compound", horizon: float = 5.0
         accuracies; the tuner draws a fresh noise key every step) or a SensorConfig.
       reference: a Reference (default ``paper_motion`` over ``horizon``).
       nominal: the nominal Params (default ``default_params()``).
-      config, loss, sampler, n_plant_samples, risk, cvar_alpha, grad_mode: see TuningProblem.
+      config, loss, sampler, n_plant_samples, risk, cvar_alpha, grad_mode, constraints,
+        trust_pressure: see TuningProblem.
       space: a ready GainSpace (then free, bounds, init, scales, bound_mode, gains are unused).
     """
     nominal = default_params() if nominal is None else nominal
@@ -225,4 +350,5 @@ def make_problem(controller: str | Controller = "compound", horizon: float = 5.0
     dtype = nominal.stroke.dtype
     sensors = SensorConfig(*(jnp.asarray(x, dtype) for x in sensors))
     return TuningProblem(controller, space, reference, nominal, sensors, config, loss, sampler,
-                         n_plant_samples, risk, cvar_alpha, grad_mode)
+                         n_plant_samples, risk, cvar_alpha, grad_mode, constraints,
+                         trust_pressure)

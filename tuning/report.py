@@ -20,7 +20,16 @@ import numpy as np
 from ups3s_jax.progress import ProgressBar as _Bar
 
 __all__ = ["ProgressBar", "evaluate", "format_table", "plot_loss_curves", "write_gains",
-           "robust_comparison", "format_robust_table"]
+           "robust_comparison", "format_robust_table", "write_json"]
+
+
+def write_json(path, data) -> pathlib.Path:
+    """Strict JSON (``ups3s_jax.control.strict_json``: non-finite numbers as null) written
+    atomically (``ups3s_jax.io.atomic_write_text``)."""
+    from ups3s_jax.control import strict_json
+    from ups3s_jax.io import atomic_write_text
+
+    return atomic_write_text(path, strict_json(data) + "\n")
 
 
 class ProgressBar(_Bar):
@@ -80,6 +89,10 @@ def format_table(rows: list[dict], duration: float, t_start: float = 1.0) -> str
             "|---|---|---:|---:|---:|---:|---:|---:|")
     lines = [head]
     for r in rows:
+        if r.get("failed"):
+            lines.append(f"| {r['label']} | tuning failed (no trusted finite rollout) "
+                         "| | | | | | |")
+            continue
         if r.get("diverged"):
             lines.append(f"| {r['label']} | {r['gains']} | diverged | | | | | |")
             continue
@@ -92,25 +105,46 @@ def format_table(rows: list[dict], duration: float, t_start: float = 1.0) -> str
 
 
 def plot_loss_curves(histories: dict, path) -> pathlib.Path:
-    """Loss per step (best start, and best so far) for each {label: history}; log y."""
+    """Loss and best loss so far for each {label: history}; log y. A ``tuning.tune`` history
+    (one entry per objective evaluation, with ``elapsed_s``) is drawn against wall seconds
+    (compile excluded); a Tuner history (steps x starts) against the step, best start. Failed
+    evaluations (NaN) are gaps; a history with no finite loss at all is named in the legend
+    ("all rollouts failed") instead of raising."""
     from ups3s_jax.plotting import save_figure, subplots
 
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig, ax = subplots(figsize=(7, 4))
+    xlabel = "optimiser step"
+    drawn = False
     for label, h in histories.items():
-        loss = np.asarray(h["loss"], float)
+        loss = np.asarray(h.get("loss", []), float)
+        best = np.asarray(h.get("best_loss", []), float)
         if loss.ndim == 2:
-            best_start = int(np.nanargmin(np.where(np.isfinite(h["best_loss"][-1]),
-                                                   h["best_loss"][-1], np.nan)))
-            loss = loss[:, best_start]
-            best = np.asarray(h["best_loss"], float)[:, best_start]
+            last = best[-1] if best.size else np.full(loss.shape[1], np.nan)
+            finite_last = np.where(np.isfinite(last), last, np.nan)
+            start = int(np.nanargmin(finite_last)) if np.any(np.isfinite(finite_last)) else 0
+            loss = loss[:, start]
+            best = best[:, start] if best.size else loss
+        if "elapsed_s" in h:
+            x = np.asarray(h["elapsed_s"], float)
+            xlabel = "wall seconds (compile excluded)"
         else:
-            best = np.minimum.accumulate(loss)
-        steps = np.arange(len(loss))
-        line, = ax.semilogy(steps, loss, "o-", ms=3, lw=1, label=f"{label}: loss at step")
-        ax.semilogy(steps, best, "--", color=line.get_color(), lw=1, label=f"{label}: best so far")
-    ax.set_xlabel("optimiser step")
+            x = np.arange(len(loss))
+        best = np.where(np.isfinite(best), best, np.nan) if best.size else best
+        if not np.any(np.isfinite(loss)):
+            ax.plot([], [], " ", label=f"{label}: all {len(loss)} rollouts failed (no loss)")
+            continue
+        line, = ax.semilogy(x, loss, "o", ms=2, label=f"{label}: loss")
+        if best.size and np.any(np.isfinite(best)):
+            ax.semilogy(x, best, "-", color=line.get_color(), lw=1.2,
+                        label=f"{label}: best so far")
+        drawn = True
+    if not drawn:
+        ax.set_yscale("linear")
+        ax.text(0.5, 0.5, "no finite tuning loss: every rollout failed", ha="center",
+                va="center", transform=ax.transAxes)
+    ax.set_xlabel(xlabel)
     ax.set_ylabel("tuning loss")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)

@@ -1,0 +1,975 @@
+"""One tuning entry point, :func:`tune`, and the methods it runs.
+
+    from tuning import make_problem, tune, LBFGS, GaussNewton, Adam, NelderMead, CMAES
+    problem = make_problem("compound", horizon=2.0, sensors="ideal")
+    result = tune(problem, GaussNewton(), max_time_s=60)
+    result.best_gains, result.best_loss, result.history["elapsed_s"], result.compile_s
+
+A method is a frozen, hashable configuration value (as optax's and diffrax's are): ``Adam()``,
+``LBFGS()``, ``GaussNewton()``, ``NelderMead()``, ``CMAES()``, ``AugmentedLagrangian(inner)``.
+Two equal configurations are the same method; there are no string switches. ``tune`` with
+``method=None`` runs :data:`DEFAULT_METHOD` (the measured best, docs/tuning.md).
+
+Every method talks to the problem through one :class:`Evaluator`, which
+
+- compiles each program it needs ahead of time (``jit(...).lower(...).compile()``), so the
+  compile time is measured apart (``TuneResult.compile_s``) and never counted in the budget;
+- records, for every objective evaluation, ``elapsed_s`` (wall seconds since the start, compile
+  excluded), ``loss`` (the tuning loss; NaN for a failure), ``best_loss`` (best so far, among the
+  feasible evaluations when there are constraints), the augmented-Lagrangian value the method
+  saw (``objective``), ``failed`` and the program (``kind``);
+- stops the method (:class:`BudgetExhausted`) when ``max_time_s`` or ``max_evals`` is spent;
+- counts a failed rollout (diverged, or not trusted: tuning/problem.py) as a failure: each
+  method is told "worse than anything" (a line search backtracks, a simplex or an evolution
+  strategy ranks it last, Adam skips the step), never given a loss value;
+- checkpoints and resumes *every* method the same way: each call's inputs (a digest) and outputs
+  (bytes) go into a log, written atomically to the checkpoint every ``checkpoint_every_s`` s and at
+  the end. ``tune(..., checkpoint=path, resume=True)`` reruns the method from its start and
+  answers each call from the log while the inputs match, then goes on computing. Every method is
+  deterministic given the problem, the seed and the answers it gets, so the resumed run is
+  bit-identical to an uninterrupted one (tested), scipy's and cma's included, whose internal
+  state could not be saved otherwise. A checkpoint of another problem, method or seed is refused
+  (ValueError naming what differs).
+
+Keys: evaluation ``i`` of a stochastic problem (fresh plant samples or sensor noise) uses
+``fold_in(PRNGKey(seed), key_index)``. Adam draws a fresh key every step (the Tuner's key
+stream), CMA-ES one per generation (all candidates of a generation see the same plants: common
+random numbers); L-BFGS, Gauss-Newton and Nelder-Mead keep key index 0, i.e. they minimise the
+sample-average loss over one fixed batch of plant samples (sample average approximation), which
+makes their objective deterministic.
+
+Convergence (:class:`Tolerance`): relative improvement of the best loss below ``rtol`` over
+``patience`` iterations, a step shorter than ``xtol`` (theta units) or a gradient norm below
+``gtol`` - whichever the method can measure - or the budget.
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import pathlib
+import time
+from typing import Any, Callable, ClassVar
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ups3s_jax.control import strict_json
+
+from .problem import TuningProblem
+
+__all__ = ["Tolerance", "Method", "Adam", "LBFGS", "GaussNewton", "NelderMead", "CMAES",
+           "AugmentedLagrangian", "METHODS", "DEFAULT_METHOD", "default_method",
+           "BudgetExhausted", "Evaluator", "TuneResult", "tune"]
+
+CHECKPOINT_FORMAT = "ups3s-tune-log-1"
+FAILED_VALUE = 1e12        # what a gradient-free method is told about a failed rollout
+
+
+@dataclasses.dataclass(frozen=True)
+class Tolerance:
+    """When a method has converged (module docstring). rtol: relative improvement of the best
+    loss over ``patience`` iterations; xtol: step norm in theta; gtol: gradient norm divided by
+    max(1, |loss|)."""
+
+    rtol: float = 1e-4
+    patience: int = 5
+    xtol: float = 1e-6
+    gtol: float = 1e-6
+
+    def __post_init__(self):
+        for name, need in (("rtol", ">= 0"), ("xtol", ">= 0"), ("gtol", ">= 0")):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"tol.{name} = {v!r} is not allowed: must be a finite number "
+                                 f"{need}")
+        if not (isinstance(self.patience, int) and self.patience >= 1):
+            raise ValueError(f"tol.patience = {self.patience!r} is not allowed: must be an "
+                             "integer >= 1")
+
+
+class BudgetExhausted(Exception):
+    """Raised by the Evaluator when the time or evaluation budget is spent."""
+
+
+class Converged(Exception):
+    """Raised by a method's callback to stop a library optimiser that converged by our test."""
+
+
+# ----------------------------------------------------------------------------------- evaluator
+
+
+def _digest(kind: str, arrays) -> str:
+    h = hashlib.sha1(kind.encode())
+    for a in arrays:
+        a = np.ascontiguousarray(np.asarray(a))
+        h.update(str(a.dtype).encode() + str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+class Evaluator:
+    """The one door between a method and the problem (module docstring).
+
+    Args:
+      problem: TuningProblem; seed: int (keys and the methods' own randomness);
+      max_time_s, max_evals: budget (None: none of that kind); progress: callable
+      ``progress(done, total, info)``; checkpoint: path or None; checkpoint_every_s: s;
+      replay: the log of a checkpoint to answer calls from (resume); programs: a dict of
+      compiled programs shared with other Evaluators of the *same* problem.
+    """
+
+    def __init__(self, problem: TuningProblem, seed: int = 0, max_time_s: float | None = None,
+                 max_evals: int | None = None, progress: Callable | None = None,
+                 checkpoint=None, checkpoint_every_s: float = 30.0, replay=None,
+                 fingerprint: dict | None = None, programs: dict | None = None):
+        self.problem = problem
+        self.seed = int(seed)
+        self.max_time_s = max_time_s
+        self.max_evals = max_evals
+        self.progress = progress
+        self.checkpoint = None if checkpoint is None else pathlib.Path(checkpoint)
+        self.checkpoint_every_s = checkpoint_every_s
+        self.fingerprint = fingerprint or {}
+        dtype = problem.reference.t.dtype
+        self.dtype = dtype
+        self.k = problem.constraints.size
+        self.lam = np.zeros(self.k, dtype)
+        self.mu = np.asarray(1.0, dtype)
+        self.base_key = jax.random.PRNGKey(self.seed)
+        self.history = {k: [] for k in ("elapsed_s", "loss", "best_loss", "objective", "failed",
+                                        "kind", "max_violation")}
+        self.compile_s: dict[str, float] = {}
+        self.n_evals = 0
+        self.n_failed = 0
+        self.best_loss = math.inf
+        self.best_theta = None
+        self.best_info: dict = {}
+        self.first_theta = None
+        self.sub_best = (math.inf, None)       # best objective of the current subproblem
+        # compiled programs by name; a dict shared between tune() calls on the same problem
+        # reuses them (the compile time is then counted by the first call only)
+        self._programs: dict[str, Any] = {} if programs is None else programs
+        self._log: list[tuple] = []
+        self._replay = list(replay or [])
+        self.n_replayed = 0
+        self._elapsed_base = 0.0
+        self._t_mark = time.perf_counter()
+        self._compile_since_mark = 0.0
+        self._last_ckpt = time.perf_counter()
+
+    # -------------------------------------------------------------- time and budget
+
+    def elapsed(self) -> float:
+        if self._replay:
+            return self._elapsed_base
+        return (self._elapsed_base + time.perf_counter() - self._t_mark
+                - self._compile_since_mark)
+
+    def fraction_spent(self, default_evals: int | None = None) -> float:
+        """Fraction of the budget spent (the larger of time and evaluations)."""
+        f = 0.0
+        if self.max_time_s:
+            f = max(f, self.elapsed() / self.max_time_s)
+        evals = self.max_evals or default_evals
+        if evals:
+            f = max(f, self.n_evals / evals)
+        return min(f, 1.0)
+
+    def _check_budget(self, n: int):
+        if self.max_time_s is not None and self.elapsed() >= self.max_time_s:
+            raise BudgetExhausted("time")
+        if self.max_evals is not None and self.n_evals + n > self.max_evals:
+            raise BudgetExhausted("evaluations")
+
+    def key(self, index: int):
+        return jax.random.fold_in(self.base_key, int(index))
+
+    # -------------------------------------------------------------- programs
+
+    def program(self, name: str, fn, *example):
+        """AOT-compile ``fn`` for the example arguments once; the compile time is recorded."""
+        if name not in self._programs:
+            t0 = time.perf_counter()
+            lowered = jax.jit(fn).lower(*example)
+            compiled = lowered.compile()
+            dt = time.perf_counter() - t0
+            self.compile_s[name] = self.compile_s.get(name, 0.0) + dt
+            self._compile_since_mark += dt
+            self._programs[name] = (compiled, lowered.out_tree, dt)
+        return self._programs[name][:2]
+
+    def _theta(self, theta):
+        return np.asarray(theta, self.dtype)
+
+    def _lm(self):
+        return np.asarray(self.lam, self.dtype), np.asarray(self.mu, self.dtype)
+
+    # -------------------------------------------------------------- the one call
+
+    def call(self, kind: str, fn, inputs: tuple, n_evals: int, rows: Callable):
+        """Run program ``kind`` (compiled from ``fn`` on ``inputs``) or answer it from the
+        replay log; record the evaluations ``rows(outputs)`` gives: a list of (theta, LossTerms,
+        objective, g, g_true) tuples. Returns the outputs pytree (numpy leaves)."""
+        leaves_in = jax.tree.leaves(inputs)
+        digest = _digest(kind, leaves_in)
+        compiled, out_tree = self.program(kind, fn, *inputs)
+        outputs = None
+        if self._replay:
+            entry = self._replay[0]
+            if entry[0] == kind and entry[1] == digest:
+                self._replay.pop(0)
+                outputs = jax.tree.unflatten(out_tree, [np.array(x) for x in entry[4]])
+                self._elapsed_base = entry[2]
+                self.n_replayed += 1
+                if not self._replay:
+                    self._t_mark = time.perf_counter()
+                    self._compile_since_mark = 0.0
+            else:   # the run left the log (should not happen): compute from here on
+                self._replay = []
+                self._t_mark = time.perf_counter()
+                self._compile_since_mark = 0.0
+        if outputs is None:
+            self._check_budget(n_evals)
+            outputs = jax.device_get(compiled(*inputs))
+            outputs = jax.tree.map(np.asarray, outputs)
+            elapsed = self.elapsed()
+            self._log.append((kind, digest, elapsed, n_evals, jax.tree.leaves(outputs)))
+        else:
+            elapsed = self._elapsed_base
+            self._log.append((kind, digest, elapsed, n_evals, jax.tree.leaves(outputs)))
+        for theta, terms, objective, g, g_true in rows(outputs):
+            self._record(kind, elapsed, theta, terms, objective, g, g_true)
+        if self.progress is not None:
+            self._report()
+        if (self.checkpoint is not None and not self._replay
+                and time.perf_counter() - self._last_ckpt >= self.checkpoint_every_s):
+            self.save()
+        return outputs
+
+    def _violation(self, g_true) -> float:
+        """Largest violation of the constraints by their true values, in their scaled units
+        (0: feasible)."""
+        c = self.problem.constraints
+        worst = 0.0
+        for i, name in enumerate(c.active):
+            v, lim = float(g_true[i]), float(getattr(c, name))
+            if not math.isfinite(v):
+                return math.inf
+            if name == "p_min":
+                worst = max(worst, (lim - v) / 1e5)
+            elif name == "force_max":
+                worst = max(worst, (v - lim) / lim)
+            else:
+                worst = max(worst, (v - lim) / max(lim, 0.01))
+        return worst
+
+    def _record(self, kind, elapsed, theta, terms, objective, g, g_true):
+        loss = float(terms.loss)
+        objective = float(objective)
+        failed = (bool(terms.diverged) or bool(terms.unresolved) or not math.isfinite(loss)
+                  or not math.isfinite(objective))
+        viol = self._violation(g_true) if self.k else 0.0
+        self.n_evals += 1
+        self.n_failed += int(failed)
+        if self.n_evals == 1:
+            self.first_theta = np.array(theta, float)
+        if not failed and viol <= 0.0 and loss < self.best_loss:
+            self.best_loss = loss
+            self.best_theta = np.array(theta, float)
+            self.best_info = {"terms": terms, "g": np.asarray(g), "g_true": np.asarray(g_true)}
+        if not failed and objective < self.sub_best[0]:
+            self.sub_best = (objective, np.array(theta, float))
+        h = self.history
+        h["elapsed_s"].append(elapsed)
+        h["loss"].append(loss if not failed else math.nan)
+        h["best_loss"].append(self.best_loss)
+        h["objective"].append(objective if not failed else math.nan)
+        h["failed"].append(failed)
+        h["kind"].append(kind)
+        h["max_violation"].append(viol)
+
+    def _report(self):
+        if self.max_time_s:
+            done, total = self.elapsed(), self.max_time_s
+        elif self.max_evals:
+            done, total = self.n_evals, self.max_evals
+        else:
+            done, total = self.n_evals, max(self.n_evals, 1)
+        self.progress(min(done, total) if total else done, total,
+                      {"loss": self.history["loss"][-1], "best_loss": self.best_loss,
+                       "skipped": self.n_failed, "elapsed": self.elapsed(),
+                       "evals": self.n_evals})
+
+    # -------------------------------------------------------------- objective programs
+
+    def _rows_single(self, theta):
+        def rows(out):
+            val, (terms, g, g_true) = out[0], out[-1]
+            return [(theta, terms, val, g, g_true)]
+        return rows
+
+    def f(self, theta, key_index: int = 0) -> float:
+        """The objective (augmented Lagrangian; the loss without constraints) at theta."""
+        th = self._theta(theta)
+        lam, mu = self._lm()
+        out = self.call("f", self.problem.al_objective, (th, self.key(key_index), lam, mu), 1,
+                        self._rows_single(th))
+        return float(out[0])
+
+    def fg(self, theta, key_index: int = 0):
+        """(objective, gradient (n,)) at theta."""
+        th = self._theta(theta)
+        lam, mu = self._lm()
+        out = self.call("fg", self.problem.al_value_and_grad,
+                        (th, self.key(key_index), lam, mu), 1, self._rows_single(th))
+        return float(out[0]), np.asarray(out[1], float)
+
+    def gn(self, theta, key_index: int = 0):
+        """(objective, J^T J (n, n), J^T r (n,)) at theta (residual form)."""
+        th = self._theta(theta)
+        lam, mu = self._lm()
+        out = self.call("gn", self.problem.gauss_newton, (th, self.key(key_index), lam, mu), 1,
+                        self._rows_single(th))
+        return float(out[0]), np.asarray(out[1], float), np.asarray(out[2], float)
+
+    def f_batch(self, thetas, key_index: int = 0) -> np.ndarray:
+        """Objective of P thetas (P, n) at once (vmapped; P evaluations)."""
+        th = np.asarray(thetas, self.dtype)
+        lam, mu = self._lm()
+        fn = jax.vmap(self.problem.al_objective, in_axes=(0, None, None, None))
+
+        def rows(out):
+            val, (terms, g, g_true) = out
+            return [(th[i], jax.tree.map(lambda a: a[i], terms), val[i], g[i], g_true[i])
+                    for i in range(th.shape[0])]
+
+        out = self.call(f"f_batch{th.shape[0]}", fn, (th, self.key(key_index), lam, mu),
+                        th.shape[0], rows)
+        return np.asarray(out[0], float)
+
+    def evaluate_terms(self, theta, key_index: int = 0):
+        """(LossTerms, g, g_true) at theta through the "f" program, not counted and not
+        recorded (the augmented Lagrangian's multiplier update)."""
+        th = self._theta(theta)
+        lam, mu = self._lm()
+        inputs = (th, self.key(key_index), lam, mu)
+        compiled, _ = self.program("f", self.problem.al_objective, *inputs)
+        _, aux = jax.tree.map(np.asarray, jax.device_get(compiled(*inputs)))
+        return aux
+
+    # -------------------------------------------------------------- checkpoints
+
+    def save(self):
+        """Write the log to the checkpoint (atomic: temporary file, then rename)."""
+        if self.checkpoint is None:
+            return None
+        path = self.checkpoint
+        path.parent.mkdir(parents=True, exist_ok=True)
+        entries, blobs = [], []
+        for kind, digest, elapsed, n, leaves in self._log:
+            shapes = [[list(np.shape(x)), str(np.asarray(x).dtype)] for x in leaves]
+            entries.append([kind, digest, elapsed, n, shapes])
+            blobs.append(b"".join(np.ascontiguousarray(np.asarray(x)).tobytes()
+                                  for x in leaves))
+        sizes = [len(b) for b in blobs]
+        meta = {"format": CHECKPOINT_FORMAT, "fingerprint": self.fingerprint,
+                "entries": entries, "sizes": sizes}
+        data = np.frombuffer(b"".join(blobs), np.uint8) if blobs else np.zeros(0, np.uint8)
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(tmp, meta=np.asarray(strict_json(meta)), data=data)
+        os.replace(tmp, path)
+        self._last_ckpt = time.perf_counter()
+        return path
+
+
+def load_log(path, fingerprint: dict) -> list:
+    """The log of a checkpoint (for :class:`Evaluator`'s replay); ValueError naming the file and
+    what differs when it belongs to another run or cannot be read."""
+    path = pathlib.Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            data = z["data"].tobytes()
+    except (OSError, ValueError, KeyError, EOFError) as err:
+        raise ValueError(f"checkpoint {path}: cannot be read as a tuning checkpoint ({err}); "
+                         "delete it to start fresh") from None
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"checkpoint {path}: unknown format {meta.get('format')!r}")
+    mine = json.loads(strict_json(fingerprint))
+    theirs = meta.get("fingerprint", {})
+    diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+    if diff:
+        detail = []
+        for k in diff:
+            if isinstance(mine.get(k), dict) and isinstance(theirs.get(k), dict):
+                sub = sorted(j for j in set(mine[k]) | set(theirs[k])
+                             if mine[k].get(j) != theirs[k].get(j))
+                detail.append(f"{k} ({', '.join(sub)})")
+            else:
+                detail.append(f"{k} (checkpoint {theirs.get(k)!r}, this run {mine.get(k)!r})")
+        raise ValueError(f"checkpoint {path} belongs to another tuning run: it differs in "
+                         f"{'; '.join(detail)}")
+    log, pos = [], 0
+    for (kind, digest, elapsed, n, shapes), size in zip(meta["entries"], meta["sizes"]):
+        blob = data[pos:pos + size]
+        pos += size
+        leaves, off = [], 0
+        for shape, dtype in shapes:
+            dt = np.dtype(dtype)
+            count = int(np.prod(shape)) if shape else 1
+            nbytes = count * dt.itemsize
+            leaves.append(np.frombuffer(blob[off:off + nbytes], dt).reshape(shape))
+            off += nbytes
+        log.append((kind, digest, elapsed, n, leaves))
+    return log
+
+
+# ----------------------------------------------------------------------------------- methods
+
+
+class Method(abc.ABC):
+    """A tuning method: a frozen dataclass (hash and equality by its configuration) with
+    ``run(ev, theta0, tol) -> (theta or None, stop_reason)``; None: the evaluator's best."""
+
+    name: ClassVar[str] = ""
+    gradient: ClassVar[bool] = False
+    stochastic: ClassVar[bool] = False       # uses the seed beyond the problem's keys
+
+    @abc.abstractmethod
+    def run(self, ev: Evaluator, theta0: np.ndarray, tol: Tolerance):
+        ...
+
+
+class _Stall:
+    """Relative improvement of a best value over a window of iterations."""
+
+    def __init__(self, tol: Tolerance):
+        self.tol = tol
+        self.values: list[float] = []
+
+    def __call__(self, best: float) -> bool:
+        self.values.append(best)
+        p = self.tol.patience
+        if len(self.values) <= p or not math.isfinite(best):
+            return False
+        old = self.values[-1 - p]
+        if not math.isfinite(old):
+            return False
+        return (old - best) <= self.tol.rtol * max(abs(old), 1e-12)
+
+
+@dataclasses.dataclass(frozen=True)
+class Adam(Method):
+    """The Tuner's Adam (tuning/optimize.py): global-norm clipping, Adam with warm-up and a cosine
+    decay over the *budget* (fraction of max_time_s or max_evals spent; ``steps`` when neither is
+    given), multi-start (``n_starts`` vmapped, ``start_sigma`` spread, start 0 the hand-set
+    gains), skip / backtrack of failed steps. Stochastic problems: a fresh key every step and the
+    final theta (Tuner's ``select="final"``)."""
+
+    learning_rate: float = 0.1
+    warmup_steps: int = 3
+    final_fraction: float = 0.1
+    clip_norm: float = 1.0
+    b1: float = 0.9
+    b2: float = 0.999
+    n_starts: int = 1
+    start_sigma: float = 0.3
+    steps: int = 100
+    name: ClassVar[str] = "adam"
+    gradient: ClassVar[bool] = True
+
+    def run(self, ev: Evaluator, theta0, tol: Tolerance):
+        import optax
+
+        from .optimize import Tuner
+
+        opt = optax.chain(optax.clip_by_global_norm(self.clip_norm),
+                          optax.inject_hyperparams(optax.adam)(learning_rate=self.learning_rate,
+                                                               b1=self.b1, b2=self.b2))
+        problem = ev.problem
+        tuner = Tuner(problem, max(self.steps, 1), opt, n_starts=self.n_starts,
+                      start_sigma=self.start_sigma, seed=ev.seed)
+        state = tuner.init_state()
+        stochastic = _is_stochastic(problem)
+        stall = _Stall(tol)
+        losses = []
+        m = tuner.n_starts
+
+        def rows(out):
+            _, info = out
+            return [(info.theta[i], jax.tree.map(lambda a: a[i], info.terms), info.loss[i],
+                     info.g[i], info.g_true[i]) for i in range(m)]
+
+        step = 0
+        reason = "budget"
+        budgeted = ev.max_time_s is not None or ev.max_evals is not None
+        try:
+            while True:
+                if not budgeted and step >= self.steps:
+                    reason = f"steps ({self.steps})"
+                    break
+                frac = ev.fraction_spent(None if budgeted else self.steps * m)
+                lr = _warmup_cosine(step, frac, self.learning_rate, self.warmup_steps,
+                                    self.final_fraction)
+                state = state._replace(opt_state=_set_lr(state.opt_state, lr, m, ev.dtype))
+                lam, mu = ev._lm()
+                state, info = ev.call(f"adam-{m}-{hash(self) % 10**8}", tuner._step,
+                                      (state, lam, mu), m, rows)
+                state = jax.tree.map(jnp.asarray, state)
+                losses.append(np.asarray(info.loss))
+                step += 1
+                if np.all(np.asarray(info.grad_norm) <= tol.gtol
+                          * np.maximum(1.0, np.abs(np.nan_to_num(info.loss, nan=1.0)))):
+                    reason = "converged (gradient norm)"
+                    break
+                if not stochastic and stall(float(np.min(np.asarray(state.best_loss)))):
+                    reason = f"converged (relative improvement < {tol.rtol:g} over " \
+                             f"{tol.patience} steps)"
+                    break
+        except BudgetExhausted as e:
+            reason = f"budget ({e})"
+        if stochastic and losses:
+            res = tuner._result(state, {"loss": losses}, 0.0)
+            return np.asarray(res.best_theta, float), reason
+        return None, reason
+
+
+def _warmup_cosine(step, frac, peak, warmup, final_fraction):
+    if step < warmup:
+        return peak * (0.1 + 0.9 * step / max(warmup, 1))
+    return peak * (final_fraction + (1 - final_fraction) * 0.5 * (1 + math.cos(math.pi * frac)))
+
+
+def _set_lr(opt_state, lr, m, dtype):
+    def fix(s):
+        if hasattr(s, "hyperparams") and "learning_rate" in s.hyperparams:
+            hp = dict(s.hyperparams)
+            old = hp["learning_rate"]
+            hp["learning_rate"] = jnp.full(jnp.shape(old), lr, jnp.asarray(old).dtype)
+            return s._replace(hyperparams=hp)
+        return s
+    return jax.tree.map(fix, opt_state, is_leaf=lambda s: hasattr(s, "hyperparams"))
+
+
+def _is_stochastic(problem) -> bool:
+    """Fresh plant samples per evaluation (sensor noise alone is treated as deterministic: its
+    effect on the loss is small, and the nominal Tuner keeps the best point for it too)."""
+    return problem.n_plant_samples > 0
+
+
+@dataclasses.dataclass(frozen=True)
+class LBFGS(Method):
+    """scipy's L-BFGS-B fed the exact value and gradient (``memory`` correction pairs, its
+    More-Thuente line search), key index 0. A failed rollout is returned as a huge value with a
+    zero gradient, so the line search backtracks. When scipy stops abnormally (a line search
+    that failed near a failure region) with budget left, it restarts from the best point, at most
+    ``max_restarts`` times."""
+
+    memory: int = 10
+    max_restarts: int = 10
+    name: ClassVar[str] = "lbfgs"
+    gradient: ClassVar[bool] = True
+
+    def run(self, ev: Evaluator, theta0, tol: Tolerance):
+        from scipy.optimize import minimize
+
+        def fun(x):
+            val, g = ev.fg(x)
+            if not (math.isfinite(val) and np.all(np.isfinite(g))):
+                return FAILED_VALUE, np.zeros_like(x)
+            return val, g
+
+        x = np.asarray(theta0, float)
+        reason = "budget"
+        try:
+            for restart in range(self.max_restarts + 1):
+                res = minimize(fun, x, jac=True, method="L-BFGS-B",
+                               options={"maxcor": self.memory, "ftol": tol.rtol * 1e-2,
+                                        "gtol": tol.gtol, "maxiter": 100000,
+                                        "maxfun": 100000})
+                if res.success:
+                    reason = f"converged (scipy: {res.message})"
+                    break
+                best = ev.sub_best[1]
+                x = np.asarray(best if best is not None else res.x, float)
+                reason = f"stopped (scipy: {res.message}; {restart} restarts)"
+        except BudgetExhausted as e:
+            reason = f"budget ({e})"
+        return None, reason
+
+
+@dataclasses.dataclass(frozen=True)
+class GaussNewton(Method):
+    """Levenberg-Marquardt on the loss's residual vector (tuning/loss.py
+    ``trajectory_residuals``; the loss is their sum of squares). Per accepted step one Jacobian
+    by forward mode (``jax.jacfwd``: one tangent per free parameter, batched; only J^T J and
+    J^T r leave the program), then trial steps (forward evaluations) solving
+    (J^T J + lambda diag(J^T J)) d = -J^T r. A trial that lowers the loss is accepted and lambda
+    shrinks by the gain ratio (Nielsen's rule, at most x ``down``); a worse or failed one is
+    rejected and lambda grows x ``up``. Key index 0."""
+
+    damping: float = 1e-3
+    up: float = 4.0
+    down: float = 1 / 3
+    max_damping: float = 1e10
+    name: ClassVar[str] = "gauss-newton"
+    gradient: ClassVar[bool] = True
+
+    def run(self, ev: Evaluator, theta0, tol: Tolerance):
+        x = np.asarray(theta0, float)
+        lam = self.damping
+        stall = _Stall(tol)
+        reason = "budget"
+        try:
+            val, a, b = ev.gn(x)
+            if not (math.isfinite(val) and np.all(np.isfinite(a))):
+                return None, "failed (the start's rollout failed)"
+            while True:
+                d_diag = np.maximum(np.diag(a), 1e-12 * max(np.max(np.diag(a)), 1e-300))
+                try:
+                    step = np.linalg.solve(a + lam * np.diag(d_diag), -b)
+                except np.linalg.LinAlgError:
+                    lam *= self.up
+                    continue
+                pred = -(2 * step @ b + step @ a @ step)
+                trial = ev.f(x + step)
+                if math.isfinite(trial) and trial < val:
+                    rho = (val - trial) / max(pred, 1e-300)
+                    x = x + step
+                    lam *= max(self.down, 1 - (2 * rho - 1) ** 3)
+                    if np.linalg.norm(step) <= tol.xtol:
+                        reason = f"converged (step < {tol.xtol:g})"
+                        break
+                    if stall(trial):
+                        reason = (f"converged (relative improvement < {tol.rtol:g} over "
+                                  f"{tol.patience} steps)")
+                        break
+                    val, a, b = ev.gn(x)
+                    if np.linalg.norm(2 * b) <= tol.gtol * max(1.0, abs(val)):
+                        reason = "converged (gradient norm)"
+                        break
+                else:
+                    lam *= self.up
+                    if lam > self.max_damping:
+                        reason = "converged (damping limit: no descent left)"
+                        break
+        except BudgetExhausted as e:
+            reason = f"budget ({e})"
+        return None, reason
+
+
+@dataclasses.dataclass(frozen=True)
+class NelderMead(Method):
+    """scipy's Nelder-Mead from theta0 with an initial simplex of ``initial_step`` (theta units:
+    0.3 = a factor 1.35 on a log-space gain) along each coordinate; ``adaptive`` (Gao-Han
+    dimension-dependent coefficients, better above ~10 parameters) None = n >= 10. A failed
+    rollout is a huge value (ranked last). Key index 0."""
+
+    initial_step: float = 0.3
+    adaptive: bool | None = None
+    name: ClassVar[str] = "nelder-mead"
+
+    def run(self, ev: Evaluator, theta0, tol: Tolerance):
+        from scipy.optimize import minimize
+
+        x0 = np.asarray(theta0, float)
+        adaptive = x0.size >= 10 if self.adaptive is None else self.adaptive
+
+        def fun(x):
+            v = ev.f(x)
+            return v if math.isfinite(v) else FAILED_VALUE
+
+        simplex = np.vstack([x0] + [x0 + self.initial_step * e for e in np.eye(x0.size)])
+        try:
+            res = minimize(fun, x0, method="Nelder-Mead",
+                           options={"initial_simplex": simplex, "xatol": tol.xtol,
+                                    "fatol": tol.rtol * 1e-2, "adaptive": adaptive,
+                                    "maxfev": 10**9, "maxiter": 10**9})
+            reason = f"converged (scipy: {res.message})"
+        except BudgetExhausted as e:
+            reason = f"budget ({e})"
+        return None, reason
+
+
+@dataclasses.dataclass(frozen=True)
+class CMAES(Method):
+    """CMA-ES (the ``cma`` package) from theta0 with step ``sigma0`` (theta units), population
+    ``popsize`` (None: cma's default 4 + 3 ln n), seeded by the run's seed. Each generation is
+    one vmapped batch of rollouts (``popsize`` evaluations); stochastic problems draw a fresh
+    key per generation (common random numbers within it). A failed rollout is a huge value.
+    Result: the best evaluated point (nominal) or the distribution's mean (stochastic)."""
+
+    sigma0: float = 0.3
+    popsize: int | None = None
+    name: ClassVar[str] = "cma-es"
+    stochastic: ClassVar[bool] = True
+
+    def run(self, ev: Evaluator, theta0, tol: Tolerance):
+        import cma
+
+        x0 = np.asarray(theta0, float)
+        opts = {"seed": ev.seed + 1, "verbose": -9, "tolfun": 1e-12, "tolx": tol.xtol,
+                "tolflatfitness": 10**6, "tolfunhist": 0.0}
+        if self.popsize:
+            opts["popsize"] = self.popsize
+        es = cma.CMAEvolutionStrategy(x0, self.sigma0, opts)
+        ev.f(x0)                          # the start's loss (cma never evaluates its mean)
+        stochastic = _is_stochastic(ev.problem)
+        stall = _Stall(dataclasses.replace(tol, patience=tol.patience * 4))
+        gen = 0
+        reason = "budget"
+        try:
+            while not es.stop():
+                xs = es.ask()
+                vals = ev.f_batch(np.asarray(xs), key_index=gen if stochastic else 0)
+                vals = np.where(np.isfinite(vals), vals, FAILED_VALUE)
+                es.tell(xs, vals.tolist())
+                gen += 1
+                if not stochastic and stall(ev.sub_best[0]):
+                    reason = (f"converged (relative improvement < {tol.rtol:g} over "
+                              f"{tol.patience * 4} generations)")
+                    break
+            else:
+                reason = f"converged (cma: {dict(es.stop())})"
+        except BudgetExhausted as e:
+            reason = f"budget ({e})"
+        if stochastic:
+            return np.asarray(es.result.xfavorite, float), reason
+        return None, reason
+
+
+@dataclasses.dataclass(frozen=True)
+class AugmentedLagrangian(Method):
+    """Hard constraints (tuning/constraints.py) by the augmented Lagrangian: ``inner`` minimises
+    L(theta; lambda, mu) for at most ``inner_evals`` evaluations (or to its own convergence),
+    then lambda <- max(0, lambda + mu g), and mu grows x ``mu_growth`` when the worst violation
+    did not fall below ``decrease`` x the previous one; ``outer_iterations`` at most. Each inner
+    solve starts from the previous one's best point. Used automatically when the problem has
+    constraints."""
+
+    inner: Method = dataclasses.field(default_factory=lambda: LBFGS())
+    mu0: float = 10.0
+    mu_growth: float = 10.0
+    decrease: float = 0.25
+    outer_iterations: int = 8
+    inner_evals: int = 60
+    feasibility_tol: float = 1e-3
+    name: ClassVar[str] = "augmented-lagrangian"
+
+    @property
+    def gradient(self):        # type: ignore[override]
+        return self.inner.gradient
+
+    def run(self, ev: Evaluator, theta0, tol: Tolerance):
+        x = np.asarray(theta0, float)
+        ev.mu = np.asarray(self.mu0, ev.dtype)
+        ev.lam = np.zeros(ev.k, ev.dtype)
+        prev_viol = math.inf
+        prev_loss = math.inf
+        reason = "outer iterations"
+        outer_max_time, outer_max_evals = ev.max_time_s, ev.max_evals
+        try:
+            for it in range(self.outer_iterations):
+                ev.sub_best = (math.inf, None)
+                cap = ev.n_evals + self.inner_evals
+                ev.max_evals = cap if outer_max_evals is None else min(cap, outer_max_evals)
+                try:
+                    theta, _ = self.inner.run(ev, x, tol)
+                finally:
+                    ev.max_evals = outer_max_evals
+                x = np.asarray(theta if theta is not None else
+                               (ev.sub_best[1] if ev.sub_best[1] is not None else x), float)
+                terms, g, g_true = ev.evaluate_terms(x)
+                g = np.asarray(g, float)
+                if not np.all(np.isfinite(g)):
+                    reason = "failed (constraint values not finite at the inner solution)"
+                    break
+                viol = float(np.max(np.maximum(g, 0.0))) if g.size else 0.0
+                loss = float(terms.loss)
+                ev.lam = np.maximum(0.0, ev.lam + ev.mu * g).astype(ev.dtype)
+                if viol <= self.feasibility_tol and abs(prev_loss - loss) <= tol.rtol * max(
+                        abs(loss), 1e-12) * 100:
+                    reason = f"converged (feasible, loss settled after {it + 1} outer iterations)"
+                    break
+                if viol > self.decrease * prev_viol:
+                    ev.mu = np.asarray(ev.mu * self.mu_growth, ev.dtype)
+                prev_viol, prev_loss = viol, loss
+                if outer_max_time is not None and ev.elapsed() >= outer_max_time:
+                    raise BudgetExhausted("time")
+                if outer_max_evals is not None and ev.n_evals >= outer_max_evals:
+                    raise BudgetExhausted("evaluations")
+        except BudgetExhausted as e:
+            reason = f"budget ({e})"
+        return None, reason
+
+
+METHODS = {m.name: m for m in (Adam, LBFGS, GaussNewton, NelderMead, CMAES)}
+
+# The measured best default (docs/tuning.md, "Which method"): Gauss-Newton on deterministic
+# problems, Adam with fresh samples on stochastic ones (robust tuning, sensor noise).
+DEFAULT_METHOD = GaussNewton()
+DEFAULT_STOCHASTIC_METHOD = Adam()
+
+
+def default_method(problem: TuningProblem) -> Method:
+    """:data:`DEFAULT_METHOD`, or :data:`DEFAULT_STOCHASTIC_METHOD` for a problem with fresh
+    plant samples (``n_plant_samples`` > 0)."""
+    return DEFAULT_STOCHASTIC_METHOD if problem.n_plant_samples > 0 else DEFAULT_METHOD
+
+
+# ----------------------------------------------------------------------------------- result
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TuneResult:
+    """Outcome of :func:`tune`.
+
+    method: the Method run; status: "ok" or "failed" (no evaluation was a trusted, finite,
+    feasible rollout: best_theta is then the start and must not be used as tuned gains);
+    message: a sentence saying so; stop_reason; best_loss (inf when failed); best_theta (n,);
+    best_gains: gains pytree of best_theta; start_loss: loss at the start (hand-set gains);
+    history: {elapsed_s, loss, best_loss, objective, failed, kind, max_violation} arrays, one
+    entry per objective evaluation; compile_s: {program: s} (total: ``compile_total_s``);
+    wall_s: the whole call (compile included); n_evals, n_failed; n_replayed (answered from a
+    checkpoint); feasibility: constraint report at best_theta (tuning/constraints.py) or None;
+    terms: the LossTerms figures at best_theta as floats (zc_mean, zc_peak, ...).
+    """
+
+    method: Method
+    status: str
+    message: str
+    stop_reason: str
+    best_loss: float
+    best_theta: np.ndarray
+    best_gains: Any
+    start_loss: float
+    history: dict
+    compile_s: dict
+    wall_s: float
+    n_evals: int
+    n_failed: int
+    n_replayed: int
+    feasibility: dict | None
+    terms: dict
+
+    @property
+    def compile_total_s(self) -> float:
+        return float(sum(self.compile_s.values()))
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    def summary(self) -> dict:
+        """A JSON-able summary (write it with ``ups3s_jax.control.strict_json``: non-finite
+        numbers become null)."""
+        e = self.history.get("elapsed_s")
+        return {"method": repr(self.method), "status": self.status, "message": self.message,
+                "stop_reason": self.stop_reason, "best_loss": self.best_loss,
+                "start_loss": self.start_loss, "n_evals": self.n_evals,
+                "n_failed": self.n_failed, "n_replayed": self.n_replayed,
+                "compile_s": self.compile_s, "wall_s": self.wall_s,
+                "feasibility": self.feasibility, "terms": self.terms,
+                "tuning_s": float(e[-1]) if e is not None and len(e) else 0.0}
+
+
+# ----------------------------------------------------------------------------------- tune
+
+
+def tune(problem: TuningProblem, method: Method | None = None, max_time_s: float | None = None,
+         max_evals: int | None = None, tol: Tolerance = Tolerance(),
+         progress: Callable | None = None, seed: int = 0, checkpoint=None,
+         resume: bool = False, checkpoint_every_s: float = 30.0, theta0=None,
+         log: Callable | None = None, programs: dict | None = None) -> TuneResult:
+    """Tune ``problem`` with ``method`` (None: :func:`default_method`) until it converges
+    (``tol``) or the budget is spent (``max_time_s`` wall seconds, compile excluded;
+    ``max_evals`` objective evaluations; neither: 200 evaluations). With constraints on the
+    problem the method runs inside :class:`AugmentedLagrangian` (unless it is one).
+
+    checkpoint: path of the log (module docstring); resume: continue from it if it exists
+    (a message through ``log`` says whether it did). theta0: the start (default the problem's,
+    the hand-set gains). progress(done, total, info). programs: a dict to share compiled
+    programs between calls on the same problem (benchmarks). Returns :class:`TuneResult`.
+    """
+    t_wall = time.perf_counter()
+    method = default_method(problem) if method is None else method
+    if not isinstance(method, Method):
+        raise ValueError(f"method = {method!r} is not allowed: must be a tuning method value "
+                         f"such as {', '.join(f'{c.__name__}()' for c in METHODS.values())}")
+    if problem.constraints.size and not isinstance(method, AugmentedLagrangian):
+        method = AugmentedLagrangian(inner=method)
+    for name, v, kind in (("max_time_s", max_time_s, float), ("max_evals", max_evals, int)):
+        if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool)
+                                  and math.isfinite(v) and v > 0
+                                  and (kind is float or isinstance(v, int))):
+            raise ValueError(f"{name} = {v!r} is not allowed: must be "
+                             f"{'a number of seconds' if kind is float else 'an integer'} > 0 "
+                             "(or None)")
+    if max_time_s is None and max_evals is None:
+        max_evals = 200
+    fingerprint = {"problem": problem.fingerprint(), "method": repr(method), "seed": int(seed)}
+    replay = None
+    if resume and checkpoint is not None:
+        if pathlib.Path(checkpoint).exists():
+            replay = load_log(checkpoint, fingerprint)
+            if log:
+                log(f"resuming from {checkpoint} ({len(replay)} logged calls)")
+        elif log:
+            log(f"no checkpoint at {checkpoint}: starting fresh")
+    ev = Evaluator(problem, seed, max_time_s, max_evals, progress, checkpoint,
+                   checkpoint_every_s, replay, fingerprint, programs)
+    x0 = np.asarray(problem.space.theta0 if theta0 is None else theta0, float)
+    try:
+        theta, reason = method.run(ev, x0, tol)
+    except BudgetExhausted as e:
+        theta, reason = None, f"budget ({e})"
+    start_loss = math.nan
+    if ev.first_theta is not None and np.array_equal(ev.first_theta, x0.astype(ev.dtype)):
+        start_loss = ev.history["loss"][0]
+    stochastic = _is_stochastic(problem)
+    selected = theta is not None
+    if theta is None:
+        theta = ev.best_theta
+    status, message = "ok", ""
+    if theta is None or not np.all(np.isfinite(theta)):
+        status = "failed"
+        feasible_note = " feasible," if problem.constraints.size else ""
+        message = (f"tuning failed: none of the {ev.n_evals} evaluations was a trusted,"
+                   f"{feasible_note} finite rollout ({ev.n_failed} diverged or unresolved); "
+                   "the gains were not tuned")
+        theta = x0
+    terms_out, feas = {}, None
+    if status == "ok" and not selected:
+        best = ev.best_loss
+        info = ev.best_info
+        terms_out = {k: float(getattr(info["terms"], k)) for k in TERM_NAMES}
+        if problem.constraints.size:
+            from .constraints import constraint_report
+            feas = constraint_report(problem.constraints, info["g"], info["g_true"])
+    elif status == "ok":
+        # a stochastic method's final point (not itself evaluated): the mean loss of the last
+        # evaluations estimates it; the held-out evaluation is the real score
+        recent = np.asarray(ev.history["loss"][-5:], float)
+        best = float(np.nanmean(recent)) if np.any(np.isfinite(recent)) else math.nan
+    else:
+        best = math.inf
+    if problem.constraints.size and feas is None and status == "ok":
+        message = "constraints not checked at the selected (final) point"
+    elif feas is not None and not feas["feasible"]:
+        message = "constraints not satisfied at the result (see feasibility)"
+    if ev.checkpoint is not None:
+        ev.save()
+    hist = {k: np.asarray(v) for k, v in ev.history.items()}
+    return TuneResult(method, status, message, reason, float(best), np.asarray(theta, float),
+                      problem.space.to_gains(jnp.asarray(theta)), float(start_loss), hist,
+                      dict(ev.compile_s), time.perf_counter() - t_wall, ev.n_evals,
+                      ev.n_failed, ev.n_replayed, feas, terms_out)
+
+
+TERM_NAMES = ("zc_mean", "zc_peak", "yaw_peak", "yaw_rate_rms", "force_peak", "min_pressure")
