@@ -57,7 +57,7 @@ from .robust import PlantSampler, check_sampler
 
 __all__ = ["TuneConfig", "RobustConfig", "load_config", "config_from_dict", "CONTROLLER_NAMES"]
 
-CONTROLLER_NAMES = ("pid", "joint", "compound")
+CONTROLLER_NAMES = ("pid", "joint", "compound", "compound_ff")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -11,12 +11,14 @@ kd; impedance: K1 or F_m, K2, k, h_v, F_Lmax, v_min, v_max, K, C). A vector-valu
 
 Transform of each free entry (theta is unconstrained unless bounds are given):
 
-- positive gains (every field except the signed ones, ``SIGNED_GAINS`` = h_v): log space,
-  g = exp(theta). A hand-set value of 0 (kd of the PID, F_Lmax, the yaw entries of K and C) has
+- positive gains (every field whose description, the gains type's ``fields_info``, has a lower
+  bound; the others, e.g. h_v and network weights, are signed): log space, g = exp(theta). A hand-set value of 0 (kd of the PID, F_Lmax, the yaw entries of K and C) has
   no logarithm: give a positive start value in ``init`` or leave it fixed.
-- signed gains (h_v): linear, g = scale * theta, with ``scale`` = |hand-set| (h_v0 = 2.5e-3 m for
-  the compound controller) unless given, so that a step of 0.05 in theta is a 5 % change for every
-  entry alike (Adam's steps are about the learning rate per coordinate, whatever the units).
+- signed gains (h_v, network weights): linear, g = scale * theta, with ``scale`` = the RMS of the
+  field's hand-set entries (|h_v0| = 2.5e-3 m for the compound controller) unless given, so that
+  a step of 0.05 in theta is a 5 % change for every entry alike (Adam's steps are about the
+  learning rate per coordinate, whatever the units); a field whose hand-set entries are all 0
+  takes 1 if dimensionless (unit "1"), else 1e-3.
 - box bounds (lo, hi), in gain units, optional per name:
   ``bound_mode="sigmoid"`` (default): g = exp(log lo + (log hi - log lo) sigmoid(theta)) for
   positive gains, g = lo + (hi - lo) sigmoid(theta) for signed ones; smooth, never leaves the box;
@@ -43,12 +45,23 @@ SIGNED_GAINS = ("h_v",)
 # Default free sets (tuning the compound controller on the paper motion). v_max is left out: the
 # paper motion never asks for a leg speed above v_min (model.md 9), so its gradient is zero there.
 # F_Lmax and the yaw entries of K and C are 0 by hand (no logarithm): free them with an init.
+def _feedforward_free():
+    from ups3s_jax.control.feedforward import HIDDEN, N_INPUTS
+
+    sizes = {"W1": HIDDEN * N_INPUTS, "b1": HIDDEN, "W2": 3 * HIDDEN, "b2": 3}
+    return (("K1", "K2", "k", "h_v", "v_min", "K", "C", "ff_gain[0]", "ff_gain[1]",
+             "ff_gain[2]") + tuple(f"{f}[{i}]" for f, n in sizes.items() for i in range(n)))
+
+
 DEFAULT_FREE = {
     "pid": ("kp", "ki"),
     "joint": ("K1", "K2", "k", "h_v", "v_min"),
     "joint_tanh": ("F_m", "K2", "k", "h_v", "v_min"),
     "compound": ("K1", "K2", "k", "h_v", "v_min", "K", "C"),
     "compound_tanh": ("F_m", "K2", "k", "h_v", "v_min", "K", "C"),
+    # the rich family (ups3s_jax/control/feedforward.py): the compound's 7, the per-leg
+    # feedforward gains and every weight of the residual network, 65 in all
+    "compound_ff": _feedforward_free(),
 }
 
 _INDEXED = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)\[(\d+)\]$")
@@ -118,6 +131,9 @@ class GainSpace:
         self.bound_mode = bound_mode
         fields = tuple(default_gains._fields)
         hand = {f: _floats(getattr(default_gains, f)) for f in fields}
+        info = getattr(type(default_gains), "fields_info", None) or {}
+        signed = {f for f in fields
+                  if f in SIGNED_GAINS or (f in info and info[f].low is None)}
         free = tuple(default_free(controller_name) if free is None else free)
         bounds = dict(bounds or {})
         init = dict(init or {})
@@ -155,7 +171,7 @@ class GainSpace:
             m = _INDEXED.match(name)
             field, index = (m.group(1), int(m.group(2))) if m else (name, None)
             value = hand[field]
-            kind = "linear" if field in SIGNED_GAINS else "log"
+            kind = "linear" if field in signed else "log"
             tied = index is None and value.ndim > 0
             if index is not None and index >= value.size:
                 raise ValueError(f"free gain {name!r} is not allowed: {field} has {value.size} "
@@ -220,7 +236,9 @@ class GainSpace:
                         raise ValueError(f"scales[{name!r}] = {scales[name]!r} is not allowed: "
                                          "must be a finite number > 0")
                 else:
-                    scale = abs(v0) if v0 != 0 else 1e-3
+                    rms = float(np.sqrt(np.mean(hand[field] ** 2)))
+                    dimensionless = field in info and info[field].unit == "1"
+                    scale = rms if rms > 0 else (1.0 if dimensionless else 1e-3)
             elif name in scales:
                 raise ValueError(f"scales[{name!r}] is not allowed: {name} is a log-space gain "
                                  f"(scales apply to the signed gains {list(SIGNED_GAINS)})")
@@ -314,7 +332,8 @@ class GainSpace:
             if e.tied:
                 values[e.field] = (jnp.asarray(e.direction, dtype) * g).astype(dtype)
             elif e.index is not None:
-                values[e.field] = values[e.field].at[e.index].set(g.astype(dtype))
+                v = values[e.field]
+                values[e.field] = v.reshape(-1).at[e.index].set(g.astype(dtype)).reshape(v.shape)
             else:
                 values[e.field] = jnp.asarray(g, dtype)
         return self._gains_type(**values)

@@ -274,7 +274,12 @@ def cmd_tune(args) -> int:
     cfg = load_config(args.config) if args.config else TuneConfig()
     flags = {key: getattr(args, key) for key in
              ("controller", "horizon", "steps", "starts", "seed", "sensors", "grad_mode",
-              "eval_duration", "out", "checkpoint_every") if getattr(args, key) is not None}
+              "eval_duration", "out", "checkpoint_every", "method", "max_time_s", "max_evals")
+             if getattr(args, key) is not None}
+    limits = {k: getattr(args, k) for k in ("force_max", "p_min", "saturation_max")
+              if getattr(args, k) is not None}
+    if limits:
+        flags["constraints"] = limits
     if args.free is not None:
         flags["free"] = [x.strip() for x in args.free.split(",") if x.strip()]
     if args.no_pid:
@@ -301,6 +306,10 @@ def cmd_tune(args) -> int:
     for path in result["files"]:
         print(f"  {path}")
     print(f"ups3s tune: {time.perf_counter() - t0:.0f} s wall")
+    if result.get("status") == "failed":
+        print("ups3s tune: tuning FAILED for at least one controller (see the table): no tuned "
+              "gains file was written for it")
+        return 1
     return 0
 
 
@@ -391,7 +400,21 @@ def _add_tune_arguments(tun, controllers) -> None:
     tun.add_argument("--config", help="TOML file of settings (see tuning/config.py)")
     tun.add_argument("--controller", choices=controllers, help="default compound")
     tun.add_argument("--horizon", type=float, help="s of paper motion per tuning rollout (4)")
-    tun.add_argument("--steps", type=int, help="optimiser steps per controller (30)")
+    tun.add_argument("--method", choices=("default", "adam", "lbfgs", "gauss-newton",
+                                          "nelder-mead", "cma-es"),
+                     help="tuning method (default: the measured best, docs/tuning.md)")
+    tun.add_argument("--max-time", dest="max_time_s", type=float, metavar="S",
+                     help="wall seconds of tuning per controller, compile excluded (25; 0: "
+                          "none)")
+    tun.add_argument("--max-evals", dest="max_evals", type=int, metavar="N",
+                     help="objective evaluations per controller (0: no such budget)")
+    tun.add_argument("--force-max", dest="force_max", type=float, metavar="N",
+                     help="hard constraint: peak leg force <= N newtons")
+    tun.add_argument("--p-min", dest="p_min", type=float, metavar="PA",
+                     help="hard constraint: lowest chamber pressure >= PA (absolute)")
+    tun.add_argument("--saturation-max", dest="saturation_max", type=float, metavar="S",
+                     help="hard constraint: valve saturated for at most S seconds")
+    tun.add_argument("--steps", type=int, help="Adam's steps when no budget is given (30)")
     tun.add_argument("--starts", type=int, help="multi-start: number of starts (1)")
     tun.add_argument("--lr", type=float, help="peak learning rate (0.1, log-gain units)")
     tun.add_argument("--free", help="comma-separated free gains (default: the controller's set)")

@@ -12,13 +12,16 @@ from .base import (GAINS_FORMAT, Controller, FilledGainsWarning, FrozenTree, Gai
 from .pid import PID, PIDGains, PIDState
 from .impedance import (CompoundImpedance, CompoundImpedanceGains, JointImpedance,
                         JointImpedanceGains)
+from .feedforward import FeedforwardCompound, FeedforwardCompoundGains
 
 CONTROLLERS: dict[str, type[Controller]] = {"pid": PID, "joint": JointImpedance,
-                                            "compound": CompoundImpedance}
+                                            "compound": CompoundImpedance,
+                                            "compound_ff": FeedforwardCompound}
 
 __all__ = ["Controller", "Measurement", "ReferenceSample", "GainInfo", "FrozenTree", "PID",
            "PIDGains", "PIDState", "JointImpedance", "JointImpedanceGains", "CompoundImpedance",
-           "CompoundImpedanceGains", "CONTROLLERS", "get_controller", "gains_to_dict",
+           "CompoundImpedanceGains", "FeedforwardCompound", "FeedforwardCompoundGains",
+           "CONTROLLERS", "get_controller", "gains_to_dict",
            "gains_from_dict", "validate_gains", "gains_table", "save_gains", "load_gains",
            "read_gains_file", "FilledGainsWarning", "GAINS_FORMAT", "strict_json"]
 

@@ -512,8 +512,10 @@ class CompoundImpedance(JointImpedance):
         return CompoundImpedanceState(sensors.derivative_filter_init(x1), q_est,
                                       sensors.derivative_filter_init(q_est))
 
-    def step(self, state: CompoundImpedanceState, measurement: Measurement,
-             ref: ReferenceSample, g):
+    def law_terms(self, state: CompoundImpedanceState, measurement: Measurement,
+                  ref: ReferenceSample, g) -> tuple[CompoundImpedanceState, ImpedanceTerms]:
+        """(new state, all terms of the inner law with the outer loop's dQ) for one sample;
+        ``step`` returns the terms' u (a subclass may add to u_raw before the saturation)."""
         nom = self.nominal_model
         rate_cutoff = (self.velocity_cutoff_hz if self.attitude_rate_cutoff_hz is None
                        else self.attitude_rate_cutoff_hz)
@@ -526,6 +528,11 @@ class CompoundImpedance(JointImpedance):
                                                              self.dt, rate_cutoff)
         dQ = task_space_force(q_est, qdot_est, ref.q, ref.qdot, g.K, g.C,
                               _cast_params(nom.params, x1.dtype))
-        u = joint_impedance_law(ref.displacement - x1, ref.velocity, x2_est, dQ, g, nom,
-                                self.spring, **self._smoothing)
-        return CompoundImpedanceState(deriv, q_est, att_deriv), u
+        terms = joint_impedance_terms(ref.displacement - x1, ref.velocity, x2_est, dQ, g, nom,
+                                      self.spring, **self._smoothing)
+        return CompoundImpedanceState(deriv, q_est, att_deriv), terms
+
+    def step(self, state: CompoundImpedanceState, measurement: Measurement,
+             ref: ReferenceSample, g):
+        new, terms = self.law_terms(state, measurement, ref, g)
+        return new, terms.u

@@ -1,0 +1,190 @@
+"""Tests of tuning.tune and its methods (tuning/methods.py), the constraints and the handling of
+a tuning run in which every rollout fails.
+
+Cost: one PID problem (0.3 s of paper motion, ideal sensors) shared by every rollout test, with
+one dict of compiled programs shared between the tune() calls, so each program (forward loss,
+value and gradient, Gauss-Newton pieces, CMA-ES's batch, Adam's step) compiles once (~60 s CPU
+in all on the 2-core development machine); the constraint test runs on an analytic toy problem
+(no rollout).
+"""
+
+import json
+import math
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from tuning.constraints import Constraints  # noqa: E402
+from tuning.loss import LossConfig, LossTerms, trajectory_loss, trajectory_residuals  # noqa: E402
+from tuning.methods import (CMAES, LBFGS, Adam, AugmentedLagrangian, GaussNewton,  # noqa: E402
+                            NelderMead, Tolerance, tune)
+from tuning.problem import make_problem  # noqa: E402
+
+METHODS = [Adam(), LBFGS(), GaussNewton(), NelderMead(), CMAES()]
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return make_problem("pid", horizon=0.3, sensors="ideal", loss=LossConfig(t_start=0.1))
+
+
+@pytest.fixture(scope="module")
+def programs():
+    return {}
+
+
+def test_methods_are_hashable_values():
+    assert GaussNewton() == GaussNewton() and hash(Adam()) == hash(Adam())
+    assert LBFGS(memory=5) != LBFGS()
+    assert len({Adam(), Adam(), CMAES()}) == 2
+    with pytest.raises(ValueError, match="method"):
+        tune(None, "lbfgs")                         # a string is not a method value
+    with pytest.raises(ValueError, match="tol.rtol"):
+        Tolerance(rtol=-1.0)
+
+
+@pytest.mark.parametrize("method", METHODS, ids=lambda m: m.name)
+def test_every_method_decreases_the_loss(problem, programs, method):
+    res = tune(problem, method, max_evals=14, programs=programs)
+    assert res.ok and res.n_evals <= 14 and res.n_failed == 0
+    assert math.isfinite(res.start_loss) and res.best_loss < 0.9 * res.start_loss, (
+        method, res.start_loss, res.best_loss)
+    h = res.history
+    assert len(h["loss"]) == res.n_evals == len(h["elapsed_s"])
+    # best_loss is the running minimum; elapsed_s is non-decreasing and excludes compile
+    np.testing.assert_array_equal(h["best_loss"], np.minimum.accumulate(h["loss"]))
+    assert np.all(np.diff(h["elapsed_s"]) >= 0)
+    assert h["elapsed_s"][-1] < res.wall_s
+    json.dumps(res.summary(), default=float)
+
+
+def test_residuals_square_to_the_loss(problem):
+    traj = problem.rollout(jnp.asarray(problem.space.theta0), problem.nominal,
+                           jax.random.PRNGKey(0))
+    for cfg in (problem.loss_config, LossConfig(t_start=0.1, w_effort=0.3, w_saturation=0.2)):
+        r, terms = trajectory_residuals(traj, cfg)
+        loss, _ = trajectory_loss(traj, cfg)
+        np.testing.assert_allclose(float(jnp.sum(r**2)), float(loss), rtol=1e-12)
+        np.testing.assert_allclose(float(terms.loss), float(loss), rtol=1e-12)
+
+
+def test_time_budget_excludes_compile_and_stops(problem, programs):
+    res = tune(problem, NelderMead(), max_time_s=0.5, programs=programs)
+    assert res.stop_reason.startswith("budget (time)") or res.stop_reason.startswith("converged")
+    assert res.history["elapsed_s"][-1] <= 0.5 + 0.2
+
+
+def test_resume_is_bit_identical(problem, programs, tmp_path):
+    for method in (LBFGS(), CMAES()):
+        full = tune(problem, method, max_evals=12, seed=3, programs=programs)
+        ckpt = tmp_path / f"{method.name}.npz"
+        part = tune(problem, method, max_evals=6, seed=3, programs=programs, checkpoint=ckpt)
+        assert part.n_evals <= 6 and ckpt.exists()
+        resumed = tune(problem, method, max_evals=12, seed=3, programs=programs,
+                       checkpoint=ckpt, resume=True)
+        assert resumed.n_replayed > 0
+        np.testing.assert_array_equal(resumed.history["loss"], full.history["loss"])
+        np.testing.assert_array_equal(resumed.best_theta, full.best_theta)
+        # a checkpoint of another run is refused, naming what differs
+        with pytest.raises(ValueError, match="seed"):
+            tune(problem, method, max_evals=12, seed=4, programs=programs, checkpoint=ckpt,
+                 resume=True)
+    msgs = []
+    tune(problem, NelderMead(), max_evals=2, programs=programs,
+         checkpoint=tmp_path / "none.npz", resume=True, log=msgs.append)
+    assert any("starting fresh" in m for m in msgs)
+
+
+# --------------------------------------------------------------------------- constraints
+
+
+class ToyProblem:
+    """An analytic stand-in for TuningProblem: loss |theta - a|^2 (residuals theta - a), one
+    constraint theta0 + theta1 <= 1 (the 'force' limit), optimum on the constraint."""
+
+    a = np.array([1.0, 2.0])
+
+    def __init__(self):
+        self.constraints = Constraints(force_max=1.0)
+        self.reference = type("R", (), {"t": jnp.zeros(3)})()
+        self.n_plant_samples = 0
+        self.space = type("S", (), {"theta0": np.zeros(2),
+                                    "to_gains": staticmethod(lambda th: th)})()
+
+    def fingerprint(self):
+        return {"toy": 1}
+
+    def _parts(self, theta):
+        r = theta - jnp.asarray(self.a)
+        loss = jnp.sum(r**2)
+        s = theta[0] + theta[1]
+        z = jnp.zeros(())
+        terms = LossTerms(loss, *([z] * 12), jnp.zeros((), bool), z, jnp.zeros((), bool))
+        return r, terms, jnp.stack([s - 1.0]), jnp.stack([s])
+
+    def al_objective(self, theta, key, lam, mu):
+        _, terms, g, gt = self._parts(theta)
+        pen = jnp.sum(jnp.maximum(0.0, lam + mu * g) ** 2 - lam**2) / (2 * mu)
+        return terms.loss + pen, (terms, g, gt)
+
+    def al_value_and_grad(self, theta, key, lam, mu):
+        (v, aux), g = jax.value_and_grad(self.al_objective, has_aux=True)(theta, key, lam, mu)
+        return v, g, aux
+
+    def gauss_newton(self, theta, key, lam, mu):
+        def res(th):
+            r, terms, g, gt = self._parts(th)
+            rc = jnp.maximum(0.0, lam + mu * g) / jnp.sqrt(2 * mu)
+            return jnp.concatenate([r, rc]), (terms, g, gt)
+        jac, aux = jax.jacfwd(res, has_aux=True)(theta)
+        r, _ = res(theta)
+        return jnp.sum(r**2) - jnp.sum(lam**2) / (2 * mu), jac.T @ jac, jac.T @ r, aux
+
+
+@pytest.mark.parametrize("inner", [LBFGS(), GaussNewton()], ids=lambda m: m.name)
+def test_constraints_are_satisfied_on_a_toy_problem(inner):
+    # min |theta - (1, 2)|^2 s.t. theta0 + theta1 <= 1: theta* = (0, 1), loss 2, multiplier 2
+    res = tune(ToyProblem(), inner, max_evals=400)
+    assert isinstance(res.method, AugmentedLagrangian)
+    assert res.ok and res.feasibility["feasible"], res.feasibility
+    assert res.feasibility["force_max"]["value"] <= 1.0
+    np.testing.assert_allclose(res.best_theta, [0.0, 1.0], atol=2e-3)
+    np.testing.assert_allclose(res.best_loss, 2.0, rtol=5e-3)
+    # unconstrained, the same method goes to (1, 2): the constraint did the work
+    free = ToyProblem()
+    free.constraints = Constraints()
+    res_free = tune(free, inner, max_evals=100)
+    np.testing.assert_allclose(res_free.best_theta, ToyProblem.a, atol=1e-4)
+
+
+# --------------------------------------------------------------------------- all diverge
+
+
+def test_tuning_where_every_rollout_diverges(tmp_path):
+    # kp bounded to 1e5..1e6 1/m: every PID rollout diverges (the hand-set kp is 30)
+    from tuning.config import config_from_dict
+    from tuning.pipeline import run_tune
+
+    out = tmp_path / "tune"
+    cfg = config_from_dict({"controller": "pid", "horizon": 0.35, "method": "nelder-mead",
+                            "max_evals": 4, "eval_duration": 1.05, "sensors": "ideal",
+                            "free": ["kp"], "bounds": {"kp": [1e5, 1e6]},
+                            "init": {"kp": 5e5}, "out": str(out), "pid_baseline": False})
+    msgs = []
+    r = run_tune(cfg, log=msgs.append, progress=False)
+    assert r["status"] == "failed"
+    assert any("tuning failed" in m and "not tuned" in m for m in msgs), msgs
+    assert not (out / "pid_tuned_gains.json").exists()          # nothing presented as tuned
+    table = (out / "table.md").read_text()
+    assert "tuning failed" in table and "hand-set" in table
+    text = (out / "summary.json").read_text()
+    assert "Infinity" not in text and "NaN" not in text
+    summary = json.loads(text)                                   # strict JSON
+    assert summary["status"] == "failed" and summary["tuning"]["pid"]["status"] == "failed"
+    assert summary["tuning"]["pid"]["best_loss"] is None
+    assert (out / "loss_curve.png").stat().st_size > 0
