@@ -15,7 +15,7 @@ g_j = 1 is a clear violation (the scale is the constraint's own unit of "a lot")
   (the loss's saturation sigmoid) times dt, over the loss window.
 
 A limit of None switches its constraint off. The true (non-smooth) values are reported beside
-the smooth ones in :func:`feasibility` (``TuneResult.feasibility``).
+the smooth ones in :func:`constraint_report` (``tuning.methods.TuneResult.feasibility``).
 
 The augmented Lagrangian (Powell-Hestenes-Rockafellar, inequality form) that the methods
 minimise in place of the loss, with multipliers lambda_j >= 0 and penalty mu > 0:

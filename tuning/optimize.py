@@ -71,7 +71,7 @@ from ups3s_jax.io import atomic_savez
 from .problem import TuningProblem
 
 __all__ = ["OptimizerConfig", "make_optimizer", "check_optimizer_config", "TrainState",
-           "StepInfo", "TuneResult", "Tuner", "HISTORY_FIELDS", "SCHEDULES"]
+           "StepInfo", "TunerResult", "Tuner", "HISTORY_FIELDS", "SCHEDULES"]
 
 SCHEDULES = ("cosine", "exponential", "constant")
 
@@ -179,7 +179,7 @@ HISTORY_FIELDS = ("loss", "grad_norm", "ok", "finite", "backtracked", "lr_scale"
                   "diverged", "best_loss", "theta")
 
 
-class TuneResult(NamedTuple):
+class TunerResult(NamedTuple):
     """Outcome of :meth:`Tuner.run`.
 
     state: final TrainState; history: {field: np.ndarray (steps, M[, n])} (HISTORY_FIELDS);
@@ -358,7 +358,7 @@ class Tuner:
 
     def run(self, state: TrainState | None = None, steps: int | None = None,
             history: dict | None = None, checkpoint: str | os.PathLike | None = None,
-            checkpoint_every: int = 0, progress: Callable | None = None) -> TuneResult:
+            checkpoint_every: int = 0, progress: Callable | None = None) -> TunerResult:
         """Run ``steps`` more steps (default: up to ``total_steps``) from ``state`` (default:
         ``init_state()``), appending to ``history``; checkpoint every ``checkpoint_every`` steps
         and at the end when ``checkpoint`` is a path. ``progress(step, total, info_dict)`` is
@@ -400,13 +400,13 @@ class Tuner:
         return self._result(state, history, time.perf_counter() - t0)
 
     def resume(self, path, steps: int | None = None, checkpoint=None, checkpoint_every: int = 0,
-               progress: Callable | None = None) -> TuneResult:
+               progress: Callable | None = None) -> TunerResult:
         """Load ``path`` and continue (to ``total_steps`` unless ``steps`` is given); the
         checkpoint keeps being written to ``checkpoint`` (default: ``path``)."""
         state, history = self.load_checkpoint(path)
         return self.run(state, steps, history, checkpoint or path, checkpoint_every, progress)
 
-    def _result(self, state: TrainState, history: dict, wall: float) -> TuneResult:
+    def _result(self, state: TrainState, history: dict, wall: float) -> TunerResult:
         best = np.asarray(jax.device_get(state.best_loss))
         finite = np.where(np.isfinite(best), best, np.inf)
         hist = {k: np.asarray(v) for k, v in history.items() if len(v)}
@@ -430,7 +430,7 @@ class Tuner:
 
         steps = int(state.step)
         b = max(self.problem.n_plant_samples, 1)
-        return TuneResult(state, hist, i, float(best[i]), best_theta,
+        return TunerResult(state, hist, i, float(best[i]), best_theta,
                           self.problem.space.to_gains(jnp.asarray(best_theta)),
                           {"best_loss": spread(best), "final_loss": spread(last)},
                           np.asarray(jax.device_get(state.n_skipped)),
