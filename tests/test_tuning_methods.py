@@ -152,7 +152,7 @@ def test_constraints_are_satisfied_on_a_toy_problem(inner):
     res = tune(ToyProblem(), inner, max_evals=400)
     assert isinstance(res.method, AugmentedLagrangian)
     assert res.ok and res.feasibility["feasible"], res.feasibility
-    assert res.feasibility["force_max"]["value"] <= 1.0
+    assert res.feasibility["force_max"]["value"] <= 1.0 + 1e-3      # FEASIBILITY_TOL
     np.testing.assert_allclose(res.best_theta, [0.0, 1.0], atol=2e-3)
     np.testing.assert_allclose(res.best_loss, 2.0, rtol=5e-3)
     # unconstrained, the same method goes to (1, 2): the constraint did the work

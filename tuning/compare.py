@@ -220,6 +220,7 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
                        "compile_s": res.compile_s, "wall_s": wall,
                        "tuning_s": float(res.history["elapsed_s"][-1])
                        if res.n_evals else 0.0, "status": res.status,
+
                        "gains": problem.space.describe(res.best_theta), "curve": [t, b],
                        "terms": res.terms}
                 runs.append((run, res))
@@ -306,9 +307,10 @@ def format_methods_table(problems: dict, rich_vs_compound: dict | None = None,
 
     lines = []
     for pname, e in problems.items():
-        lines.append(f"### {pname}: {e['n_free']} free parameters, {e['budget_s']:g} s per run "
-                     f"(compile excluded), {e['grad_mode']}-mode gradients; best loss any "
-                     f"run reached {e['best_any']:.5g}")
+        lines.append(f"### {pname}: {e['n_free']} free parameters, {e['budget_s']:g} "
+                     f"wall s per run (compile excluded), "
+                     f"{e['grad_mode']}-mode gradients; best loss any run reached "
+                     f"{e['best_any']:.5g}")
         lines.append("")
         held = any("held_out_p95_median" in r for r in e["rows"])
         lines.append("| method | runs | best loss, median [min, max] | evaluations | failed | "

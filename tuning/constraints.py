@@ -116,20 +116,24 @@ def constraint_values(traj, c: Constraints, loss_config):
     return jnp.stack(g).astype(dtype), jax.lax.stop_gradient(jnp.stack(true).astype(dtype))
 
 
-def constraint_report(c: Constraints, g, true) -> dict:
+def constraint_report(c: Constraints, g, true, tolerance: float = 0.0) -> dict:
     """{name: {"limit", "value" (true, units), "g" (smooth, scaled), "unit", "satisfied"}} plus
-    "feasible" (every true value within its limit; None values: not finite)."""
+    "feasible" (every true value within its limit, up to ``tolerance`` in the scaled units of
+    the module docstring; None values: not finite) and "tolerance"."""
     out, ok_all = {}, True
     units = {"force_max": "N", "p_min": "Pa", "saturation_max": "s"}
     for i, name in enumerate(c.active):
         limit = float(getattr(c, name))
         value = float(true[i])
         gi = float(g[i])
-        ok = (math.isfinite(value) and math.isfinite(gi)
-              and ((value >= limit) if name == "p_min" else (value <= limit)))
+        scale = {"force_max": limit, "p_min": _PRESSURE_SCALE,
+                 "saturation_max": max(limit, 0.01)}[name]
+        excess = (limit - value) if name == "p_min" else (value - limit)
+        ok = math.isfinite(value) and math.isfinite(gi) and excess <= tolerance * scale
         ok_all &= ok
         out[name] = {"limit": limit, "value": value if math.isfinite(value) else None,
                      "g": gi if math.isfinite(gi) else None, "unit": units[name],
                      "satisfied": bool(ok)}
     out["feasible"] = bool(ok_all)
+    out["tolerance"] = float(tolerance)
     return out

@@ -69,6 +69,10 @@ __all__ = ["Tolerance", "Method", "Adam", "LBFGS", "GaussNewton", "NelderMead", 
 
 CHECKPOINT_FORMAT = "ups3s-tune-log-1"
 FAILED_VALUE = 1e12        # what a gradient-free method is told about a failed rollout
+# an evaluation counts as feasible when no constraint is violated by more than this, in the
+# constraints' scaled units (tuning/constraints.py: 1e-3 = 0.1 % of F_max, 100 Pa, ...): an
+# augmented Lagrangian approaches the boundary from outside
+FEASIBILITY_TOL = 1e-3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,6 +134,7 @@ class Evaluator:
                  fingerprint: dict | None = None, programs: dict | None = None):
         self.problem = problem
         self.seed = int(seed)
+        self._wall0 = time.perf_counter()
         self.max_time_s = max_time_s
         self.max_evals = max_evals
         self.progress = progress
@@ -143,7 +148,7 @@ class Evaluator:
         self.mu = np.asarray(1.0, dtype)
         self.base_key = jax.random.PRNGKey(self.seed)
         self.history = {k: [] for k in ("elapsed_s", "loss", "best_loss", "objective", "failed",
-                                        "kind", "max_violation")}
+                                        "kind", "max_violation", "wall_s")}
         self.compile_s: dict[str, float] = {}
         self.n_evals = 0
         self.n_failed = 0
@@ -159,7 +164,8 @@ class Evaluator:
         self._replay = list(replay or [])
         self.n_replayed = 0
         self._elapsed_base = 0.0
-        self._t_mark = time.perf_counter()
+        self.clock = time.perf_counter
+        self._t_mark = self.clock()
         self._compile_since_mark = 0.0
         self._last_ckpt = time.perf_counter()
 
@@ -168,7 +174,7 @@ class Evaluator:
     def elapsed(self) -> float:
         if self._replay:
             return self._elapsed_base
-        return (self._elapsed_base + time.perf_counter() - self._t_mark
+        return (self._elapsed_base + self.clock() - self._t_mark
                 - self._compile_since_mark)
 
     def fraction_spent(self, default_evals: int | None = None) -> float:
@@ -195,12 +201,12 @@ class Evaluator:
     def program(self, name: str, fn, *example):
         """AOT-compile ``fn`` for the example arguments once; the compile time is recorded."""
         if name not in self._programs:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), self.clock()
             lowered = jax.jit(fn).lower(*example)
             compiled = lowered.compile()
             dt = time.perf_counter() - t0
+            self._compile_since_mark += self.clock() - c0
             self.compile_s[name] = self.compile_s.get(name, 0.0) + dt
-            self._compile_since_mark += dt
             self._programs[name] = (compiled, lowered.out_tree, dt)
         return self._programs[name][:2]
 
@@ -228,11 +234,11 @@ class Evaluator:
                 self._elapsed_base = entry[2]
                 self.n_replayed += 1
                 if not self._replay:
-                    self._t_mark = time.perf_counter()
+                    self._t_mark = self.clock()
                     self._compile_since_mark = 0.0
             else:   # the run left the log (should not happen): compute from here on
                 self._replay = []
-                self._t_mark = time.perf_counter()
+                self._t_mark = self.clock()
                 self._compile_since_mark = 0.0
         if outputs is None:
             self._check_budget(n_evals)
@@ -279,7 +285,7 @@ class Evaluator:
         self.n_failed += int(failed)
         if self.n_evals == 1:
             self.first_theta = np.array(theta, float)
-        if not failed and viol <= 0.0 and loss < self.best_loss:
+        if not failed and viol <= FEASIBILITY_TOL and loss < self.best_loss:
             self.best_loss = loss
             self.best_theta = np.array(theta, float)
             self.best_info = {"terms": terms, "g": np.asarray(g), "g_true": np.asarray(g_true)}
@@ -293,6 +299,7 @@ class Evaluator:
         h["failed"].append(failed)
         h["kind"].append(kind)
         h["max_violation"].append(viol)
+        h["wall_s"].append(time.perf_counter() - self._wall0)
 
     def _report(self):
         if self.max_time_s:
@@ -895,7 +902,8 @@ def tune(problem: TuningProblem, method: Method | None = None, max_time_s: float
     checkpoint: path of the log (module docstring); resume: continue from it if it exists
     (a message through ``log`` says whether it did). theta0: the start (default the problem's,
     the hand-set gains). progress(done, total, info). programs: a dict to share compiled
-    programs between calls on the same problem (benchmarks). Returns :class:`TuneResult`.
+    programs between calls on the same problem (benchmarks). ``history["wall_s"]`` is wall
+    seconds since the call began, compile included. Returns :class:`TuneResult`.
     """
     t_wall = time.perf_counter()
     method = default_method(problem) if method is None else method
@@ -951,7 +959,8 @@ def tune(problem: TuningProblem, method: Method | None = None, max_time_s: float
         terms_out = {k: float(getattr(info["terms"], k)) for k in TERM_NAMES}
         if problem.constraints.size:
             from .constraints import constraint_report
-            feas = constraint_report(problem.constraints, info["g"], info["g_true"])
+            feas = constraint_report(problem.constraints, info["g"], info["g_true"],
+                                     FEASIBILITY_TOL)
     elif status == "ok":
         # a stochastic method's final point (not itself evaluated): the mean loss of the last
         # evaluations estimates it; the held-out evaluation is the real score

@@ -232,7 +232,7 @@ def _tuning_s(res) -> float:
 def _feasibility_line(feas: dict) -> str:
     parts = []
     for k, v in feas.items():
-        if k == "feasible":
+        if k in ("feasible", "tolerance"):
             continue
         val = "n/a" if v["value"] is None else f"{v['value']:.4g}"
         parts.append(f"{k} {val} {v['unit']} (limit {v['limit']:.4g}: "
