@@ -132,7 +132,9 @@ RICH_CONTROLLER = "compound_ff"
 METHOD_PROBLEMS = {
     "compound": dict(controller="compound", sensors="ideal"),
     "pid": dict(controller="pid", sensors="ideal"),
-    "rich": dict(controller=RICH_CONTROLLER, sensors="ideal"),
+    # forward mode: one compiled Jacobian program serves L-BFGS and Gauss-Newton; reverse mode
+    # compiled > 15 min for this controller on the loaded 2-core machine
+    "rich": dict(controller=RICH_CONTROLLER, sensors="ideal", grad_mode="forward"),
     "robust": dict(controller="compound", sensors="ideal", n_plant_samples=4),
 }
 
@@ -199,7 +201,8 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
     best_gains = {}
     for pname in problems:
         spec = dict(METHOD_PROBLEMS[pname])
-        problem = make_problem(horizon=horizon, grad_mode="auto", **spec)
+        spec.setdefault("grad_mode", "auto")
+        problem = make_problem(horizon=horizon, **spec)
         budget = (budgets or {}).get(pname, budget_s)
         programs: dict = {}
         runs = []
@@ -292,8 +295,66 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
     return {"table": table, "study": study}
 
 
+def _theta_from_described(space, described: dict):
+    """theta (n,) from ``GainSpace.describe`` values (gain units) as stored in the study JSON."""
+    import numpy as np
+
+    return np.asarray([space._inverse(e, float(described[e.name])) for e in space.entries])
+
+
+def rich_vs_compound(study: dict, eval_duration: float = 10.0, horizon: float = 2.0) -> dict:
+    """The best-loss run of the "compound" and the "rich" problems of ``study`` (and their
+    hand-set gains) on the ``eval_duration`` s paper motion (tuning.report.evaluate: nominal
+    plant, prototype sensors): {label: row}."""
+    import jax.numpy as jnp
+
+    from .problem import make_problem
+    from .report import evaluate
+
+    rows = {}
+    for pname in ("compound", "rich"):
+        e = study["problems"][pname]
+        ok = [r for r in e["runs"] if r["status"] == "ok" and r["best_loss"] is not None]
+        best = min(ok, key=lambda r: r["best_loss"])
+        problem = make_problem(horizon=horizon, **METHOD_PROBLEMS[pname])
+        theta = _theta_from_described(problem.space, best["gains"])
+        ctrl = problem.controller
+        for label, g in (("hand-set", ctrl.default_gains()),
+                         (f"tuned ({best['method']}, seed {best['seed']})",
+                          problem.space.to_gains(jnp.asarray(theta)))):
+            _, row = evaluate(ctrl, g, eval_duration)
+            rows[f"{ctrl.name} {label}"] = row
+    return rows
+
+
+def merge_studies(paths, out="benchmarks/results", eval_duration: float = 10.0) -> dict:
+    """Merge study JSONs written by :func:`methods_study` (e.g. problems run in separate
+    processes), add the rich-vs-compound evaluation when both are there, and write
+    tuning_methods.md / .json / .png in ``out``."""
+    from .report import write_json
+
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    study = None
+    for path in paths:
+        s = json.loads(pathlib.Path(path).read_text())
+        if study is None:
+            study = s
+        else:
+            study["problems"].update(s["problems"])
+    if {"compound", "rich"} <= set(study["problems"]):
+        study["rich_vs_compound"] = rich_vs_compound(study, eval_duration,
+                                                     study.get("horizon_s", 2.0))
+    write_json(out / "tuning_methods.json", study)
+    table = format_methods_table(study["problems"], study.get("rich_vs_compound"),
+                                 eval_duration)
+    (out / "tuning_methods.md").write_text(table + "\n")
+    plot_methods(study, out / "tuning_methods.png")
+    return {"table": table, "study": study}
+
+
 def _program_of(method: str, program: str) -> bool:
-    return {"adam": program.startswith("adam"), "lbfgs": program == "fg",
+    return {"adam": program.startswith("adam"), "lbfgs": program in ("fg", "gn"),
             "gauss-newton": program in ("gn", "f"), "nelder-mead": program == "f",
             "cma-es": program.startswith("f_batch") or program == "f"}[method]
 
@@ -419,7 +480,15 @@ def main(argv=None):
     m.add_argument("--validation", type=int, default=16)
     m.add_argument("--eval-duration", dest="eval_duration", type=float, default=10.0)
     m.add_argument("--out", default="benchmarks/results")
+    mr = sub.add_parser("methods-report", help="merge methods-study JSONs, add the rich vs "
+                                               "compound evaluation, write the table and plot")
+    mr.add_argument("paths", nargs="+")
+    mr.add_argument("--eval-duration", dest="eval_duration", type=float, default=10.0)
+    mr.add_argument("--out", default="benchmarks/results")
     a = ap.parse_args(argv)
+    if a.what == "methods-report":
+        print(merge_studies(a.paths, a.out, a.eval_duration)["table"])
+        return
     if a.what == "methods":
         budgets = {k: float(v) for k, v in (x.split("=") for x in a.budgets.split(",") if x)}
         res = methods_study(a.problems.split(","), a.methods.split(","), a.budget, a.seeds,

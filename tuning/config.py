@@ -6,7 +6,7 @@ A TOML file holds any of these keys (all optional; the values shown are the defa
     horizon = 4.0                 # s of paper motion per tuning rollout
     method = "default"            # default (measured best: docs/tuning.md), adam, lbfgs,
                                   # gauss-newton, nelder-mead, cma-es
-    max_time_s = 25.0             # wall seconds of tuning per controller, compile excluded
+    max_time_s = 15.0             # wall seconds of tuning per controller, compile excluded
                                   # (0: no time budget)
     max_evals = 0                 # objective evaluations per controller (0: no such budget)
     steps = 30                    # Adam's steps when there is no budget at all
@@ -80,7 +80,7 @@ class TuneConfig:
     controller: str = "compound"
     horizon: float = 4.0
     method: str = "default"
-    max_time_s: float = 25.0
+    max_time_s: float = 15.0
     max_evals: int = 0
     steps: int = 30
     starts: int = 1

@@ -249,8 +249,8 @@ class Evaluator:
         else:
             elapsed = self._elapsed_base
             self._log.append((kind, digest, elapsed, n_evals, jax.tree.leaves(outputs)))
-        for theta, terms, objective, g, g_true in rows(outputs):
-            self._record(kind, elapsed, theta, terms, objective, g, g_true)
+        for row in rows(outputs):
+            self._record(kind, elapsed, *row)
         if self.progress is not None:
             self._report()
         if (self.checkpoint is not None and not self._replay
@@ -275,11 +275,11 @@ class Evaluator:
                 worst = max(worst, (v - lim) / max(lim, 0.01))
         return worst
 
-    def _record(self, kind, elapsed, theta, terms, objective, g, g_true):
+    def _record(self, kind, elapsed, theta, terms, objective, g, g_true, bad_grad=False):
         loss = float(terms.loss)
         objective = float(objective)
         failed = (bool(terms.diverged) or bool(terms.unresolved) or not math.isfinite(loss)
-                  or not math.isfinite(objective))
+                  or not math.isfinite(objective) or bool(bad_grad))
         viol = self._violation(g_true) if self.k else 0.0
         self.n_evals += 1
         self.n_failed += int(failed)
@@ -318,7 +318,9 @@ class Evaluator:
     def _rows_single(self, theta):
         def rows(out):
             val, (terms, g, g_true) = out[0], out[-1]
-            return [(theta, terms, val, g, g_true)]
+            # a gradient / Jacobian that is not finite makes the evaluation a failure too
+            bad = any(not np.all(np.isfinite(x)) for x in out[1:-1])
+            return [(theta, terms, val, g, g_true, bad)]
         return rows
 
     def f(self, theta, key_index: int = 0) -> float:
@@ -330,7 +332,14 @@ class Evaluator:
         return float(out[0])
 
     def fg(self, theta, key_index: int = 0):
-        """(objective, gradient (n,)) at theta."""
+        """(objective, gradient (n,)) at theta. With forward-mode gradients and a residual
+        form (risk "mean") the gradient is 2 J^T r from the Gauss-Newton program, so L-BFGS,
+        Gauss-Newton and the report share one compiled program (same derivative: L = sum r^2 -
+        const)."""
+        if (getattr(self.problem, "effective_grad_mode", "reverse") == "forward"
+                and getattr(self.problem, "risk", "mean") == "mean"):
+            val, _, b = self.gn(theta, key_index)
+            return val, 2.0 * b
         th = self._theta(theta)
         lam, mu = self._lm()
         out = self.call("fg", self.problem.al_value_and_grad,
@@ -511,7 +520,7 @@ class Adam(Method):
         def rows(out):
             _, info = out
             return [(info.theta[i], jax.tree.map(lambda a: a[i], info.terms), info.loss[i],
-                     info.g[i], info.g_true[i]) for i in range(m)]
+                     info.g[i], info.g_true[i], not bool(info.finite[i])) for i in range(m)]
 
         step = 0
         reason = "budget"

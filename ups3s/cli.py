@@ -404,7 +404,7 @@ def _add_tune_arguments(tun, controllers) -> None:
                                           "nelder-mead", "cma-es"),
                      help="tuning method (default: the measured best, docs/tuning.md)")
     tun.add_argument("--max-time", dest="max_time_s", type=float, metavar="S",
-                     help="wall seconds of tuning per controller, compile excluded (25; 0: "
+                     help="wall seconds of tuning per controller, compile excluded (15; 0: "
                           "none)")
     tun.add_argument("--max-evals", dest="max_evals", type=int, metavar="N",
                      help="objective evaluations per controller (0: no such budget)")
