@@ -513,7 +513,9 @@ class Adam(Method):
                       start_sigma=self.start_sigma, seed=ev.seed)
         state = tuner.init_state()
         stochastic = _is_stochastic(problem)
-        stall = _Stall(tol)
+        # Adam's best loss moves in bursts (its steps are ~lr per coordinate whatever the
+        # gradient's size): it is judged over 4x the patience, and only after the warm-up
+        stall = _Stall(dataclasses.replace(tol, patience=4 * tol.patience))
         losses = []
         m = tuner.n_starts
 
@@ -544,9 +546,10 @@ class Adam(Method):
                           * np.maximum(1.0, np.abs(np.nan_to_num(info.loss, nan=1.0)))):
                     reason = "converged (gradient norm)"
                     break
-                if not stochastic and stall(float(np.min(np.asarray(state.best_loss)))):
+                if (not stochastic and step > self.warmup_steps
+                        and stall(float(np.min(np.asarray(state.best_loss))))):
                     reason = f"converged (relative improvement < {tol.rtol:g} over " \
-                             f"{tol.patience} steps)"
+                             f"{4 * tol.patience} steps)"
                     break
         except BudgetExhausted as e:
             reason = f"budget ({e})"
