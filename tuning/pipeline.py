@@ -172,7 +172,7 @@ def run_tune(cfg: TuneConfig, log=print, progress: bool = True) -> dict:
                                              "evaluations": res.n_evals,
                                              "sensors": cfg.sensors,
                                              "plant_samples": cfg.robust.samples,
-                                             "feasibility": res.feasibility}},
+                                             "feasibility": res.feasibility},
                                   "provenance": provenance(controller=problem.controller,
                                                            gains=res.best_gains, seed=cfg.seed,
                                                            config=_jsonable(cfg))}))
