@@ -830,16 +830,16 @@ class AugmentedLagrangian(Method):
 
 METHODS = {m.name: m for m in (Adam, LBFGS, GaussNewton, NelderMead, CMAES)}
 
-# The measured best default (docs/tuning.md, "Which method"): Gauss-Newton on deterministic
-# problems, Adam with fresh samples on stochastic ones (robust tuning, sensor noise).
+# The measured best default (docs/tuning.md, "Which method"): Gauss-Newton, on deterministic
+# problems and on robust ones (there on one fixed batch of plant samples, a sample average: it
+# scored the best held-out mean and 95th percentile of the methods measured).
 DEFAULT_METHOD = GaussNewton()
-DEFAULT_STOCHASTIC_METHOD = Adam()
 
 
 def default_method(problem: TuningProblem) -> Method:
-    """:data:`DEFAULT_METHOD`, or :data:`DEFAULT_STOCHASTIC_METHOD` for a problem with fresh
-    plant samples (``n_plant_samples`` > 0)."""
-    return DEFAULT_STOCHASTIC_METHOD if problem.n_plant_samples > 0 else DEFAULT_METHOD
+    """:data:`DEFAULT_METHOD` (Gauss-Newton); a problem without a sum-of-squares form (risk
+    "cvar") gets L-BFGS."""
+    return DEFAULT_METHOD if getattr(problem, "risk", "mean") == "mean" else LBFGS()
 
 
 # ----------------------------------------------------------------------------------- result
