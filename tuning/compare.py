@@ -342,7 +342,7 @@ def merge_studies(paths, out="benchmarks/results", eval_duration: float = 10.0) 
             study = s
         else:
             study["problems"].update(s["problems"])
-    if {"compound", "rich"} <= set(study["problems"]):
+    if {"compound", "rich"} <= set(study["problems"]) and not study.get("rich_vs_compound"):
         study["rich_vs_compound"] = rich_vs_compound(study, eval_duration,
                                                      study.get("horizon_s", 2.0))
     write_json(out / "tuning_methods.json", study)
@@ -366,6 +366,12 @@ def format_methods_table(problems: dict, rich_vs_compound: dict | None = None,
     the compile time of the programs each method uses (not counted in the budget)."""
     import math
 
+    def num(x):          # strict JSON writes a non-finite number as null
+        return math.nan if x is None else x
+
+    problems = {p: {**e, "best_any": num(e["best_any"]),
+                    "rows": [{k: num(v) for k, v in r.items()} for r in e["rows"]]}
+                for p, e in problems.items()}
     lines = []
     for pname, e in problems.items():
         lines.append(f"### {pname}: {e['n_free']} free parameters, {e['budget_s']:g} "
@@ -403,6 +409,7 @@ def format_methods_table(problems: dict, rich_vs_compound: dict | None = None,
             if r.get("diverged"):
                 lines.append(f"| {label} | diverged | | | | |")
                 continue
+            r = {k: num(v) for k, v in r.items()}
             lines.append(f"| {label} | {r['zc_mean']:.3e} | {r['zc_peak']:.3e} | "
                          f"{r['yaw_peak']:.3e} | {r['yaw_rate_rms']:.3e} | "
                          f"{r['force_peak']:.0f} |")
