@@ -63,14 +63,32 @@ def test_every_method_decreases_the_loss(problem, programs, method):
     json.dumps(res.summary(), default=float)
 
 
-def test_residuals_square_to_the_loss(problem):
-    traj = problem.rollout(jnp.asarray(problem.space.theta0), problem.nominal,
-                           jax.random.PRNGKey(0))
-    for cfg in (problem.loss_config, LossConfig(t_start=0.1, w_effort=0.3, w_saturation=0.2)):
+def test_residuals_square_to_the_loss():
+    # a synthetic rollout (no compile): attitude errors, valve inputs near saturation and a
+    # force peak above the loss's limit, so that every term of the loss is non-zero
+    from ups3s_jax.rollout import Trajectory
+
+    n = 400
+    t = jnp.arange(n) * 1e-3
+    rng = np.random.default_rng(0)
+    q_ref = jnp.tile(jnp.array([0.0, 0.0, math.pi / 6]), (n, 1))
+    q = q_ref + 2e-3 * jnp.asarray(rng.standard_normal((n, 3)))
+    u = jnp.asarray(np.clip(rng.normal(0.0, 0.6, (n, 3)), -1, 1))
+    force = jnp.asarray(rng.normal(0.0, 800.0, (n, 3))).at[200, 1].set(2600.0)
+    z3 = jnp.zeros((n, 3))
+    fields = {f: z3 for f in Trajectory._fields}
+    fields.update(t=t, q=q, q_ref=q_ref, valve_input=u, actuator_force=force,
+                  pressure_a=z3 + 5e6, pressure_b=z3 + 5e6, diverged=jnp.asarray(False),
+                  first_bad_time=jnp.asarray(jnp.inf))
+    traj = Trajectory(**fields)
+    for cfg in (LossConfig(t_start=0.1), LossConfig(t_start=0.1, w_effort=0.3, w_saturation=0.2)):
         r, terms = trajectory_residuals(traj, cfg)
-        loss, _ = trajectory_loss(traj, cfg)
+        loss, ref = trajectory_loss(traj, cfg)
+        assert float(ref.force) > 1e-3 and float(ref.yaw_rate) > 0 and float(ref.peak) > 0
         np.testing.assert_allclose(float(jnp.sum(r**2)), float(loss), rtol=1e-12)
         np.testing.assert_allclose(float(terms.loss), float(loss), rtol=1e-12)
+    r_d, t_d = trajectory_residuals(traj._replace(diverged=jnp.asarray(True)), cfg)
+    assert bool(t_d.diverged) and np.all(np.isnan(np.asarray(r_d)))
 
 
 def test_time_budget_excludes_compile_and_stops(problem, programs):
