@@ -42,10 +42,11 @@ def test_a_duration_that_cannot_fit_in_memory_says_how_much_it_needs():
     assert need["trajectory"] == 1000 * 40 * 4
     # a sweep holds a chunk of rollouts at once: the chunk is checked before anything runs
     limit = ups.simulation._memory_limit()[0]
-    duration = 2 * limit / (800 * 64) * 1e-3          # s: two 64-sample chunks' worth
-    with pytest.raises(ValueError, match=r"a batch of 64 rollouts .* Use a chunk_size of at most"):
-        sw.run_sweep(sw.SweepSpec(grid={"bulk_modulus": [7e8]}), "pid", duration=duration,
-                     chunk_size=64)
+    chunk = int(2 * limit / (800 * 200))               # twice what fits, of 0.2 s rollouts
+    with pytest.raises(ValueError, match=rf"a batch of {chunk} rollouts of 0.2 s .* Use a "
+                                         r"chunk_size of at most"):
+        sw.run_sweep(sw.SweepSpec(grid={"bulk_modulus": [7e8]}), "pid", duration=0.2,
+                     t_start=0.1, chunk_size=chunk)
 
 
 def test_unreachable_leg_lengths_are_flagged_without_breaking_the_gradient():
