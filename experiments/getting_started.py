@@ -1,5 +1,6 @@
-"""Getting started: simulate -> tune -> sweep -> analyse, on short horizons (a few minutes on a
-2-core CPU). Run from the repository root:
+"""Getting started: simulate -> tune -> sweep -> analyse, on short horizons (144 s wall on the
+2-core development machine, shared with other jobs, compiles included). Run from the repository
+root:
 
     python experiments/getting_started.py [--out out/getting_started]
 
@@ -9,14 +10,19 @@ the commands ``ups3s simulate | tune | sweep`` (README.md) and docs/tuning.md, d
 1. simulate: the compound impedance controller on the paper motion (docs/model.md section 8),
    hand-set gains, a 3 s run; the tracking errors over the whole run and from 1 s.
 2. tune: a few Adam steps on the compound controller's gains, gradients through the whole closed
-   loop (ideal sensors: a smooth, deterministic loss); before/after losses.
+   loop (ideal sensors: a smooth, deterministic loss); before/after losses. Six steps on 1.5 s
+   show the mechanics, not a good tuning: in one run (below) they lowered the tuning loss
+   71.45 -> 44.39 yet raised the sweep's median mean z_c from 2.16e-3 to 5.49e-3 rad (the
+   sweep adds sensor noise, other plants and a later window); ``ups3s tune`` (30 steps, 4 s, docs/tuning.md) is the real
+   thing, and step 3 is how to check a tuning before trusting it.
 3. sweep: the tuned and the hand-set gains on the same Monte-Carlo plant samples of the
    project's plant-uncertainty table (``ups3s_jax/sweeps/uncertainty.py``).
-4. analyse: per-sample tracking statistics and their spread (``ups3s_jax.metrics``,
-   ``SweepResult.summary``), and the sensitivity of the tracking error to every plant parameter
-   at the nominal point (one reverse pass). ``analyse_linear`` is the hook for the linear
-   analysis (issue 15's ``ups3s_jax`` module, when it lands: eigenvalues / frequency response of
-   the loop linearised at the operating point).
+4. analyse: z_c binned against the command speed (Fig. 14) of the step-1 run, and the spread of
+   the per-sample statistics over the sweep (``ups3s_jax.metrics``, ``SweepResult``).
+   ``analyse_linear`` is the hook for the linear analysis (issue 15's ``ups3s_jax`` module, when
+   it lands: modes and margins of the loop linearised at the operating point). The parameter
+   sensitivity of docs/sweeps.md (``sweeps.sensitivity``) belongs here too, but its reverse pass
+   through the compound loop compiles for minutes, too long for a first example.
 """
 
 from __future__ import annotations
@@ -75,9 +81,15 @@ def sweep_step(gains, n_samples: int = 8, duration: float = 2.0):
     return results
 
 
-def analyse_step(results: dict, duration: float = 2.0):
-    """4. Spread of the per-sample metrics, and the sensitivity at the nominal point."""
-    table = {}
+def analyse_step(traj, results: dict):
+    """4. z_c against command speed for the step-1 run, and the spread over the sweep."""
+    binned = ups.binned_error_vs_speed(traj, n_bins=5, t_start=1.0)
+    print("  z_c from 1 s by command speed v_c (Fig. 14):")
+    for c, n, z in zip(np.asarray(binned.centers), np.asarray(binned.count),
+                       np.asarray(binned.zc_mean)):
+        print(f"    v_c {c:.3f} rad/s: mean z_c {z:.3e} rad ({int(n)} samples)")
+    table = {"binned": {"centers_rad_s": np.asarray(binned.centers).tolist(),
+                        "zc_mean_rad": np.asarray(binned.zc_mean).tolist()}}
     for label, res in results.items():
         zc = res.metrics["zc_mean"][~res.diverged]
         table[label] = {"n": int(res.n), "diverged": int(res.diverged.sum()),
@@ -86,11 +98,6 @@ def analyse_step(results: dict, duration: float = 2.0):
         print(f"  {label:8s}: mean z_c from 1 s, median {table[label]['zc_mean_median_rad']:.3e}"
               f" rad, worst {table[label]['zc_mean_worst_rad']:.3e} rad over {zc.size} "
               f"samples ({table[label]['diverged']} diverged)")
-    sens = sw.sensitivity(CONTROLLER, duration=duration, t_start=1.0)
-    print("  largest elasticities d log z / d log p at the nominal point:")
-    for row in sens.rows[:5]:
-        print(f"    {row['name']:<24s} {row['normalized']:+.3f}  ({row['group']})")
-    table["sensitivity_top5"] = [(r["name"], r["normalized"]) for r in sens.rows[:5]]
     table["linear"] = analyse_linear()
     return table
 
@@ -116,13 +123,13 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     print("1. simulate")
-    simulate_step()
+    traj = simulate_step()
     print("2. tune")
     gains = tune_step(args.steps)
     print("3. sweep")
     results = sweep_step(gains, args.samples)
     print("4. analyse")
-    table = analyse_step(results)
+    table = analyse_step(traj, results)
     table["tuned_gains"] = gains_to_dict(gains)
     path = out / "getting_started.json"
     path.write_text(json.dumps(table, indent=2, default=float) + "\n")
