@@ -25,7 +25,8 @@ PAPER_MEASURED = {
     "compound": {"zc_mean": 0.005, "zc_peak": 0.01},
 }
 CONTROLLER_LABELS = {"pid": "PID", "joint": "joint-only impedance",
-                     "compound": "compound impedance"}
+                     "compound": "compound impedance",
+                     "compound_ff": "compound + feedforward (65 gains)"}
 
 
 def _row(name, traj, t_start):
@@ -73,7 +74,8 @@ def _figures(trajs, out, t_start):
 
     paths = []
     styles = {"pid": ("tab:red", "PID"), "joint": ("tab:green", "joint-only impedance"),
-              "compound": ("tab:blue", "compound impedance")}
+              "compound": ("tab:blue", "compound impedance"),
+              "compound_ff": ("tab:purple", CONTROLLER_LABELS["compound_ff"])}
     any_traj = next(iter(trajs.values()))
     t = np.asarray(any_traj.t)
     q_ref = np.asarray(any_traj.q_ref)
@@ -160,8 +162,11 @@ def run_paper(out_dir="out/paper", duration: float = 20.0, controllers=("pid", "
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     overrides = {}
+    controllers = tuple(controllers)
     for path in gains_files or ():
         named = read_gains_file(path).controller
+        if named in CONTROLLER_LABELS and named not in controllers:
+            controllers += (named,)     # a tuned family beyond the paper's (e.g. compound_ff)
         if named not in controllers:
             raise ValueError(f"gains file {path}: names controller {named!r}; expected one of "
                              f"{list(controllers)}")
