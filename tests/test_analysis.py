@@ -1,0 +1,173 @@
+"""Linear analysis (ups3s_jax.analysis, docs/analysis.md): the linearisation against central
+finite differences, the open-loop modes against the locked-valve hand calculation, and the
+gradients of the tuner's differentiable quantities against finite differences."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.flatten_util import ravel_pytree
+
+import ups3s_jax as ups
+from ups3s_jax.analysis import (linearize, linearize_loop, locked_valve_modes, modes,
+                                plant_trim)
+from ups3s_jax.analysis.frequency import (bandwidth, gain_margin, yaw_damping_ratio,
+                                          frequency_response)
+from ups3s_jax.analysis.linearize import PLANT_STATES, _reference_sample
+from ups3s_jax.control.base import Measurement
+from ups3s_jax.integrate import integrate_fixed
+from ups3s_jax.plant import (PlantState, plant_rhs, plant_rhs_components, state_arrays,
+                             state_components)
+
+
+def _pid():
+    names = getattr(ups.control, "CONTROLLERS")
+    return names["pid"](dt=1e-3)
+
+
+# FD step per plant state: attitude, rate, pressure, spool, spool rate
+_H = np.array([1e-7] * 3 + [1e-6] * 3 + [10.0] * 6 + [1e-8] * 3 + [1e-6] * 3)
+
+
+def _flat(s):
+    return jnp.concatenate(list(s))
+
+
+def _unflat(x):
+    return PlantState(*(x[3 * i:3 * i + 3] for i in range(6)))
+
+
+def _central_jacobian(f, x0, steps):
+    cols = []
+    for i, h in enumerate(steps):
+        e = jnp.zeros_like(x0).at[i].set(h)
+        cols.append((np.asarray(f(x0 + e)) - np.asarray(f(x0 - e))) / (2 * h))
+    return np.stack(cols, 1)
+
+
+def _close_columns(a, b, rtol):
+    """Each column of a agrees with b's to rtol of the column's largest entry."""
+    scale = np.maximum(np.abs(b).max(0), 1e-300)
+    return np.max(np.abs(a - b) / scale)
+
+
+def test_plant_linearization_matches_central_differences():
+    p = ups.default_params()
+    sys = linearize(p)
+    state, u0 = plant_trim(p)
+    assert sys.A.shape == (18, 18) and sys.B.shape == (18, 6) and sys.C.shape == (6, 18)
+    assert sys.states == PLANT_STATES
+    rates = plant_rhs(state, u0, p)
+    assert max(float(jnp.abs(r).max()) for r in rates[1:]) < 1e-6    # a trim: at rest
+
+    f_x = jax.jit(lambda x: _flat(plant_rhs(_unflat(x), u0, p)))
+    a_fd = _central_jacobian(f_x, _flat(state), _H)
+    assert _close_columns(np.asarray(sys.A), a_fd, 1e-5) < 1e-5
+
+    def f_u(w):
+        return _flat(plant_rhs(state, w[:3], p, (jnp.zeros(3), w[3:])))
+
+    b_fd = _central_jacobian(jax.jit(f_u), jnp.concatenate([u0, jnp.zeros(3)]),
+                             [1e-7] * 3 + [1e-2] * 3)
+    assert _close_columns(np.asarray(sys.B), b_fd, 1e-5) < 1e-5
+
+
+def test_moving_trim_is_stationary_except_the_attitude():
+    p = ups.default_params()
+    qdot = jnp.array([0.1, 0.0877, 0.0])
+    state, u = plant_trim(p, qdot=qdot)
+    rates = plant_rhs(state, u, p)
+    np.testing.assert_allclose(rates.q, qdot, atol=1e-12)          # W omega = qdot
+    assert float(jnp.abs(rates.omega).max()) < 1e-9
+    assert float(jnp.abs(rates.pressure_a).max()) < 1e-3           # Pa/s
+    assert float(jnp.abs(rates.pressure_b).max()) < 1e-3
+    assert float(jnp.abs(state.spool_position).max()) > 0.01       # the valve passes the flow
+
+
+def test_closed_loop_matches_central_differences_of_the_sampled_loop():
+    """The discrete closed loop (exact ZOH of the linearised plant composed with the jacfwd of
+    the controller step) against central differences of the *nonlinear* one-tick map: the plant
+    integrated over the period by 64 RK4 steps with the command held, then the controller."""
+    p = ups.default_params()
+    ctrl = _pid()
+    gains = ctrl.default_gains()
+    parts = linearize_loop(p, ctrl, gains)
+    closed = parts.closed
+    n = 18
+    xc0 = closed.x0[n:]
+    state, _ = plant_trim(p)
+    ref = _reference_sample(jnp.zeros(()), state.q, jnp.zeros(3), p)
+    _, unravel = ravel_pytree(jax.tree.map(jnp.asarray, ctrl.init(
+        Measurement(jnp.zeros(()), closed.y0[:3], closed.y0[3:6]), ref, gains)))
+
+    def tick(z):
+        x, xc = _unflat(z[:n]), unravel(z[n:])
+        y = jnp.concatenate([ups.actuator_displacement(x.q, p), x.q])
+        xc_new, u = ctrl.step(xc, Measurement(jnp.zeros(()), y[:3], y[3:]), ref, gains)
+        rhs = lambda s: plant_rhs_components(s, u, p)  # noqa: E731
+        x_new = state_arrays(integrate_fixed(rhs, state_components(x), 1e-3, 64))
+        return jnp.concatenate([_flat(x_new), ravel_pytree(xc_new)[0]])
+
+    steps = np.concatenate([_H, np.full(closed.A.shape[0] - n, 1e-8)])
+    a_fd = _central_jacobian(jax.jit(tick), closed.x0, steps)
+    assert _close_columns(np.asarray(closed.A), a_fd, 1e-4) < 1e-4
+
+
+def test_open_loop_modes_match_the_locked_valve_hand_calculation():
+    """Without Coulomb friction (whose smoothed slope F_c / v_c at rest is a 7.7e4 N s/m damper,
+    docs/analysis.md) the open-loop oscillatory modes are the locked-valve modes: stiffness
+    J^T diag(E'(A1^2/V_A + A2^2/V_B)) J against the mass matrix H."""
+    p = ups.default_params().replace(coulomb_friction=jnp.zeros(()))
+    hand, _ = locked_valve_modes(p)
+    osc = [m for m in modes(linearize(p)) if m.s.imag > 1.0 and m.label != "spool"]
+    assert len(osc) == 3
+    got = np.array(sorted(m.frequency_hz for m in osc))
+    np.testing.assert_allclose(got, hand, rtol=2e-3)
+    assert 9.5 < hand[0] < 11.0 and 40.0 < hand[1] < 46.0          # ~10 Hz yaw, ~43 Hz
+    labels = [m.label for m in sorted(osc, key=lambda m: m.frequency_hz)]
+    assert labels[0] == "yaw" and set(labels[1:]) <= {"roll", "pitch", "roll/pitch"}
+    assert all(0 < m.damping < 0.1 for m in osc)                  # viscous friction only
+    spool = [m for m in modes(linearize(p)) if m.label == "spool"]
+    np.testing.assert_allclose([m.frequency_hz for m in spool], 60.0, rtol=1e-6)
+    # a stiffer oil raises the hand calculation and the linearisation alike (sqrt E')
+    p2 = p.replace(bulk_modulus=jnp.full((), 1.4e9))
+    got2 = sorted(m.frequency_hz for m in modes(linearize(p2))
+                  if m.s.imag > 1.0 and m.label != "spool")
+    np.testing.assert_allclose(got2, locked_valve_modes(p2)[0], rtol=2e-3)
+    assert got2[0] / got[0] == pytest.approx(np.sqrt(2.0), rel=1e-2)
+
+
+def test_frequency_response_against_python_control():
+    control = pytest.importorskip("control")
+    p = ups.default_params()
+    sys = linearize(p).select(inputs=("u1",), outputs=("x1_1", "yaw"))
+    f = np.array([0.5, 5.0, 40.0])
+    h = np.asarray(frequency_response(sys, f))
+    ref = control.ss(np.asarray(sys.A), np.asarray(sys.B), np.asarray(sys.C),
+                     np.asarray(sys.D))
+    resp = ref(1j * 2 * np.pi * f)                # (outputs, inputs, F)
+    np.testing.assert_allclose(h, np.moveaxis(resp, -1, 0), rtol=1e-8)
+
+
+def test_differentiable_quantities_gradients_match_finite_differences():
+    p = ups.default_params()
+    ctrl = _pid()
+    g0 = ctrl.default_gains()
+
+    @jax.jit
+    def quantities(kp):
+        g = g0._replace(kp=kp)
+        return jnp.stack([yaw_damping_ratio(p, ctrl, g), gain_margin(p, ctrl, g),
+                          bandwidth(p, ctrl, g, axis=2)])
+
+    kp = jnp.asarray(30.0)
+    vals = np.asarray(quantities(kp))
+    assert 0.05 < vals[0] < 1.0 and vals[1] > 1.0 and 0.1 < vals[2] < 100.0
+    grad = np.asarray(jax.jacfwd(quantities)(kp))
+    h = 1e-3
+    fd = (np.asarray(quantities(kp + h)) - np.asarray(quantities(kp - h))) / (2 * h)
+    np.testing.assert_allclose(grad, fd, rtol=1e-4)
+    assert np.all(np.abs(grad) > 0)
+    # reverse mode agrees with forward mode (the tuner uses either)
+    rev = jax.grad(lambda k: quantities(k)[0])(kp)
+    np.testing.assert_allclose(float(rev), grad[0], rtol=1e-8)
