@@ -2,6 +2,8 @@
 finite differences, the open-loop modes against the locked-valve hand calculation, and the
 gradients of the tuner's differentiable quantities against finite differences."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,8 +13,8 @@ from jax.flatten_util import ravel_pytree
 import ups3s_jax as ups
 from ups3s_jax.analysis import (linearize, linearize_loop, locked_valve_modes, modes,
                                 plant_trim)
-from ups3s_jax.analysis.frequency import (bandwidth, gain_margin, yaw_damping_ratio,
-                                          frequency_response)
+from ups3s_jax.analysis.frequency import (frequency_response, loop_quantities,
+                                          yaw_damping_from_closed, yaw_damping_ratio)
 from ups3s_jax.analysis.linearize import PLANT_STATES, _reference_sample
 from ups3s_jax.control.base import Measurement
 from ups3s_jax.integrate import integrate_fixed
@@ -150,15 +152,16 @@ def test_frequency_response_against_python_control():
 
 
 def test_differentiable_quantities_gradients_match_finite_differences():
+    """yaw damping, all-valves gain margin and yaw bandwidth (one linearisation,
+    ``loop_quantities``; at the plant trim, ``equilibrium=False``, the tuner's cheap path):
+    forward and reverse mode against central differences in kp."""
     p = ups.default_params()
     ctrl = _pid()
     g0 = ctrl.default_gains()
 
     @jax.jit
     def quantities(kp):
-        g = g0._replace(kp=kp)
-        return jnp.stack([yaw_damping_ratio(p, ctrl, g), gain_margin(p, ctrl, g),
-                          bandwidth(p, ctrl, g, axis=2)])
+        return loop_quantities(p, ctrl, g0._replace(kp=kp), axis=2, equilibrium=False)
 
     kp = jnp.asarray(30.0)
     vals = np.asarray(quantities(kp))
@@ -168,6 +171,12 @@ def test_differentiable_quantities_gradients_match_finite_differences():
     fd = (np.asarray(quantities(kp + h)) - np.asarray(quantities(kp - h))) / (2 * h)
     np.testing.assert_allclose(grad, fd, rtol=1e-4)
     assert np.all(np.abs(grad) > 0)
-    # reverse mode agrees with forward mode (the tuner uses either)
-    rev = jax.grad(lambda k: quantities(k)[0])(kp)
-    np.testing.assert_allclose(float(rev), grad[0], rtol=1e-8)
+    # reverse mode through the eigenvalues (the tuner may use either mode), on the loop matrix
+    parts = linearize_loop(p, ctrl, g0, equilibrium=False)
+    zeta = lambda a: yaw_damping_from_closed(dataclasses.replace(parts.closed, A=a))  # noqa
+    direction = jnp.asarray(np.random.default_rng(0).standard_normal(parts.closed.A.shape))
+    fwd = jax.jvp(zeta, (parts.closed.A,), (direction,))[1]
+    rev = jnp.sum(jax.grad(zeta)(parts.closed.A) * direction)
+    np.testing.assert_allclose(float(rev), float(fwd), rtol=1e-8)
+    assert float(yaw_damping_ratio(p, ctrl, g0, equilibrium=False)) == pytest.approx(
+        float(zeta(parts.closed.A)), rel=1e-12)

@@ -1,4 +1,4 @@
-"""Command line: ``ups3s info | simulate | paper | sweep | tune``.
+"""Command line: ``ups3s info | simulate | paper | sweep | tune | analyze``.
 
 The top layer: it calls the library (``ups3s_jax``), the tuner (``tuning``) and the studies
 (``experiments``), and turns their errors into messages. Every subcommand runs in float64
@@ -486,11 +486,42 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict]:
                                   help="gradient-based gain tuning on the paper motion; writes "
                                        "the tuned gains JSON, loss curve and before/after plots")
     _add_tune_arguments(subs["tune"], controllers)
+    ana = subs["analyze"] = sub.add_parser(
+        "analyze", parents=[common], help="linear analysis: modes, margins, bandwidth, Bode "
+                                          "plots, step and torque-step metrics, realised "
+                                          "impedance, measured FRFs (docs/analysis.md)")
+    ana.add_argument("--quick", action="store_true",
+                     help="hand-set compound and PID only, shorter experiments")
+    ana.add_argument("--quiet", action="store_true", help="no progress lines")
+    ana.add_argument("--out", default="out/analysis", help="output folder")
     return parser, subs
 
 
+def cmd_analyze(args) -> int:
+    import time
+
+    _enable_x64()
+    from experiments.analysis.run import run_study
+
+    _writable(args.out)
+    t0 = time.perf_counter()
+    print("ups3s analyze: linearised sampled-data loops of the hand-set and tuned controllers at "
+          "home, with nonlinear rollouts for comparison")
+    _compiling_notice("the linearisations and rollouts")
+
+    def progress(msg):
+        print(f"  [{time.perf_counter() - t0:5.0f} s] {msg}", file=sys.stderr, flush=True)
+
+    result = run_study(args.out, quick=args.quick, progress=None if args.quiet else progress)
+    print(result["summary"])
+    print(f"files in {args.out}/:")
+    for path in result["files"]:
+        print(f"  {path}")
+    return 0
+
+
 COMMANDS = {"info": cmd_info, "simulate": cmd_simulate, "paper": cmd_paper,
-            "sweep": cmd_sweep, "tune": cmd_tune}
+            "sweep": cmd_sweep, "tune": cmd_tune, "analyze": cmd_analyze}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -24,3 +24,5 @@ from .trajectory_io import load_trajectory, read_provenance, save_trajectory, tr
 from .metrics import (comprehensive_error, command_speed, attitude_error, error_summary,
                       error_report, binned_error_vs_speed, smooth_comprehensive_error)
 from . import control, hydraulics
+from . import analysis
+from .analysis import linearize

@@ -23,16 +23,18 @@ stable open loop), is L(z) = -K(z) P(z) (3 x 3). Margins are given two ways:
                    loop matrix reaches 1); exact for the linearisation, differentiable.
 
 Differentiable quantities (for tuning constraints; all take (p, controller, gains) and return a
-scalar, work under jit / jvp / grad with respect to the gains and the plant parameters):
+scalar, work under jit / jvp / grad with respect to the gains and the plant parameters;
+``equilibrium=False`` linearises at the plant's static trim with the settled controller instead
+of the closed loop's own equilibrium: about half the compile time and no second derivatives of
+the plant in a gradient, values within ~1e-3 relative at home, see ``linearize_loop``):
 
   :func:`yaw_damping_ratio`  damping ratio of the closed-loop yaw mode
   :func:`gain_margin`        simultaneous gain margin (ratio; 20 log10 for dB)
   :func:`bandwidth`          -3 dB bandwidth of reference -> attitude (Hz)
+  :func:`loop_quantities`    the three from one linearisation (use it when you need several)
 """
 
 from __future__ import annotations
-
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -44,6 +46,7 @@ from .linearize import LoopParts, StateSpace, linearize_loop
 __all__ = ["frequency_response", "reference_response", "loop_transfer", "loop_at_a_time",
            "classical_margins", "closed_loop_matrix", "spectral_radius", "gain_margin",
            "gain_margin_from_parts", "bandwidth", "bandwidth_from_closed", "yaw_damping_ratio",
+           "loop_quantities",
            "yaw_damping_from_closed", "YAW_BAND_HZ"]
 
 YAW_BAND_HZ = (4.0, 30.0)
@@ -126,9 +129,8 @@ def classical_margins(freq_hz, l) -> dict:
         if np.isnan(out["gain_crossover_hz"]) and mag[k] >= 1 > mag[k + 1]:
             a = np.log(mag[k]) / (np.log(mag[k]) - np.log(mag[k + 1]))
             phase = ph[k] + a * (ph[k + 1] - ph[k])
-            out.update(phase_margin_deg=float(np.degrees(phase + np.pi) % 360 if
-                                              np.degrees(phase + np.pi) > 360 else
-                                              np.degrees(phase + np.pi)),
+            pm = float(np.degrees(phase + np.pi))
+            out.update(phase_margin_deg=pm % 360 if pm > 360 else pm,
                        gain_crossover_hz=float(f[k] + a * (f[k + 1] - f[k])))
     return out
 
@@ -138,7 +140,8 @@ def classical_margins(freq_hz, l) -> dict:
 
 
 def closed_loop_matrix(parts: LoopParts, k=1.0):
-    """The closed-loop matrix with the valve commands scaled by ``k`` (k = 1: ``parts.closed.A``)."""
+    """The closed-loop matrix with the valve commands scaled by ``k`` (k = 1: the closed loop's
+    A)."""
     ad, bd, c = parts.plant_d.A, parts.plant_d.B, parts.plant_d.C
     bdu = bd[:, :3]
     ny = 6
@@ -266,12 +269,25 @@ def yaw_damping_from_closed(closed: StateSpace, band_hz=YAW_BAND_HZ):
 # (p, controller, gains) entry points for the tuner
 
 
-@functools.partial(jax.jit, static_argnames=("controller", "dt", "settle_ticks"))
-def _parts(p: Params, controller, gains, q=None, dt=None, settle_ticks=50):
-    return linearize_loop(p, controller, gains, q, dt=dt, settle_ticks=settle_ticks)
+def _parts(p: Params, controller, gains, q=None, equilibrium=True):
+    return linearize_loop(p, controller, gains, q, equilibrium=equilibrium)
 
 
-def yaw_damping_ratio(p: Params, controller, gains=None, q=None, band_hz=YAW_BAND_HZ):
+def loop_quantities(p: Params, controller, gains=None, q=None, band_hz=YAW_BAND_HZ,
+                    k_max: float = 1e3, axis: int = 0, equilibrium: bool = True):
+    """(yaw damping ratio, simultaneous gain margin, bandwidth (Hz) on ``axis``) of the
+    linearised sampled-data loop at the static equilibrium at ``q`` (default home), from one
+    linearisation (cheaper than the three functions below, which each linearise). A jnp (3,)
+    array, differentiable in the gains and in ``p``."""
+    gains = controller.default_gains() if gains is None else gains
+    parts = _parts(p, controller, gains, q, equilibrium)
+    return jnp.stack([yaw_damping_from_closed(parts.closed, band_hz),
+                      gain_margin_from_parts(parts, k_max),
+                      bandwidth_from_closed(parts.closed, axis)])
+
+
+def yaw_damping_ratio(p: Params, controller, gains=None, q=None, band_hz=YAW_BAND_HZ,
+                      equilibrium: bool = True):
     """Damping ratio (-) of the closed-loop yaw mode (the soft ~10 Hz hydraulic mode in which
     all three legs move together) of ``controller`` with ``gains`` on plant ``p``, linearised at
     the static equilibrium at ``q`` (default home) as a sampled-data loop
@@ -280,20 +296,22 @@ def yaw_damping_ratio(p: Params, controller, gains=None, q=None, band_hz=YAW_BAN
     ``band_hz``. Note: at rest the linearisation sees the smoothed Coulomb friction's full slope
     F_c / v_c (docs/analysis.md), which damps the mode more than while the legs move."""
     gains = controller.default_gains() if gains is None else gains
-    return yaw_damping_from_closed(_parts(p, controller, gains, q).closed, band_hz)
+    return yaw_damping_from_closed(_parts(p, controller, gains, q, equilibrium).closed, band_hz)
 
 
-def gain_margin(p: Params, controller, gains=None, q=None, k_max: float = 1e3):
+def gain_margin(p: Params, controller, gains=None, q=None, k_max: float = 1e3,
+                equilibrium: bool = True):
     """Simultaneous gain margin (ratio, > 1 for a stable loop; 20 log10 of it in dB) of the
     linearised sampled-data loop at ``q`` (default home): the factor on all three valve commands
     at which it loses stability. See :func:`gain_margin_from_parts`. Differentiable."""
     gains = controller.default_gains() if gains is None else gains
-    return gain_margin_from_parts(_parts(p, controller, gains, q), k_max)
+    return gain_margin_from_parts(_parts(p, controller, gains, q, equilibrium), k_max)
 
 
-def bandwidth(p: Params, controller, gains=None, q=None, axis: int = 0):
+def bandwidth(p: Params, controller, gains=None, q=None, axis: int = 0,
+              equilibrium: bool = True):
     """-3 dB bandwidth (Hz) of reference attitude -> attitude on ``axis`` (0 roll, 1 pitch,
     2 yaw) of the linearised sampled-data loop at ``q`` (default home). See
     :func:`bandwidth_from_closed`. Differentiable."""
     gains = controller.default_gains() if gains is None else gains
-    return bandwidth_from_closed(_parts(p, controller, gains, q).closed, axis)
+    return bandwidth_from_closed(_parts(p, controller, gains, q, equilibrium).closed, axis)

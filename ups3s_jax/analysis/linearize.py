@@ -327,7 +327,7 @@ def _reference_sample(t, q_ref, qdot_ref, p: Params) -> ReferenceSample:
 def linearize_loop(p: Params, controller, gains=None, q=None, qdot=None, *,
                    state: PlantState | None = None, ctrl_state=None, reference=None, u=None,
                    dt: float | None = None, settle_ticks: int = 50,
-                   config: PlantConfig = PlantConfig()) -> LoopParts:
+                   equilibrium: bool = True, config: PlantConfig = PlantConfig()) -> LoopParts:
     """Linearise the sampled-data closed loop of ``controller`` on the plant ``p``.
 
     Args:
@@ -340,19 +340,26 @@ def linearize_loop(p: Params, controller, gains=None, q=None, qdot=None, *,
         None settles the controller as for a trim.
       dt: control period s (default the controller's ``dt`` if it has one, else 1e-3).
       settle_ticks: controller steps along the trim before linearising.
+      equilibrium: at a static trim, move to the closed loop's own equilibrium (module
+        docstring). False linearises at the plant's static equilibrium with the settled
+        controller (zero tracking error; the command differs from the trim input by
+        ``input_mismatch``, ~1e-4 valve units at home): a smaller program (about half the
+        compile time, no second derivatives of the plant under a gradient), for tuning loops.
     Returns: LoopParts (continuous plant, ZOH plant, controller, closed loop, input mismatch).
     """
     gains = controller.default_gains() if gains is None else gains
     dt = float(dt if dt is not None else getattr(controller, "dt", 1e-3))
     _check_config(config)
     return _linearize_loop(p, controller, gains, q, qdot, state, ctrl_state, reference, u, dt,
-                           int(settle_ticks), config)
+                           int(settle_ticks), bool(equilibrium), config)
 
 
-@functools.partial(jax.jit, static_argnames=("controller", "dt", "settle_ticks", "config"))
+@functools.partial(jax.jit, static_argnames=("controller", "dt", "settle_ticks", "equilibrium",
+                                             "config"))
 def _linearize_loop(p, controller, gains, q, qdot, state, ctrl_state, reference, u, dt,
-                    settle_ticks, config):
-    trim = state is None and ctrl_state is None and qdot is None and u is None
+                    settle_ticks, equilibrium, config):
+    trim = (equilibrium and state is None and ctrl_state is None and qdot is None
+            and u is None)
     if state is None:
         state, u_trim = plant_trim(p, q, qdot)
     else:
@@ -439,11 +446,12 @@ def _linearize_loop(p, controller, gains, q, qdot, state, ctrl_state, reference,
     return LoopParts(plant, plant_d, controller_sys, closed, u_c0 - u_trim)
 
 
-def _closed_loop_equilibrium(p, x0, xc0, r0, ctrl_map, config, iterations: int = 6):
+def _closed_loop_equilibrium(p, x0, xc0, r0, ctrl_map, config, iterations: int = 8):
     """(plant state, controller state) with plant_rhs = 0 under the controller's command and the
-    controller state a fixed point of its step, by Newton from (x0, xc0) on
-    R = (f(x, u(x, xc)), xc - xc_next(x, xc)) with a jacfwd Jacobian; the derivative is the
-    implicit one (one Newton step from the non-differentiated root, Jacobian held constant)."""
+    controller state a fixed point of its step, solving R = (f(x, u(x, xc)), xc - xc_next(x, xc))
+    = 0 from (x0, xc0) by chord iterations (the jacfwd Jacobian of the start), then one more
+    step from the non-differentiated root with that Jacobian held constant: its value is the root
+    and its derivative the implicit one (to the start-to-root change of the Jacobian)."""
     n = x0.shape[0]
 
     def residual(z):
@@ -454,10 +462,21 @@ def _closed_loop_equilibrium(p, x0, xc0, r0, ctrl_map, config, iterations: int =
 
     sg = jax.lax.stop_gradient
     z = sg(jnp.concatenate([x0, xc0]))
-    for _ in range(iterations):           # values only: the derivative comes below
-        z = sg(z - jnp.linalg.solve(jax.jacfwd(residual)(z), residual(z)))
-    jac = sg(jax.jacfwd(residual)(z))
-    z = z - jnp.linalg.solve(jac, residual(z))
+    # chord iterations (the Jacobian of the start, factored once; the start is within ~1e-4
+    # valve units of the root), values only ...
+    jac0 = sg(jax.jacfwd(residual)(z))
+    lu = jax.scipy.linalg.lu_factor(jac0)
+
+    def chord(_, z):
+        return sg(z - jax.scipy.linalg.lu_solve(lu, sg(residual(z))))
+
+    z = jax.lax.fori_loop(0, iterations, chord, z)
+    # ... then one step from the non-differentiated root with that Jacobian held constant: its
+    # value is the root (the step only removes round-off), its derivative the implicit one,
+    # -J^-1 dR/dtheta, with J of the start (within ~1e-3 relative of the root's: the start is
+    # the plant trim, ~1e-4 valve units away; a second Jacobian at the root would double the
+    # compile time for a correction of that order to a correction)
+    z = z - jax.scipy.linalg.lu_solve(lu, residual(z))
     u_star = ctrl_map(z[n:], _plant_outputs(z[:n], p), r0)[1]
     return z, u_star
 

@@ -1,0 +1,355 @@
+"""``run_analysis``: the linear-analysis study behind ``ups3s analyze`` (docs/analysis.md).
+
+For each case (a controller and a gains set) it linearises the sampled-data loop at home and
+writes: the mode tables (open loop, closed loop; at home and at points along the paper motion),
+margins and bandwidth, Bode plots and their data, attitude-step and torque-step metrics with
+the realised stiffness and damping against the commanded ones, and the nonlinear loop's
+measured frequency responses over the linear predictions. Files go to ``out_dir``; the return
+value holds the summary text and the list of files.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import pathlib
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..control import get_controller, load_gains
+from ..io import atomic_write_bytes, atomic_write_text
+from ..params import Params, default_params
+from ..references import paper_motion
+from ..simulation import control_times
+from . import experiments as ex
+from .frequency import (bandwidth_from_closed, classical_margins, gain_margin_from_parts,
+                        loop_at_a_time, loop_transfer, reference_response,
+                        yaw_damping_from_closed, frequency_response)
+from .linearize import discretize, linearize_loop, linearize_plant
+from .modes import locked_valve_modes, modes, modes_table
+from .plots import bode_figure, frf_figure, step_figure
+
+__all__ = ["run_analysis", "HAND_SET_CASES", "Case"]
+
+class Case:
+    """One analysed loop: ``label``, controller family ``controller``, and ``gains``: None
+    (hand-set) or a gains file (``path`` or ``path#label``)."""
+
+    def __init__(self, label: str, controller: str, gains: str | None = None):
+        self.label, self.controller, self.gains = label, controller, gains
+
+    def build(self, dt: float = 1e-3):
+        ctrl = get_controller(self.controller, dt)
+        g = ctrl.default_gains() if self.gains is None else load_gains(self.gains, ctrl)
+        return ctrl, jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), g)
+
+
+HAND_SET_CASES = (
+    Case("compound hand-set", "compound"),
+    Case("joint hand-set", "joint"),
+    Case("pid hand-set", "pid"),
+)
+
+
+def _slug(label: str) -> str:
+    return label.replace(" ", "_").replace("-", "_")
+
+
+def _mode_rows(mode_list, keep=lambda m: True):
+    return [dict(frequency_hz=m.frequency_hz, damping=m.damping, label=m.label,
+                 s_real=float(np.real(m.s)) if np.isfinite(abs(m.s)) else None,
+                 s_imag=float(np.imag(m.s)) if np.isfinite(abs(m.s)) else None)
+            for m in mode_list if keep(m)]
+
+
+def _main_modes(mode_list):
+    """The modes that matter for tracking: the oscillatory or real modes with a mechanical label
+    below 200 Hz (the spool, delay and slow pressure modes are in the full tables)."""
+    return [m for m in mode_list if m.label in ("roll", "pitch", "yaw", "roll/pitch")
+            and 0.1 < m.frequency_hz < 200]
+
+
+def _fmt_modes(mode_list) -> str:
+    return ", ".join(f"{m.label} {m.frequency_hz:.3g} Hz / {m.damping:.2f}"
+                     for m in _main_modes(mode_list))
+
+
+def run_analysis(out_dir="out/analysis", cases=HAND_SET_CASES, p: Params | None = None,
+                 quick: bool = False, progress: Callable[[str], None] | None = print,
+                 sections=("cases", "along", "frf")) -> dict:
+    """Run the study and write its files. ``cases``: Case values (default the hand-set
+    compound, joint-only and PID; ``experiments/analysis/run.py`` adds the tuned gains of
+    benchmarks/results). ``quick``: the hand-set compound and PID cases only, shorter
+    experiments (a smoke run). ``sections``: any of "cases" (per-case linearisation, margins,
+    steps, torque steps), "along" (modes along the paper motion), "frf" (measured frequency
+    responses); tables are rewritten after every case, so a long run can be read as it goes.
+    Returns dict(summary=str, files=[paths], results=dict)."""
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    p = default_params(jnp.float64) if p is None else p
+    say = progress or (lambda s: None)
+    if quick:
+        cases = tuple(c for c in cases if c.label in ("compound hand-set", "pid hand-set"))
+    files: list[pathlib.Path] = []
+    results: dict = {"cases": {}}
+    t_all = time.perf_counter()
+
+    def write(name, text):
+        path = atomic_write_text(out / name, text)
+        files.append(path)
+        return path
+
+    def save(fig, name):
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=110)
+        files.append(atomic_write_bytes(out / name, buf.getvalue()))
+
+    def write_csv(name, columns, header):
+        buf = io.StringIO()
+        np.savetxt(buf, np.column_stack(columns), delimiter=",", header=header, comments="")
+        write(name, buf.getvalue())
+
+    # ---- open loop at home
+    say("linearising the plant at home (open loop)")
+    plant = linearize_plant(p)
+    ol = modes(plant)
+    p_nc = p.replace(coulomb_friction=jnp.zeros_like(p.coulomb_friction))
+    ol_nc = modes(linearize_plant(p_nc))
+    hand, _ = locked_valve_modes(p)
+    results["open_loop"] = dict(modes=_mode_rows(ol), modes_without_coulomb=_mode_rows(ol_nc),
+                                hand_calculation_hz=hand.tolist())
+    text = ["# Modes at home (static equilibrium)", "",
+            "Open loop, default plant:", "", modes_table(ol), "",
+            "Open loop without Coulomb friction (F_c = 0):", "", modes_table(ol_nc), "",
+            "Locked-valve hand calculation (docs/analysis.md section 2): "
+            + ", ".join(f"{f:.4g} Hz" for f in hand), ""]
+
+    freq = np.logspace(-1, np.log10(499.0), 600)
+    plant_d = discretize(plant, 1e-3)
+    g_ol = np.asarray(frequency_response(plant.select(inputs=("u1",), outputs=(
+        "x1_1", "x1_2", "x1_3")), jnp.asarray(freq)))[:, :, 0]
+    g_old = np.asarray(frequency_response(plant_d.select(inputs=("u1",), outputs=(
+        "x1_1", "x1_2", "x1_3")), jnp.asarray(freq)))[:, :, 0]
+    save(bode_figure(freq, {"u1 -> x1_1": g_ol[:, 0], "u1 -> x1_2": g_ol[:, 1],
+                            "u1 -> x1_1 (ZOH, 1 kHz)": g_old[:, 0]},
+                     "open loop at home: valve 1 input -> leg displacements", "m"),
+         "bode_open_loop.png")
+    write_csv("bode_open_loop.csv", [freq, np.abs(g_ol), np.degrees(np.angle(g_ol))],
+              "f_hz,mag_x1_1,mag_x1_2,mag_x1_3,phase_x1_1_deg,phase_x1_2_deg,phase_x1_3_deg "
+              "(continuous plant; m per valve unit)")
+
+    def write_tables():
+        lines = ["# Margins, bandwidth and yaw damping at home (sampled-data linearisation)", "",
+                 "| case | valve-1 loop GM (dB) | at (Hz) | PM (deg) | crossover (Hz) | "
+                 "all-valves GM | BW roll (Hz) | BW yaw (Hz) | yaw damping | mechanical modes |",
+                 "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+        for label, m1, gm, bw, zy, cl in margin_rows:
+            lines.append(f"| {label} | {m1['gain_margin_db']:.1f} | "
+                         f"{m1['phase_crossover_hz']:.3g} | "
+                         f"{m1['phase_margin_deg']:.1f} | {m1['gain_crossover_hz']:.3g} | "
+                         f"{gm:.3g} | {bw[0]:.3g} | {bw[2]:.3g} | {zy:.3f} | {_fmt_modes(cl)} |")
+        lines += ["", "# Attitude steps of 1 mrad (nonlinear rollout; linearisation in brackets)",
+                  "", "| case | axis | rise time (ms) | overshoot (%) | settling 2 % (ms) | "
+                  "steady-state error (%) |", "|---|---|---:|---:|---:|---:|"]
+        for label, axis, st in step_rows:
+            n, li = st["nonlinear"], st["linear"]
+            lines.append(f"| {label} | {axis} | "
+                         f"{1e3 * n.rise_time:.1f} [{1e3 * li.rise_time:.1f}] | "
+                         f"{100 * n.overshoot:.1f} [{100 * li.overshoot:.1f}] | "
+                         f"{1e3 * n.settling_time:.0f} [{1e3 * li.settling_time:.0f}] | "
+                         f"{100 * n.steady_state_error:.2f} [{100 * li.steady_state_error:.2f}] |")
+        lines += ["", "# External torque steps at home: deflection, recovery, realised impedance",
+                  "", "| case | axis | torque (N m) | peak (mrad) [lin] | final (mrad) [lin] | "
+                  "recovery (ms) | static K (N m/rad) [lin] | fitted K (N m/rad) | fitted C "
+                  "(N m s/rad) | R^2 | commanded K / C |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+        for label, axis, torque, ts, gains in torque_rows:
+            ai = ("roll", "pitch", "yaw").index(axis)
+            cmd = "-"
+            if hasattr(gains, "K"):
+                cmd = (f"{float(np.asarray(gains.K)[ai]):.3g} / "
+                       f"{float(np.asarray(gains.C)[ai]):.3g}")
+            lines.append(
+                f"| {label} | {axis} | {torque:g} | "
+                f"{1e3 * ts.peak:.4g} [{1e3 * ts.linear_peak:.4g}] | "
+                f"{1e3 * ts.final:.3g} [{1e3 * ts.linear_final:.3g}] | "
+                f"{_ms(ts.recovery_time)} | "
+                f"{ts.static_stiffness:.3g} [{ts.linear_static_stiffness:.3g}] | "
+                f"{ts.fit.stiffness:.3g} | {ts.fit.damping:.3g} | {ts.fit.r2:.3f} | {cmd} |")
+        table = "\n".join(lines) + "\n"
+        atomic_write_text(out / "tables.md", table)
+        return table
+
+    # ---- per case
+    margin_rows, step_rows, torque_rows = [], [], []
+    ref_bode = {}
+    steps_fig, torque_fig = {}, {}
+    parts_by_case = {}
+    for case in (cases if "cases" in sections else ()):
+        t0 = time.perf_counter()
+        say(f"{case.label}: linearising the closed loop")
+        ctrl, gains = case.build()
+        parts = linearize_loop(p, ctrl, gains)
+        parts_by_case[case.label] = (ctrl, gains, parts)
+        cl = modes(parts.closed)
+        L = loop_transfer(parts, jnp.asarray(freq))
+        lat = np.asarray(loop_at_a_time(L))
+        m1 = classical_margins(freq, lat[:, 0])
+        gm = float(gain_margin_from_parts(parts))
+        bw = [float(bandwidth_from_closed(parts.closed, a)) for a in range(3)]
+        zeta_yaw = float(yaw_damping_from_closed(parts.closed))
+        t_ref = np.asarray(reference_response(parts.closed, jnp.asarray(freq)))
+        ref_bode[case.label] = t_ref
+        res = dict(modes=_mode_rows(cl), loop_valve1=m1, simultaneous_gain_margin=gm,
+                   bandwidth_hz=dict(zip(("roll", "pitch", "yaw"), bw)),
+                   yaw_damping_ratio=zeta_yaw)
+        text += [f"Closed loop, {case.label}:", "", modes_table(cl), ""]
+        margin_rows.append((case.label, m1, gm, bw, zeta_yaw, cl))
+
+        say(f"{case.label}: attitude steps and torque steps (nonlinear rollouts)")
+        dur = 1.0 if quick else 2.0
+        for axis, size in ((0, 1e-3), (2, 1e-3)):
+            st = ex.attitude_step(p, ctrl, gains, axis, size, 0.1, dur, parts)
+            step_rows.append((case.label, ("roll", "pitch", "yaw")[axis], st))
+            if axis == 0:
+                steps_fig[case.label] = (st["t"], st["q"], st["q_linear"])
+        for axis, torque in ((0, 100.0), (2, 20.0)):
+            ts = ex.torque_step(p, ctrl, gains, axis, torque, 0.1, dur, parts)
+            torque_rows.append((case.label, ("roll", "pitch", "yaw")[axis], torque, ts,
+                                gains))
+            if axis == 0:
+                torque_fig[case.label] = (ts.t, ts.q, ts.q_linear)
+        res["steps"] = {f"{r[1]}": r[2]["nonlinear"]._asdict() for r in step_rows
+                        if r[0] == case.label}
+        res["steps_linear"] = {f"{r[1]}": r[2]["linear"]._asdict() for r in step_rows
+                               if r[0] == case.label}
+        res["torque_steps"] = {
+            f"{r[1]}": dict(torque=r[2], peak=r[3].peak, final=r[3].final,
+                            recovery_time=r[3].recovery_time,
+                            static_stiffness=r[3].static_stiffness,
+                            fit_stiffness=r[3].fit.stiffness, fit_damping=r[3].fit.damping,
+                            fit_r2=r[3].fit.r2, linear_peak=r[3].linear_peak,
+                            linear_final=r[3].linear_final,
+                            linear_static_stiffness=r[3].linear_static_stiffness)
+            for r in torque_rows if r[0] == case.label}
+        results["cases"][case.label] = res
+        say(f"{case.label}: done in {time.perf_counter() - t0:.0f} s")
+        write_tables()
+        atomic_write_text(out / "modes_home.md", "\n".join(text) + "\n")
+
+    if "cases" in sections:
+        files.append(out / "modes_home.md")
+        files.append(out / "tables.md")
+
+    # ---- closed-loop Bode (reference -> attitude)
+    if "cases" in sections:
+        for axis, name in ((0, "roll"), (2, "yaw")):
+            save(bode_figure(freq, {k: v[:, axis, axis] for k, v in ref_bode.items()},
+                             f"closed loop at home: reference {name} -> {name}"),
+                 f"bode_closed_loop_{name}.png")
+        header = "f_hz," + ",".join(f"{_slug(k)}_{a}_{q}" for k in ref_bode for a in
+                                    ("roll", "yaw") for q in ("mag", "phase_deg"))
+        cols = [freq]
+        for v in ref_bode.values():
+            for axis in (0, 2):
+                cols += [np.abs(v[:, axis, axis]), np.degrees(np.angle(v[:, axis, axis]))]
+        write_csv("bode_closed_loop.csv", cols, header)
+        save(step_figure(steps_fig, "1 mrad roll reference step", "roll (rad)"),
+             "step_roll.png")
+        save(step_figure(torque_fig, "100 N m roll torque step", "roll deflection (rad)"),
+             "torque_step_roll.png")
+
+
+    def hand_set(label):
+        if label not in parts_by_case:
+            ctrl, gains = Case(label, label.split()[0]).build()
+            parts_by_case[label] = (ctrl, gains, linearize_loop(p, ctrl, gains))
+        return parts_by_case[label]
+
+    # ---- modes along the paper motion
+    say("modes along the paper motion (compound and PID, hand-set)")
+    times = (0.0, 2.5, 5.0) if quick else (0.0, 2.5, 5.0, 7.5, 10.0)
+    duration = times[-1] + 0.5
+    along_text = ["# Modes along the paper motion (frozen-time linearisations of the closed "
+                  "loop at points of its nonlinear rollout, ideal sensors)", "",
+                  "| case | t (s) | open-loop mechanical modes (f_n / damping) | closed-loop "
+                  "mechanical modes (f_n / damping) |", "|---|---:|---|---|"]
+    results["along_paper_motion"] = {}
+    for label in (("compound hand-set", "pid hand-set") if "along" in sections else ()):
+        ctrl, gains, _ = hand_set(label)
+        ref = paper_motion(control_times(duration, 1e-3, jnp.float64))
+        pts = ex.points_along(p, ctrl, gains, ref, times)
+        rows = []
+        for tk, parts_k in pts:
+            ol_k, cl_k = modes(parts_k.plant), modes(parts_k.closed)
+            along_text.append(f"| {label} | {tk:g} | {_fmt_modes(ol_k)} | {_fmt_modes(cl_k)} |")
+            rows.append(dict(t=tk, open_loop=_mode_rows(_main_modes(ol_k)),
+                             closed_loop=_mode_rows(_main_modes(cl_k)),
+                             yaw_damping_ratio=float(yaw_damping_from_closed(parts_k.closed)),
+                             simultaneous_gain_margin=float(gain_margin_from_parts(parts_k))))
+        results["along_paper_motion"][label] = rows
+    along_text.append("")
+    along_text.append("| case | t (s) | closed-loop yaw damping | simultaneous gain margin |")
+    along_text.append("|---|---:|---:|---:|")
+    for label, rows in results["along_paper_motion"].items():
+        for r in rows:
+            along_text.append(f"| {label} | {r['t']:g} | {r['yaw_damping_ratio']:.3f} | "
+                              f"{r['simultaneous_gain_margin']:.3g} |")
+    if "along" in sections:
+        write("modes_paper_motion.md", "\n".join(along_text) + "\n")
+
+    # ---- nonlinear FRFs against the linear predictions
+    say("measured frequency responses of the nonlinear loop (multisine rollouts)")
+    periods = 2 if quick else 4
+    frf_results = {}
+    for label in (("compound hand-set", "pid hand-set") if "frf" in sections else ()):
+        ctrl, gains, parts = hand_set(label)
+        for axis, name in ((0, "roll"), (2, "yaw")):
+            meas = {}
+            for amp in (2e-4, 2e-3):
+                d = ex.reference_frf(p, ctrl, gains, axis, amp, 0.5, 40.0, 2.0, periods,
+                                     parts=parts)
+                meas[f"{label}, {amp:g} rad"] = d
+                frf_results[f"{label} {name} {amp:g}"] = {
+                    k: (np.asarray(v).tolist() if not np.iscomplexobj(v) else
+                        dict(re=np.real(v).tolist(), im=np.imag(v).tolist()))
+                    for k, v in d.items()}
+            save(frf_figure(meas, f"{label}: reference {name} -> {name}, nonlinear vs "
+                                  "linear"), f"frf_{_slug(label)}_{name}.png")
+    for amp in ((0.005, 0.05) if "frf" in sections else ()):
+        d = ex.valve_frf(p, amp, 0, 0.5, 100.0, 2.0, periods)
+        frf_results[f"open loop valve 1 {amp:g}"] = {
+            k: (np.asarray(v).tolist() if not np.iscomplexobj(v) else
+                dict(re=np.real(v).tolist(), im=np.imag(v).tolist())) for k, v in d.items()}
+        save(frf_figure({f"u1 -> x1_1, {amp:g}": dict(f=d["f"], H=d["H"][:, 0],
+                                                      coherence=d["coherence"][:, 0],
+                                                      linear=d["linear"][:, 0])},
+                        "open loop: valve 1 -> leg 1, nonlinear vs linear"),
+             f"frf_open_loop_{amp:g}.png")
+    if "frf" in sections:
+        write("frf.json", json.dumps(frf_results))
+
+    table = write_tables()
+    write("analysis.json", json.dumps(results, default=_json_default, indent=1))
+    wall = time.perf_counter() - t_all
+    summary = table + f"\n(wall time {wall:.0f} s)\n"
+    return dict(summary=summary, files=[str(f) for f in files], results=results)
+
+
+def _ms(seconds) -> str:
+    return "-" if not np.isfinite(seconds) else f"{1e3 * seconds:.0f}"
+
+
+def _json_default(x):
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, complex):
+        return [x.real, x.imag]
+    return str(x)
+
