@@ -1,6 +1,7 @@
 """The linear-analysis study of docs/analysis.md: hand-set and tuned compound impedance,
 joint-only impedance and PID (``ups3s analyze`` runs it; or ``python -m experiments.analysis.run
-[out_dir] [--quick] [--cases=LABEL,LABEL] [--sections=cases,along,frf]``).
+[out_dir] [--quick] [--cases=LABEL,LABEL] [--sections=cases,along,frf] [--equilibrium=0]
+[--rollouts=0]``).
 
 The tuned gains are those of the robust-tuning comparison (benchmarks/results/
 tuning_nominal_vs_robust_{compound,pid}_gains.json, docs/tuning.md): nominal-tuned and
@@ -34,10 +35,11 @@ CASES = (
 
 
 def run_study(out_dir="out/analysis", quick: bool = False, progress=print, cases=None,
-              sections=("cases", "along", "frf")) -> dict:
+              sections=("cases", "along", "frf"), **options) -> dict:
     """``run_analysis`` over :data:`CASES` (or the cases whose labels are in ``cases``)."""
     chosen = CASES if cases is None else tuple(c for c in CASES if c.label in cases)
-    return run_analysis(out_dir, chosen, quick=quick, progress=progress, sections=sections)
+    return run_analysis(out_dir, chosen, quick=quick, progress=progress, sections=sections,
+                        **options)
 
 
 if __name__ == "__main__":
@@ -48,7 +50,9 @@ if __name__ == "__main__":
     opts = dict(a[2:].split("=", 1) for a in sys.argv[1:] if a.startswith("--") and "=" in a)
     result = run_study(args[0] if args else "out/analysis", quick="--quick" in sys.argv,
                        cases=opts["cases"].split(",") if "cases" in opts else None,
-                       sections=tuple(opts.get("sections", "cases,along,frf").split(",")))
+                       sections=tuple(opts.get("sections", "cases,along,frf").split(",")),
+                       equilibrium=opts.get("equilibrium", "1") != "0",
+                       rollouts=opts.get("rollouts", "1") != "0")
     print(result["summary"])
     for path in result["files"]:
         print(f"  {path}")

@@ -80,13 +80,16 @@ def _fmt_modes(mode_list) -> str:
 
 def run_analysis(out_dir="out/analysis", cases=HAND_SET_CASES, p: Params | None = None,
                  quick: bool = False, progress: Callable[[str], None] | None = print,
-                 sections=("cases", "along", "frf")) -> dict:
+                 sections=("cases", "along", "frf"), equilibrium: bool = True,
+                 rollouts: bool = True) -> dict:
     """Run the study and write its files. ``cases``: Case values (default the hand-set
     compound, joint-only and PID; ``experiments/analysis/run.py`` adds the tuned gains of
     benchmarks/results). ``quick``: the hand-set compound and PID cases only, shorter
     experiments (a smoke run). ``sections``: any of "cases" (per-case linearisation, margins,
     steps, torque steps), "along" (modes along the paper motion), "frf" (measured frequency
     responses); tables are rewritten after every case, so a long run can be read as it goes.
+    ``equilibrium``: passed to ``linearize_loop``; ``rollouts`` False skips the step and torque
+    experiments of the cases (linear tables only).
     Returns dict(summary=str, files=[paths], results=dict)."""
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -193,7 +196,7 @@ def run_analysis(out_dir="out/analysis", cases=HAND_SET_CASES, p: Params | None 
         t0 = time.perf_counter()
         say(f"{case.label}: linearising the closed loop")
         ctrl, gains = case.build()
-        parts = linearize_loop(p, ctrl, gains)
+        parts = linearize_loop(p, ctrl, gains, equilibrium=equilibrium)
         parts_by_case[case.label] = (ctrl, gains, parts)
         cl = modes(parts.closed)
         L = loop_transfer(parts, jnp.asarray(freq))
@@ -212,12 +215,12 @@ def run_analysis(out_dir="out/analysis", cases=HAND_SET_CASES, p: Params | None 
 
         say(f"{case.label}: attitude steps and torque steps (nonlinear rollouts)")
         dur = 1.0 if quick else 2.0
-        for axis, size in ((0, 1e-3), (2, 1e-3)):
+        for axis, size in (((0, 1e-3), (2, 1e-3)) if rollouts else ()):
             st = ex.attitude_step(p, ctrl, gains, axis, size, 0.1, dur, parts)
             step_rows.append((case.label, ("roll", "pitch", "yaw")[axis], st))
             if axis == 0:
                 steps_fig[case.label] = (st["t"], st["q"], st["q_linear"])
-        for axis, torque in ((0, 100.0), (2, 20.0)):
+        for axis, torque in (((0, 100.0), (2, 20.0)) if rollouts else ()):
             ts = ex.torque_step(p, ctrl, gains, axis, torque, 0.1, dur, parts)
             torque_rows.append((case.label, ("roll", "pitch", "yaw")[axis], torque, ts,
                                 gains))
@@ -267,7 +270,8 @@ def run_analysis(out_dir="out/analysis", cases=HAND_SET_CASES, p: Params | None 
     def hand_set(label):
         if label not in parts_by_case:
             ctrl, gains = Case(label, label.split()[0]).build()
-            parts_by_case[label] = (ctrl, gains, linearize_loop(p, ctrl, gains))
+            parts_by_case[label] = (ctrl, gains, linearize_loop(p, ctrl, gains,
+                                                                equilibrium=equilibrium))
         return parts_by_case[label]
 
     # ---- modes along the paper motion
