@@ -23,9 +23,10 @@ has a kink in x_v and an infinite slope at dp = 0. The contract replaces it by
 No ``jnp.where`` branches are used in the model itself, so values and gradients are finite
 everywhere, including x_v = 0, dp = 0, x2 = 0.
 
-Physical pressures: the effective bulk modulus (:func:`effective_bulk_modulus`) vanishes near zero
-absolute pressure and stays positive below it, so a cavitating chamber settles near 0 Pa
-(entrained air / cavitation) without a clamp, and recovers as soon as oil flows in.
+Physical pressures: the bulk modulus of the oil with its entrained air
+(:func:`effective_bulk_modulus`, a liquid-gas mixture law) follows the gas law near the vapour /
+air-release pressure and vanishes there, so a cavitating chamber approaches that floor without
+crossing it and without a clamp, and recovers as soon as oil flows in.
 
 The reduced (singular-perturbation, Eq. 16-18) model :func:`quasi_static_pressures` solves the
 same regularised flow balance with dP/dt = 0, so the full model converges to it as E' grows.
@@ -164,23 +165,30 @@ def chamber_volumes(displacement, p: Params):
 
 
 def effective_bulk_modulus(pressure, p: Params):
-    """``E(P) = E' tanh(w softplus(P / w) / p_cav)`` (Pa), E' = ``bulk_modulus``,
-    p_cav = ``cavitation_pressure``, w = p_cav / 100.
+    """Bulk modulus of oil with entrained air (Pa), the liquid-gas mixture law
+    (docs/model.md section 4):
 
-    Equal to E' (to 1e-8) above ~10 p_cav = 2 MPa and to E' tanh(P / p_cav) for P >> w; falls
-    to zero near P = 0 (absolute): oil with entrained air, which keeps pressures physical without
-    a clamp. p_cav = 2e5 Pa (0.46 E' at the tank pressure, still stiffer than oil with 0.5 %
-    air): with the earlier 2e4 Pa the collapse was so steep (dE/dP ~ E'/p_cav) that RK4 at the
-    default step went unstable in cavitating chambers and manufactured yaw runaways (docs/model.md
-    section 6). The softplus keeps E(P) > 0 for P < 0 too (it decays like e^(P/w) there): with a
-    plain tanh, E < 0 below zero, and a chamber pushed an ulp below zero by the integrator then
-    ran away to -MPa as soon as oil flowed back in (found by the NumPy peer). Now a chamber pulled
-    with its valve closed sinks below zero only logarithmically (-w ln(1 + a t / w)), and any
-    inflow brings it back.
+      E(P) = E' (1 + theta) / (1 + theta E' / (n P_g)),   theta = alpha (p_atm / P_g)^(1/n),
+
+    E' = ``bulk_modulus`` (the liquid), alpha = ``air_fraction`` (air per liquid volume at
+    p_atm = ``atmospheric_pressure``), n = ``air_polytropic_index``, theta the air volume per
+    liquid volume at the pressure P (polytropic compression), and P_g = pos(P - p_v, p_v) the
+    pressure above the vapour / air-release pressure p_v = ``cavitation_pressure`` (smooth
+    positive part, :func:`smooth_positive`; P_g = P - p_v to 1 % once P > 6 p_v).
+
+    High pressure: E -> E' (theta -> 0; 0.2 % softer at the nominal 3.9 MPa with alpha = 1e-3).
+    Near p_v the air dominates and E -> n P_g: the gas law, so a chamber expanded with its
+    valve closed approaches p_v exponentially (d ln P_g / dt = n Q / V) and never crosses it;
+    below p_v (only an integrator's overshoot gets there) E stays positive and small
+    (P_g ~ p_v^2 / (4 (p_v - P))), so oil flowing in brings the chamber back. alpha = 0 is the
+    pure liquid, E = E' at every pressure (no floor). One log, one exp, two divisions; shapes
+    broadcast.
     """
-    width = 0.01 * p.cavitation_pressure
-    return p.bulk_modulus * jnp.tanh(
-        width * jax.nn.softplus(jnp.asarray(pressure) / width) / p.cavitation_pressure)
+    gas = smooth_positive(jnp.asarray(pressure) - p.cavitation_pressure, p.cavitation_pressure)
+    n = p.air_polytropic_index
+    theta = p.air_fraction * jnp.exp(jnp.log(p.atmospheric_pressure / gas) / n)
+    ng = n * gas
+    return p.bulk_modulus * ng * (1.0 + theta) / (ng + theta * p.bulk_modulus)
 
 
 def pressure_rates(displacement, velocity, pressure_a, pressure_b, spool_position, p: Params):
@@ -494,8 +502,8 @@ def quasi_static_pressures(velocity, spool_position, p: Params, *, bounded: bool
     few kPa of 0 Pa),
     and the compressed chamber's root rises without bound above Ps (in the full model the
     pressure builds until the motion stops). With ``bounded=True`` (default) the root is mapped
-    smoothly into [0, pressure_max]: a softplus floor at 0 Pa (scale cavitation_pressure / 100,
-    the width w of the full model's bulk-modulus softplus; < 1e-9 Pa change at P >= P0) and a softplus ceiling at
+    smoothly into [0, pressure_max]: a softplus floor at 0 Pa (scale cavitation_pressure,
+    2e3 Pa by default; < 1e-9 Pa change at P >= P0) and a softplus ceiling at
     ``pressure_max`` (default 2 Ps; scale Ps / 100), a stand-in for port relief valves that keeps
     the reduced plant from producing unbounded forces (the full model has no relief valve, so the
     two plants differ there by design). There the gradient w.r.t. x2 and x_v fades to zero. ``bounded=False`` returns the raw roots (leakage is evaluated on the raw roots).
@@ -594,7 +602,7 @@ def quasi_static_pressures(velocity, spool_position, p: Params, *, bounded: bool
     pb = pb_s - (-lm_ * res[0] - g_a * res[1]) / det
     if bounded:
         p_hi = 2.0 * ps if pressure_max is None else pressure_max
-        w_lo = 0.01 * p.cavitation_pressure
+        w_lo = p.cavitation_pressure
         w_hi = 0.01 * ps
         pa = _smooth_clip(pa, 0.0, p_hi, w_lo, w_hi)
         pb = _smooth_clip(pb, 0.0, p_hi, w_lo, w_hi)

@@ -11,14 +11,33 @@ step written out inlines it four times, and XLA's compile time grows with the pr
 The arithmetic is the same, in the same order (stage states s + (c_i h) k_{i-1}, the weighted sum
 k1 + 2 k2 + 2 k3 + k4 accumulated left to right, then s + (h/6) sum), so the result is identical
 to :func:`rk4_step`; see docs/performance.md for the compile-time and run-time effect.
+
+Solvers as values. The rollout's integrator is a frozen, hashable dataclass (a static part of
+``RolloutConfig``, so equal solvers share a compiled program), diffrax-style:
+
+  ``solver.init(rhs, state) -> solver_state``
+  ``solver.step(rhs, state, solver_state, h) -> (state, solver_state, error)``
+  ``solver.integrate(rhs, state, interval, substeps) -> (state, error)``
+
+``error`` is a pytree like ``state`` holding the local error estimate of the step, or None for a
+scheme without one. :class:`RK4` is the classical scheme (the values of :func:`integrate_fixed`,
+no estimate); :class:`RK4Embedded` is the same RK4 (identical states, bit for bit) with the
+third-order embedded estimate of the FSAL pair ``b_hat = (1/6, 1/3, 1/3, 0, 1/6)`` (the fifth
+stage is the rate at the step's end, the next step's first stage): ``err = (h/6) (k4 - k5)``,
+the local error of the third-order solution, an upper estimate of RK4's. It costs one extra
+right-hand side per call of ``integrate`` (the rate at the end of the interval). The choice of
+scheme is measured in docs/model.md section 6.
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 
-__all__ = ["rk4_step", "rk4_step_looped", "integrate_fixed"]
+__all__ = ["rk4_step", "rk4_step_looped", "integrate_fixed", "Solver", "RK4", "RK4Embedded",
+           "SOLVERS"]
 
 
 def _axpy(state, rate, h):
@@ -69,3 +88,111 @@ def integrate_fixed(rhs, state, interval, substeps: int, unroll: int = 1,
     if substeps == 1:
         return step(rhs, state, h)
     return jax.lax.fori_loop(0, substeps, lambda _, s: step(rhs, s, h), state, unroll=unroll)
+
+
+# ---------------------------------------------------------------------------------------------
+# solvers as values
+
+
+def _rk4_stages_from(rhs, state, k1, h, stage_loop: bool):
+    """RK4 step from a given first stage k1 = rhs(state): returns (new state, k4). Same arithmetic
+    as :func:`rk4_step` / :func:`rk4_step_looped` (the same stage states and left-to-right sum)."""
+    if not stage_loop:
+        k2 = rhs(_axpy(state, k1, 0.5 * h))
+        k3 = rhs(_axpy(state, k2, 0.5 * h))
+        k4 = rhs(_axpy(state, k3, h))
+        new = jax.tree.map(lambda s, a, b, c, d: s + (h / 6.0) * (a + 2.0 * b + 2.0 * c + d),
+                           state, k1, k2, k3, k4)
+        return new, k4
+    leaves = jax.tree.leaves(state)
+    dtype = jnp.result_type(*leaves) if leaves else jnp.float32
+    shift = jnp.asarray([0.5, 0.5, 1.0], dtype) * h
+    weight = jnp.asarray([2.0, 2.0, 1.0], dtype)
+
+    def stage(i, carry):
+        k_prev, total = carry
+        k = rhs(_axpy(state, k_prev, shift[i]))
+        return k, jax.tree.map(lambda t, kk: t + weight[i] * kk, total, k)
+
+    k4, total = jax.lax.fori_loop(0, 3, stage, (k1, k1))
+    return jax.tree.map(lambda s, t: s + (h / 6.0) * t, state, total), k4
+
+
+@dataclasses.dataclass(frozen=True)
+class Solver:
+    """A fixed-step scheme for ``state' = rhs(state)`` (abstract; see the module docstring).
+    Subclasses are frozen dataclasses: hashable values, equal when their fields are equal.
+
+    ``stage_loop`` (argument of ``step`` / ``integrate``): run the stages as a loop over one
+    copy of ``rhs`` (smaller program, faster compile); ``unroll``: unroll factor of the loop
+    over the substeps."""
+
+    name = "abstract"
+    has_error_estimate = False
+
+    def init(self, rhs, state):
+        return None
+
+    def step(self, rhs, state, solver_state, h, stage_loop: bool = True):
+        raise NotImplementedError
+
+    def integrate(self, rhs, state, interval, substeps: int, unroll: int = 1,
+                  stage_loop: bool = True):
+        """``substeps`` steps of ``interval / substeps`` s: (state, error), error the pytree of
+        the largest |local error estimate| per component over the substeps (None if the scheme
+        has none)."""
+        if substeps < 1:
+            raise ValueError(f"substeps = {substeps} is not allowed: must be an integer >= 1")
+        h = interval / substeps
+        solver_state = self.init(rhs, state)
+        state, solver_state, err = self.step(rhs, state, solver_state, h, stage_loop)
+        if substeps == 1:
+            return state, err
+
+        def body(_, carry):
+            s, ss, e = carry
+            s, ss, e_new = self.step(rhs, s, ss, h, stage_loop)
+            if e is not None:
+                e_new = jax.tree.map(jnp.maximum, e, e_new)
+            return s, ss, e_new
+
+        state, _, err = jax.lax.fori_loop(0, substeps - 1, body, (state, solver_state, err),
+                                          unroll=unroll)
+        return state, err
+
+
+@dataclasses.dataclass(frozen=True)
+class RK4(Solver):
+    """Classical RK4 (the rollout's scheme before the error estimate; states identical to
+    :func:`integrate_fixed`); no error estimate (``error`` is None)."""
+
+    name = "rk4"
+
+    def step(self, rhs, state, solver_state, h, stage_loop: bool = True):
+        stepper = rk4_step_looped if stage_loop else rk4_step
+        return stepper(rhs, state, h), None, None
+
+
+@dataclasses.dataclass(frozen=True)
+class RK4Embedded(Solver):
+    """Classical RK4 with the FSAL third-order embedded error estimate (module docstring).
+
+    The solver state is the rate at the current state (the first stage), so a substep costs
+    four right-hand sides (k2, k3, k4 and the rate at its end, which is the next substep's k1)
+    and a call of ``integrate`` one more (the first k1). The states are those of :class:`RK4`;
+    ``error`` holds |h/6 (k4 - k5)| per component."""
+
+    name = "rk4_embedded"
+    has_error_estimate = True
+
+    def init(self, rhs, state):
+        return rhs(state)
+
+    def step(self, rhs, state, k1, h, stage_loop: bool = True):
+        new, k4 = _rk4_stages_from(rhs, state, k1, h, stage_loop)
+        k5 = rhs(new)
+        err = jax.tree.map(lambda a, b: jnp.abs((h / 6.0) * (a - b)), k4, k5)
+        return new, k5, err
+
+
+SOLVERS = {"rk4": RK4, "rk4_embedded": RK4Embedded}

@@ -54,8 +54,10 @@ class Params:
         erratum, docs/model.md section 4).
       - ``dead_volume_a`` / ``_b`` are the chamber volumes at the stroke end that empties them.
       - ``spool_lap``: each land is open by spool_lap/2 at x_v = 0 (valve centre leakage).
-      - ``cavitation_pressure``: E(P) = E' tanh(w softplus(P/w) / cavitation_pressure),
-        w = cavitation_pressure / 100.
+      - ``bulk_modulus`` E' is the liquid's; with ``air_fraction``, ``air_polytropic_index``
+        and ``atmospheric_pressure`` it gives the mixture modulus E(P) of
+        ``hydraulics.effective_bulk_modulus`` (docs/model.md section 4), which tends to E' at
+        high pressure and to the gas law n (P - p_v) near ``cavitation_pressure`` p_v.
     """
 
     upper_radius: Any = leaf("m", "geometry", "radius R1 of the upper (spherical) joints in {A}",
@@ -114,7 +116,7 @@ class Params:
         "oil density rho (kept for reference: K_Q holds sqrt(2/rho))", allowed=POSITIVE,
         plausible=(600.0, 1200.0), symbol="rho", source="mineral hydraulic oil")
     bulk_modulus: Any = leaf("Pa", "hydraulics",
-        "effective bulk modulus E' of the oil, both chambers", allowed=POSITIVE,
+        "bulk modulus E' of the oil without entrained air, both chambers", allowed=POSITIVE,
         plausible=(1e7, 3e9), symbol="E'",
         source=_HYDRAULIC)
     dead_volume_a: Any = leaf("m^3", "hydraulics",
@@ -156,9 +158,21 @@ class Params:
     end_stop_smoothing: Any = leaf("m", "regularisation",
         "length scale of the smooth end-stop contact onset", allowed=POSITIVE,
         plausible=(1e-7, 0.01), source=_SMOOTHING)
-    cavitation_pressure: Any = leaf("Pa", "regularisation",
-        "pressure scale below which the effective bulk modulus falls to zero", allowed=POSITIVE,
-        plausible=(1000.0, 1e6), symbol="p_cav", source=_SMOOTHING)
+    cavitation_pressure: Any = leaf("Pa", "hydraulics",
+        "vapour / air-release pressure p_v (absolute): the chamber pressure stays above it",
+        allowed=POSITIVE, plausible=(100.0, 5e4), symbol="p_v",
+        source="chosen (2 kPa; docs/model.md, section 4)")
+    air_fraction: Any = leaf("-", "hydraulics",
+        "entrained (undissolved) air per volume of liquid at atmospheric pressure",
+        allowed=Range(0.0, 0.5), plausible=(0.0, 0.05), symbol="alpha",
+        source="chosen (0.1 %; docs/model.md, section 4)")
+    air_polytropic_index: Any = leaf("-", "hydraulics",
+        "polytropic index n of the entrained air (1 isothermal .. 1.4 adiabatic)",
+        allowed=Range(1.0, 1.4), plausible=(1.0, 1.4), symbol="n",
+        source="isothermal (docs/model.md, section 4)")
+    atmospheric_pressure: Any = leaf("Pa", "hydraulics",
+        "pressure at which air_fraction is given (absolute)", allowed=POSITIVE,
+        plausible=(5e4, 1.2e5), symbol="p_atm", source="standard atmosphere")
 
     def replace(self, **changes) -> "Params":
         """A copy with some leaves replaced (unknown names raise ``TypeError``)."""
@@ -211,7 +225,10 @@ _DEFAULTS: dict[str, Any] = dict(
     end_stop_stiffness=1.0e7,
     end_stop_damping=2.0e4,
     end_stop_smoothing=1.0e-4,
-    cavitation_pressure=2.0e5,
+    cavitation_pressure=2.0e3,
+    air_fraction=1.0e-3,
+    air_polytropic_index=1.0,
+    atmospheric_pressure=1.01325e5,
 )
 
 
@@ -296,6 +313,9 @@ def _check_coupled(v: dict) -> None:
     if np.any(v["rod_diameter"] >= v["bore_diameter"]):
         _fail("rod_diameter", v["rod_diameter"],
               f"< bore_diameter = {format_value(v['bore_diameter'], 'm')} (rod wider than bore)")
+    if np.any(v["cavitation_pressure"] >= v["tank_pressure"]):
+        _fail("cavitation_pressure", v["cavitation_pressure"],
+              f"< tank_pressure = {format_value(v['tank_pressure'], 'Pa')} (absolute)")
     if np.any(v["supply_pressure"] <= v["tank_pressure"]):
         _fail("supply_pressure", v["supply_pressure"],
               f"> tank_pressure = {format_value(v['tank_pressure'], 'Pa')}")

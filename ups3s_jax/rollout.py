@@ -20,7 +20,7 @@ import jax.numpy as jnp
 
 from . import sensors as sens
 from .control.base import Controller, Measurement, ReferenceSample
-from .integrate import integrate_fixed
+from .integrate import RK4Embedded, Solver
 from .linalg import as_vec, stack_vec
 from .params import Params
 from .plant import (PlantConfig, PlantState, actuator_displacement_components,
@@ -29,15 +29,17 @@ from .plant import (PlantConfig, PlantState, actuator_displacement_components,
 from .references import Reference, leg_reference
 
 __all__ = ["RolloutConfig", "Trajectory", "reference_samples", "run_closed_loop", "run_from_rest",
-           "divergence",
-           "sensor_noise", "UNRESOLVED_PRESSURE_PA"]
+           "divergence", "sensor_noise", "UNRESOLVED_PRESSURE_PA", "RESOLVED_ERROR",
+           "error_scale", "scaled_error", "accuracy_summary"]
 
-# Min chamber pressure (Pa, absolute) below which a rollout is reported as possibly under-resolved
-# by the fixed step: in benchmarks/results/step_convergence.md every sample that differed from 8
-# substeps at the default step had gone below it, and none did at 8 substeps. A prompt to rerun
-# finer, not a verdict: a chamber pulled for 0.2 s with its valve closed reaches -11 kPa exactly
-# (tests/test_hydraulics.py). The sweeps and the tuner's held-out evaluation rerun such samples.
+# Min chamber pressure (Pa, absolute) of the first cavitation law's resolution rule (kept for
+# old results; with the gas-law modulus of docs/model.md section 4 the chamber stays above the
+# vapour pressure, and resolution is judged by the in-scan error estimate, ``RESOLVED_ERROR``).
 UNRESOLVED_PRESSURE_PA = -1e4
+
+# Largest scaled local error estimate (see :func:`scaled_error`) of a tick for which the rollout
+# counts as resolved by its step (calibrated against 16x finer steps in docs/model.md section 6).
+RESOLVED_ERROR = 1e-3
 
 
 class RolloutConfig(NamedTuple):
@@ -49,7 +51,10 @@ class RolloutConfig(NamedTuple):
     of the substep loop (1: a loop over the RK4 steps; ``substeps``: fully inlined);
     stage_loop: the four RK4 stages as a loop over one copy of the plant right-hand side
     (identical arithmetic, about 4x smaller program and faster compile; see
-    ``integrate.rk4_step_looped``).
+    ``integrate.rk4_step_looped``); solver: the scheme, a frozen ``integrate.Solver`` value
+    (default ``RK4Embedded()``: RK4 with the in-scan local error estimate that sets
+    ``Trajectory.resolved``; ``integrate.RK4()`` is the same states without the estimate).
+    A fixed finer step for checks: ``RolloutConfig(substeps=N)``.
     """
 
     dt: float = 1e-3
@@ -59,6 +64,7 @@ class RolloutConfig(NamedTuple):
     unroll: int = 1
     substep_unroll: int = 1
     stage_loop: bool = True
+    solver: Solver = RK4Embedded()
 
 
 class Trajectory(NamedTuple):
@@ -71,6 +77,12 @@ class Trajectory(NamedTuple):
     diverged () bool: a state became non-finite or left the physical envelope (|roll|, |pitch|
     > 1 rad, a pressure below -0.1 MPa absolute or above 3 Ps); first_bad_time () s, inf when
     not diverged.
+
+    Accuracy diagnostic (computed inside the scan from the solver's local error estimate; NaN /
+    True when the solver has none): local_error (N,) the largest scaled local error estimate of
+    the tick's substeps (:func:`scaled_error`, dimensionless); resolved () bool, every tick's
+    estimate <= ``RESOLVED_ERROR`` (and not diverged); worst_error_time () s, the tick with the
+    largest estimate.
     """
 
     t: jax.Array
@@ -89,6 +101,43 @@ class Trajectory(NamedTuple):
     actuator_force: jax.Array
     diverged: jax.Array
     first_bad_time: jax.Array
+    local_error: jax.Array = None
+    resolved: jax.Array = None
+    worst_error_time: jax.Array = None
+
+
+def error_scale(state_c: PlantState, p: Params) -> PlantState:
+    """Per-component scale of the local error estimate, in the component form of the state:
+    q 1 rad, omega 1 rad/s, pressures the supply pressure, spool 1, spool velocity 100 1/s (the
+    scales of the stiff reference's absolute tolerance, ``validation.open_loop_radau``)."""
+    one = lambda a: jnp.ones_like(a)  # noqa: E731
+    ps = p.supply_pressure * jnp.ones_like(state_c.pressure_a)
+    return PlantState(jax.tree.map(one, state_c.q), jax.tree.map(one, state_c.omega), ps, ps,
+                      one(state_c.spool_position), 100.0 * one(state_c.spool_velocity))
+
+
+def scaled_error(error, scale):
+    """max over components of |error| / scale (a scalar; (B,) under vmap)."""
+    parts = jax.tree.leaves(jax.tree.map(lambda e, s: jnp.max(jnp.abs(e) / s), error, scale))
+    return jnp.max(jnp.stack(parts))
+
+
+def accuracy_summary(traj: Trajectory) -> dict:
+    """Plain-Python summary of a trajectory's accuracy diagnostic (for ``simulate``'s summary,
+    the sweeps and the tuner): {"resolved", "max_local_error", "worst_error_time",
+    "unresolved_ticks", "tolerance"}; "resolved" is None when the solver gave no estimate."""
+    import numpy as np
+
+    if traj.local_error is None:
+        return {"resolved": None, "max_local_error": None, "worst_error_time": None,
+                "unresolved_ticks": None, "tolerance": RESOLVED_ERROR}
+    err = np.asarray(traj.local_error)
+    if not np.any(np.isfinite(err)):
+        return {"resolved": None, "max_local_error": None, "worst_error_time": None,
+                "unresolved_ticks": None, "tolerance": RESOLVED_ERROR}
+    return {"resolved": bool(traj.resolved), "max_local_error": float(np.nanmax(err)),
+            "worst_error_time": float(traj.worst_error_time),
+            "unresolved_ticks": int(np.sum(err > RESOLVED_ERROR)), "tolerance": RESOLVED_ERROR}
 
 
 def reference_samples(reference: Reference, p: Params) -> ReferenceSample:
@@ -175,11 +224,20 @@ def run_closed_loop(p: Params, controller: Controller, gains: Any, refs: Referen
         x1 = actuator_displacement_components(state_c.q, p)
         return _measure(t, stack_vec(state_c.q), x1, nd, na, sensor_config)
 
+    solver = config.solver
+
     def advance(state_c: PlantState, u_c, wrench_c):
         rhs = lambda s: plant_rhs_components(s, u_c, p, wrench_c, plant_config)  # noqa: E731
-        new = integrate_fixed(rhs, state_c, config.dt, config.substeps, config.substep_unroll,
-                             config.stage_loop)
-        return finalize_state_components(new, u_c, p, plant_config)
+        new, err = solver.integrate(rhs, state_c, config.dt, config.substeps,
+                                    config.substep_unroll, config.stage_loop)
+        if err is None:
+            tick_error = jnp.full(jnp.shape(state_c.q[0]), jnp.nan, dtype)
+        else:
+            # only the dynamic states carry an error (the reduced model's pressures and the
+            # ideal valve's spool are algebraic, refreshed below)
+            tick_error = scaled_error(jax.lax.stop_gradient(err),
+                                      error_scale(state_c, jax.lax.stop_gradient(p)))
+        return finalize_state_components(new, u_c, p, plant_config), tick_error
 
     if config.checkpoint:
         advance = jax.checkpoint(advance)
@@ -195,18 +253,22 @@ def run_closed_loop(p: Params, controller: Controller, gains: Any, refs: Referen
         ctrl, u = controller.step(ctrl, measurement, ref, gains)
         u = jnp.asarray(u)
         wrench_c = None if wrench is None else (as_vec(wrench[0]), as_vec(wrench[1]))
-        new = advance(state_c, u, wrench_c)
-        return (new, ctrl), (state_c, u)
+        new, tick_error = advance(state_c, u, wrench_c)
+        return (new, ctrl), (state_c, u, tick_error)
 
-    _, (states_c, u) = jax.lax.scan(tick, (state0_c, ctrl0), (refs, noise_d, noise_a, wrenches),
-                                    unroll=config.unroll)
+    _, (states_c, u, local_error) = jax.lax.scan(tick, (state0_c, ctrl0),
+                                                 (refs, noise_d, noise_a, wrenches),
+                                                 unroll=config.unroll)
     states = state_arrays(states_c)                       # fields (N, 3)
     out = plant_outputs(states, u, p, plant_config)
     diverged, first_bad = divergence(refs.t, states.q, out.pressure_a, out.pressure_b, p)
+    estimate = jnp.where(jnp.isnan(local_error), -jnp.inf, local_error)
+    worst = jnp.argmax(estimate)
+    resolved = ~diverged & jnp.all(~(local_error > RESOLVED_ERROR))
     return Trajectory(refs.t, states.q, states.omega, refs.q, refs.qdot, out.leg_lengths,
                       out.displacement, refs.displacement, out.velocity, out.pressure_a,
                       out.pressure_b, states.spool_position, u, out.actuator_force, diverged,
-                      first_bad)
+                      first_bad, local_error, resolved, refs.t[worst])
 
 
 def run_from_rest(p: Params, controller: Controller, gains: Any, refs: ReferenceSample, key,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import os
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -18,11 +19,12 @@ from .control import Controller, get_controller, validate_gains
 from .params import Params, validate_params
 from .plant import check_equilibrium
 from .references import Reference, check_reference, paper_motion
-from .rollout import RolloutConfig, Trajectory, reference_samples, run_from_rest
+from .rollout import (RolloutConfig, Trajectory, accuracy_summary, reference_samples,
+                      run_from_rest)
 from .sensors import SensorConfig, validate_sensors
 
 __all__ = ["simulate", "control_times", "compiled_rollout", "rollout_memory",
-           "check_rollout_memory"]
+           "check_rollout_memory", "UnresolvedStepWarning", "unresolved_message"]
 
 # Memory of one rollout per control step, as a multiple of the Trajectory it returns: the compiled
 # rollout's memory analysis (``compiled_rollout.lower(...).compile().memory_analysis()``, compound
@@ -30,7 +32,8 @@ __all__ = ["simulate", "control_times", "compiled_rollout", "rollout_memory",
 # (arguments, temporaries and output), of which the Trajectory is 320 (40 floats per step).
 _WORKING_FACTOR = 2.5
 # floats per step of a Trajectory: t, and (N, 3) for every field but t, diverged, first_bad_time
-_TRAJECTORY_FLOATS = 1 + 3 * (len(Trajectory._fields) - 3)
+# (the accuracy diagnostic adds local_error (N,) and three scalars)
+_TRAJECTORY_FLOATS = 1 + 3 * (len(Trajectory._fields) - 7) + 1
 
 
 def rollout_memory(n_steps: int, dtype=jnp.float64) -> dict:
@@ -89,6 +92,24 @@ def check_rollout_memory(n_steps: int, dt: float, dtype, batch: int = 1) -> None
         + ("" if fits >= 1 else " (none fits: shorten the duration)"))
 
 
+class UnresolvedStepWarning(UserWarning):
+    """A rollout whose in-scan local error estimate exceeded ``rollout.RESOLVED_ERROR``: the
+    fixed step may not resolve it (docs/model.md section 6); rerun with more substeps."""
+
+
+def unresolved_message(traj: Trajectory, config: RolloutConfig) -> str | None:
+    """The warning text for a rollout that is not resolved by its step, None if it is (or if
+    the solver gives no estimate, or the run diverged: that is reported on its own)."""
+    s = accuracy_summary(traj)
+    if s["resolved"] is not False or bool(traj.diverged):
+        return None
+    return (f"the step may not resolve this rollout: local error estimate "
+            f"{s['max_local_error']:.2e} > {s['tolerance']:.0e} (worst at t = "
+            f"{s['worst_error_time']:.3f} s, {s['unresolved_ticks']} tick(s) over); rerun with "
+            f"more substeps (RolloutConfig(substeps={4 * config.substeps}), CLI --substeps "
+            f"{4 * config.substeps}) to check the result")
+
+
 def control_times(duration: float, dt: float = 1e-3, dtype=None):
     """Sample times 0, dt, ..., of a ``duration`` s rollout, (N,) with N = round(duration/dt).
 
@@ -136,7 +157,9 @@ def simulate(p: Params, controller: str | Controller = "pid", gains=None, durati
       sensors: SensorConfig (default: the prototype's accuracies).
       config: RolloutConfig (control period, RK4 substeps, plant model).
       disturbance: optional (force (N,3) N, torque (N,3) N m) on the platform.
-    Returns: Trajectory; ``traj.diverged`` flags a run that blew up (and when).
+    Returns: Trajectory; ``traj.diverged`` flags a run that blew up (and when), and
+    ``traj.resolved`` / ``traj.local_error`` carry the step's accuracy diagnostic: an
+    :class:`UnresolvedStepWarning` is issued when the estimate exceeds its tolerance.
     Raises: ValueError for invalid parameters, sensors or gains (naming the field, value and
       allowed range), a reference that leaves the stroke or is sampled at another step than
       ``config.dt``, a duration whose rollout cannot fit in memory, and a load no actuator force
@@ -153,5 +176,9 @@ def simulate(p: Params, controller: str | Controller = "pid", gains=None, durati
     gains = controller.default_gains() if gains is None else validate_gains(gains)
     key = jax.random.PRNGKey(0) if key is None else key
     sensors = validate_sensors(SensorConfig() if sensors is None else sensors)
-    return compiled_rollout(_strong(p), controller, _strong(gains), reference, key,
+    traj = compiled_rollout(_strong(p), controller, _strong(gains), reference, key,
                             _strong(sensors), config, disturbance)
+    message = unresolved_message(traj, config)
+    if message is not None:
+        warnings.warn(message, UnresolvedStepWarning, stacklevel=2)
+    return traj
