@@ -105,7 +105,10 @@ _DEFAULTS = dict(
     end_stop_stiffness=1.0e7,
     end_stop_damping=2.0e4,
     end_stop_smoothing=1.0e-4,
-    cavitation_pressure=2.0e5,
+    cavitation_pressure=2.0e3,
+    air_fraction=1.0e-3,
+    air_polytropic_index=1.0,
+    atmospheric_pressure=1.01325e5,
 )
 
 #: names of the physical parameters (the fields of ``ups3s_jax.Params``)
@@ -346,6 +349,15 @@ def actuator_force(x1, x2, pa, pb, prm):
     return prm["_A1"] * pa - prm["_A2"] * pb - friction + stop
 
 
+def _bulk_modulus(pressure, prm):
+    """Mixture (liquid + entrained air) bulk modulus of the contract, Pa."""
+    pv = prm["cavitation_pressure"]
+    gas = _pos(pressure - pv, pv)
+    n = prm["air_polytropic_index"]
+    theta = prm["air_fraction"] * np.exp(np.log(prm["atmospheric_pressure"] / gas) / n)
+    return prm["bulk_modulus"] * n * gas * (1.0 + theta) / (n * gas + theta * prm["bulk_modulus"])
+
+
 def hydraulic_rates(x1, x2, pa, pb, xv, prm):
     """(dP_A/dt, dP_B/dt), (3,) each, Pa/s, per the contract."""
     prm = prepare(prm)
@@ -359,11 +371,7 @@ def hydraulic_rates(x1, x2, pa, pb, xv, prm):
     q_l = prm["internal_leakage"] * (pa - pb)
     v_a = prm["dead_volume_a"] + prm["_A1"] * x1
     v_b = prm["dead_volume_b"] + prm["_A2"] * (prm["stroke"] - x1)
-    width = 0.01 * prm["cavitation_pressure"]
-    e_a = prm["bulk_modulus"] * np.tanh(width * np.logaddexp(0.0, pa / width)
-                                        / prm["cavitation_pressure"])
-    e_b = prm["bulk_modulus"] * np.tanh(width * np.logaddexp(0.0, pb / width)
-                                        / prm["cavitation_pressure"])
+    e_a, e_b = _bulk_modulus(pa, prm), _bulk_modulus(pb, prm)
     dpa = e_a / v_a * (q_pa - q_at - q_l - prm["_A1"] * x2)
     dpb = e_b / v_b * (q_pb - q_bt + q_l + prm["_A2"] * x2)
     return dpa, dpb

@@ -53,14 +53,20 @@ def _np_net_flows(xv, pa, pb, leak=0.0):
     return qa, qb
 
 
+def _np_modulus(pres, e=7e8):
+    """Mixture law of docs/hydraulics_contract.md, transcribed in NumPy."""
+    pv, alpha = float(P.cavitation_pressure), float(P.air_fraction)
+    n, patm = float(P.air_polytropic_index), float(P.atmospheric_pressure)
+    gas = 0.5 * ((pres - pv) + np.sqrt((pres - pv) ** 2 + pv ** 2))
+    theta = alpha * (patm / gas) ** (1.0 / n)
+    return e * (1.0 + theta) / (1.0 + theta * e / (n * gas))
+
+
 def _np_rates(x1, x2, pa, pb, xv, e=7e8):
     qa, qb = _np_net_flows(xv, pa, pb)
     va = float(P.dead_volume_a) + A1 * x1
     vb = float(P.dead_volume_b) + A2 * (S - x1)
-    pc = float(P.cavitation_pressure)
-    w = 0.01 * pc
-    ea = e * np.tanh(w * np.logaddexp(0.0, pa / w) / pc)
-    eb = e * np.tanh(w * np.logaddexp(0.0, pb / w) / pc)
+    ea, eb = _np_modulus(pa, e), _np_modulus(pb, e)
     return ea / va * (qa - A1 * x2), eb / vb * (qb + A2 * x2)
 
 
@@ -123,13 +129,14 @@ def test_blocked_actuator_settles_to_flow_balance(u):
     x1, xv = S / 2, hyd.saturate_valve_input(u)
     rates = jax.jit(lambda y: jnp.stack(hyd.pressure_rates(x1, 0.0, y[0], y[1], xv, P)))
     jac = jax.jit(jax.jacfwd(lambda y: jnp.stack(hyd.pressure_rates(x1, 0.0, y[0], y[1], xv, P))))
-    sol = solve_ivp(lambda t, y: np.asarray(rates(y)), (0.0, 0.3), [3e6, 3e6], method="Radau",
+    sol = solve_ivp(lambda t, y: np.asarray(rates(y)), (0.0, 1.0), [3e6, 3e6], method="Radau",
                     jac=lambda t, y: np.asarray(jac(y)), rtol=1e-11, atol=1e-5)
     assert sol.success
     pa, pb = sol.y[:, -1]
     root_a, root_b = _flow_balance_root(float(xv), "a"), _flow_balance_root(float(xv), "b")
-    # 1e-3 Pa: Radau tolerances (rtol 1e-11 of 1e7 Pa) after 0.3 s, i.e. >100 laminar time
-    # constants (V / (E' K o / sqrt(p_cr)) ~ 2 ms) past the transient
+    # 1e-3 Pa: Radau tolerances (rtol 1e-11 of 1e7 Pa) after 1 s, i.e. >60 laminar time
+    # constants (V / (E(P) K o / sqrt(p_cr)) ~ 2 ms at supply pressure, ~16 ms at the tank
+    # pressure, where the entrained air makes the mixture 8x softer) past the transient
     assert pa == pytest.approx(root_a, abs=1e-3)
     assert pb == pytest.approx(root_b, abs=1e-3)
     high, low = (pa, pb) if u > 0 else (pb, pa)
@@ -483,11 +490,12 @@ def test_float32_jit_vmap():
 
 def test_expanding_chamber_with_closed_valve_stays_above_zero():
     """Piston pulled out (x2 = +0.05 m/s) with the valve centred: chamber A must be filled
-    through the lap leakage only, so its pressure collapses. E(P) -> 0 near P = 0 and decays like
-    e^(P/w) below it (w = p_cav/100 = 2 kPa), so the pressure sinks below zero only
-    logarithmically: -w ln(1 + a t / w) with a = E' w |A1 x2| / (p_cav V) ~ 2.6e6 Pa/s, about
-    -11 kPa at 0.2 s; the check allows -2e4 Pa (a constant modulus would instead drop at
-    ~1e8 Pa/s without limit)."""
+    through the lap leakage only, so its pressure collapses. Near the vapour pressure p_v the
+    mixture modulus follows the gas law, E ~ n (P - p_v), so the chamber approaches p_v and stays
+    above zero absolute: it can sink below p_v only where the smooth floor lets E fade
+    (E ~ n p_v^2 / (4 (p_v - P))), by p_v sqrt(n r t / 2) ~ 0.2 p_v after 0.2 s with
+    r = A1 x2 / V ~ 0.4 1/s (a constant modulus would instead drop at ~1e8 Pa/s without
+    limit)."""
     v, x10 = 0.05, 0.1
 
     def rate(t, y):
@@ -499,12 +507,13 @@ def test_expanding_chamber_with_closed_valve_stays_above_zero():
                     jac=lambda t, y: np.asarray(jac(t, y)), rtol=1e-8, atol=1.0, dense_output=True)
     assert sol.success
     p_a = sol.sol(np.linspace(0.0, 0.2, 2001))[0]
-    assert p_a.min() >= -2e4
-    assert p_a[-1] < 1e3          # it did cavitate (the flow balance root is about -5e11 Pa)
-    # the logarithmic law (V taken at mid-pull; 25 %: it neglects the lap inflow and V(t))
-    pc = float(P.cavitation_pressure)
-    a = float(P.bulk_modulus) * (pc / 100) * A1 * v / (pc * (float(P.dead_volume_a) + A1 * (x10 + v * 0.1)))
-    assert p_a[-1] == pytest.approx(-(pc / 100) * np.log1p(a * 0.2 / (pc / 100)), rel=0.25)
+    pv = float(P.cavitation_pressure)
+    assert p_a.min() > 0.5 * pv          # physical: above zero absolute, near the floor
+    assert p_a[-1] < 2.0 * pv            # it did cavitate (the flow balance root is about -5e11 Pa)
+    # the gas-law approach: d ln(P - p_v)/dt = n dV/dt / V... bounded below by the fading floor
+    va = float(P.dead_volume_a) + A1 * (x10 + v * 0.2)
+    r = float(P.air_polytropic_index) * A1 * v / va
+    assert pv - p_a[-1] < pv * np.sqrt(r * 0.2 / 2.0) * 1.5
     # and it recovers: piston stopped, valve opened, the chamber refills to the supply side
     refill = jax.jit(lambda t, y: hyd.pressure_rates(x10 + v * 0.2, 0.0, y[0], P0, 0.5, P)[0][None])
     back = solve_ivp(lambda t, y: np.asarray(refill(t, y)), (0.0, 0.2), [p_a[-1]], method="Radau",
@@ -517,7 +526,7 @@ def test_expanding_chamber_with_closed_valve_stays_above_zero():
     for _ in range(20):                      # 20 x 1 ms windows
         y, t = _rk4_many(step, t, y, dt, 100)
         lowest = min(lowest, float(y[0]))
-    assert lowest >= -2e4 and float(y[0]) < 1e3
+    assert lowest > 0.5 * pv and float(y[0]) < 0.2 * P0      # collapsing, still above the floor
     # 2 Pa: Radau's own tolerance (atol 1 Pa); measured difference 0.02 Pa
     assert float(y[0]) == pytest.approx(float(sol.sol(t)[0]), abs=2.0)
 
