@@ -491,11 +491,11 @@ def test_float32_jit_vmap():
 def test_expanding_chamber_with_closed_valve_stays_above_zero():
     """Piston pulled out (x2 = +0.05 m/s) with the valve centred: chamber A must be filled
     through the lap leakage only, so its pressure collapses. Near the vapour pressure p_v the
-    mixture modulus follows the gas law, E ~ n (P - p_v), so the chamber approaches p_v and stays
-    above zero absolute: it can sink below p_v only where the smooth floor lets E fade
-    (E ~ n p_v^2 / (4 (p_v - P))), by p_v sqrt(n r t / 2) ~ 0.2 p_v after 0.2 s with
-    r = A1 x2 / V ~ 0.4 1/s (a constant modulus would instead drop at ~1e8 Pa/s without
-    limit)."""
+    mixture modulus is the entrained air's (gas law), vanishing at p_v, so the chamber approaches
+    p_v and stays above zero absolute: it can sink below p_v only where the smooth floor lets E
+    fade (E ~ n P_g with P_g ~ p_v^2 / (4 (p_v - P))), by at most p_v sqrt(n r t / 2) ~ 0.2 p_v
+    after 0.2 s with r = A1 x2 / V ~ 0.4 1/s (a constant modulus would instead drop at
+    ~1e8 Pa/s without limit)."""
     v, x10 = 0.05, 0.1
 
     def rate(t, y):
@@ -510,7 +510,7 @@ def test_expanding_chamber_with_closed_valve_stays_above_zero():
     pv = float(P.cavitation_pressure)
     assert p_a.min() > 0.5 * pv          # physical: above zero absolute, near the floor
     assert p_a[-1] < 2.0 * pv            # it did cavitate (the flow balance root is about -5e11 Pa)
-    # the gas-law approach: d ln(P - p_v)/dt = n dV/dt / V... bounded below by the fading floor
+    # below the floor only as far as the fading smooth floor lets it
     va = float(P.dead_volume_a) + A1 * (x10 + v * 0.2)
     r = float(P.air_polytropic_index) * A1 * v / va
     assert pv - p_a[-1] < pv * np.sqrt(r * 0.2 / 2.0) * 1.5

@@ -91,6 +91,8 @@ def print_summary(label, traj):
         print(f"{label} [{name}]: z_c mean {float(s.zc_mean):.3e} rad, peak {float(s.zc_peak):.3e} rad, "
               f"RMS {float(s.zc_rms):.3e} rad; yaw error peak {float(s.err_peak[2]):.3e} rad")
     print(f"{label}: peak leg force {force:.0f} N")
+    from ups3s_jax.rollout import accuracy_line
+    print(f"{label}: {accuracy_line(traj)}")
 
 
 # ---------------------------------------------------------------------------------------------

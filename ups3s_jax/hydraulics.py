@@ -176,10 +176,11 @@ def effective_bulk_modulus(pressure, p: Params):
     pressure above the vapour / air-release pressure p_v = ``cavitation_pressure`` (smooth
     positive part, :func:`smooth_positive`; P_g = P - p_v to 1 % once P > 6 p_v).
 
-    High pressure: E -> E' (theta -> 0; 0.2 % softer at the nominal 3.9 MPa with alpha = 1e-3).
-    Near p_v the air dominates and E -> n P_g: the gas law, so a chamber expanded with its
-    valve closed approaches p_v exponentially (d ln P_g / dt = n Q / V) and never crosses it;
-    below p_v (only an integrator's overshoot gets there) E stays positive and small
+    This is E = -V dP/dV of liquid (modulus E') holding air that follows P_g V^n = const.
+    High pressure: E -> E' (theta -> 0; 0.5 % softer at the nominal 3.9 MPa with alpha = 1e-3).
+    Near p_v the air dominates: E ~ n P_g (1 + theta) / theta ~ n P_g^2 / (alpha p_atm) (n = 1)
+    -> 0, so a chamber expanded with its valve closed approaches p_v ever more slowly and does
+    not cross it; below p_v (only an integrator's overshoot gets there) E stays positive and small
     (P_g ~ p_v^2 / (4 (p_v - P))), so oil flowing in brings the chamber back. alpha = 0 is the
     pure liquid, E = E' at every pressure (no floor). One log, one exp, two divisions; shapes
     broadcast.

@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 
 __all__ = ["rk4_step", "rk4_step_looped", "integrate_fixed", "Solver", "RK4", "RK4Embedded",
-           "SOLVERS"]
+           "SOLVERS", "batch_any"]
 
 
 def _axpy(state, rate, h):
@@ -160,6 +160,31 @@ class Solver:
                                           unroll=unroll)
         return state, err
 
+    def integrate_checked(self, rhs, state, interval, substeps: int, error_norm,
+                          refine_substeps: int = 0, tolerance=jnp.inf, unroll: int = 1,
+                          stage_loop: bool = True):
+        """One control period with the accuracy check: (state, error, refined). ``error`` is
+        ``error_norm`` (a function of an error pytree -> scalar, (B,) under vmap) of the largest
+        local error estimate, NaN for a scheme without one; where it exceeds ``tolerance`` and
+        ``refine_substeps`` > ``substeps`` the period is integrated again with
+        ``refine_substeps`` steps (``refined`` True; ``error`` is then the fine pass's). Under
+        vmap the batch runs the fine pass where any sample needs it (:func:`batch_any`)."""
+        new, err = self.integrate(rhs, state, interval, substeps, unroll, stage_loop)
+        if err is None:
+            e = jnp.full(jnp.shape(error_norm(jax.tree.map(jnp.zeros_like, state))), jnp.nan)
+            return new, e, jnp.zeros(jnp.shape(e), bool)
+        e = error_norm(err)
+        if refine_substeps <= substeps:
+            return new, e, jnp.zeros(jnp.shape(e), bool)
+        over = e > tolerance
+        fine, e_fine = jax.lax.cond(
+            batch_any(over),
+            lambda: tuple(map(lambda x: x, _norm_pair(self.integrate(
+                rhs, state, interval, refine_substeps, unroll, stage_loop), error_norm))),
+            lambda: (new, e))
+        return (jax.tree.map(lambda a, b: jnp.where(over, a, b), fine, new),
+                jnp.where(over, e_fine, e), over)
+
 
 @dataclasses.dataclass(frozen=True)
 class RK4(Solver):
@@ -180,7 +205,11 @@ class RK4Embedded(Solver):
     The solver state is the rate at the current state (the first stage), so a substep costs
     four right-hand sides (k2, k3, k4 and the rate at its end, which is the next substep's k1)
     and a call of ``integrate`` one more (the first k1). The states are those of :class:`RK4`;
-    ``error`` holds |h/6 (k4 - k5)| per component."""
+    ``error`` holds |h/6 (k4 - k5)| per component.
+
+    :meth:`integrate_checked` (what the rollout calls) runs the whole control period, and its
+    optional refinement, as one loop over right-hand-side evaluations: the program holds the
+    right-hand side once (compile time as for the RK4 stage loop; ``stage_loop`` is ignored)."""
 
     name = "rk4_embedded"
     has_error_estimate = True
@@ -194,5 +223,92 @@ class RK4Embedded(Solver):
         err = jax.tree.map(lambda a, b: jnp.abs((h / 6.0) * (a - b)), k4, k5)
         return new, k5, err
 
+    def integrate_checked(self, rhs, state, interval, substeps: int, error_norm,
+                          refine_substeps: int = 0, tolerance=jnp.inf, unroll: int = 1,
+                          stage_loop: bool = True):
+        if substeps < 1:
+            raise ValueError(f"substeps = {substeps} is not allowed: must be an integer >= 1")
+        fine = refine_substeps if refine_substeps > substeps else 0
+        n_coarse = 1 + 4 * substeps                 # k1, then k2 k3 k4 k5 per substep
+        n_total = n_coarse + 4 * fine               # the refinement reuses the tick's k1
+        leaves = jax.tree.leaves(state)
+        dtype = jnp.result_type(*leaves) if leaves else jnp.float32
+        h_coarse = jnp.asarray(interval / substeps, dtype)
+        h_fine = jnp.asarray(interval / max(fine, 1), dtype)
+        # stage s of a substep: state y_sub + a_s h k_prev + b_s h total; s = 3 is the rate at
+        # the substep's end (k5 = next k1); evaluation 0 (the tick's k1) is an s = 3 at y0
+        a_tab = jnp.asarray([0.5, 0.5, 1.0, 0.0], dtype)
+        b_tab = jnp.asarray([0.0, 0.0, 0.0, 1.0 / 6.0], dtype)
+        w_tab = jnp.asarray([2.0, 2.0, 1.0, 0.0], dtype)
+        tmap = jax.tree.map
+        zero = tmap(jnp.zeros_like, state)
+        err0 = jnp.zeros(jnp.shape(error_norm(zero)), dtype)
+        false = jnp.zeros(jnp.shape(err0), bool)
+
+        def evaluate(j, c):
+            y_sub, k_prev, total, k4, err, h, k1_0, refining, y_c, err_c = c
+            fine_phase = j >= n_coarse
+            s = jnp.where(j == 0, 3, jnp.where(fine_phase, (j - n_coarse) % 4, (j - 1) % 4))
+            a, b = a_tab[s] * h, b_tab[s] * h
+            k = rhs(tmap(lambda y, kp, t: (y + a * kp) + b * t, y_sub, k_prev, total))
+            at_end = s == 3
+            new_y = tmap(lambda y, kp, t: jnp.where(at_end, (y + a * kp) + b * t, y),
+                         y_sub, k_prev, total)
+            step_err = error_norm(tmap(lambda u, v: jnp.abs((h / 6.0) * (u - v)), k4, k))
+            err = jnp.where(at_end & (j > 0), jnp.maximum(err, step_err), err)
+            total = tmap(lambda t, kk: jnp.where(at_end, kk, t + w_tab[s] * kk), total, k)
+            k4 = tmap(lambda old, kk: jnp.where(s == 2, kk, old), k4, k)
+            k1_0 = tmap(lambda old, kk: jnp.where(j == 0, kk, old), k1_0, k)
+            return (new_y, k, total, k4, err, h, k1_0, refining, y_c, err_c)
+
+        def body(j, c):
+            if fine:
+                # the end of the coarse pass: keep its result, restart where its estimate is over
+                c = jax.lax.cond(j == n_coarse, lambda c: _restart(c, state, h_fine, tolerance),
+                                 lambda c: c, c)
+                return jax.lax.cond((j < n_coarse) | batch_any(c[7]),
+                                    lambda c: evaluate(j, c), lambda c: c, c)
+            return evaluate(j, c)
+
+        carry = (state, zero, zero, zero, err0, h_coarse, zero, false, state, err0)
+        carry = jax.lax.fori_loop(0, n_total, body, carry, unroll=unroll)
+        y_end, err = carry[0], carry[4]
+        if not fine:
+            return y_end, err, false
+        refining, y_c, err_c = carry[7], carry[8], carry[9]
+        return (tmap(lambda f, c: jnp.where(refining, f, c), y_end, y_c),
+                jnp.where(refining, err, err_c), refining)
+
+
+def _restart(c, y0, h_fine, tolerance):
+    """After the coarse pass: save its (state, error); samples over ``tolerance`` start again
+    from the tick's start with the fine step (their k1 is the tick's first rate)."""
+    y_sub, k_prev, total, k4, err, h, k1_0, _, _, _ = c
+    refining = err > tolerance
+    sel = lambda a, b: jax.tree.map(lambda u, v: jnp.where(refining, u, v), a, b)  # noqa: E731
+    return (sel(y0, y_sub), sel(k1_0, k_prev), sel(k1_0, total), k4,
+            jnp.where(refining, jnp.zeros_like(err), err), jnp.where(refining, h_fine, h), k1_0,
+            refining, y_sub, err)
+
 
 SOLVERS = {"rk4": RK4, "rk4_embedded": RK4Embedded}
+
+
+def _norm_pair(result, error_norm):
+    state, err = result
+    return state, error_norm(err)
+
+
+@jax.custom_batching.custom_vmap
+def batch_any(flag):
+    """``flag`` (bool) unchanged for one sample; under ``vmap`` the any() over the batch, as an
+    unbatched scalar. A ``lax.cond`` on it stays a real branch inside a vmapped rollout (a batched
+    predicate would turn it into a select that evaluates both branches for every sample): the
+    batch takes the costly branch only at a tick where some sample needs it, and each sample then
+    keeps its own branch's result with ``jnp.where(flag, ...)``. Not differentiable (a bool)."""
+    return flag
+
+
+@batch_any.def_vmap
+def _batch_any_vmap(axis_size, in_batched, flag):
+    return jnp.any(flag), False

@@ -29,8 +29,9 @@ from .plant import (PlantConfig, PlantState, actuator_displacement_components,
 from .references import Reference, leg_reference
 
 __all__ = ["RolloutConfig", "Trajectory", "reference_samples", "run_closed_loop", "run_from_rest",
+           "integrate_tick",
            "divergence", "sensor_noise", "UNRESOLVED_PRESSURE_PA", "RESOLVED_ERROR",
-           "error_scale", "scaled_error", "accuracy_summary"]
+           "error_scale", "scaled_error", "accuracy_summary", "accuracy_line"]
 
 # Min chamber pressure (Pa, absolute) of the first cavitation law's resolution rule (kept for
 # old results; with the gas-law modulus of docs/model.md section 4 the chamber stays above the
@@ -54,7 +55,11 @@ class RolloutConfig(NamedTuple):
     ``integrate.rk4_step_looped``); solver: the scheme, a frozen ``integrate.Solver`` value
     (default ``RK4Embedded()``: RK4 with the in-scan local error estimate that sets
     ``Trajectory.resolved``; ``integrate.RK4()`` is the same states without the estimate).
-    A fixed finer step for checks: ``RolloutConfig(substeps=N)``.
+    refine_substeps: a tick whose scaled error estimate exceeds ``RESOLVED_ERROR`` is
+    integrated again with this many substeps (inside the scan; 0: off; only with a solver that
+    estimates its error). Under vmap the whole batch takes the refined branch at such a tick and
+    each sample keeps its own result. A fixed finer step for checks:
+    ``RolloutConfig(substeps=N, refine_substeps=0)``.
     """
 
     dt: float = 1e-3
@@ -65,6 +70,7 @@ class RolloutConfig(NamedTuple):
     substep_unroll: int = 1
     stage_loop: bool = True
     solver: Solver = RK4Embedded()
+    refine_substeps: int = 8
 
 
 class Trajectory(NamedTuple):
@@ -82,7 +88,9 @@ class Trajectory(NamedTuple):
     True when the solver has none): local_error (N,) the largest scaled local error estimate of
     the tick's substeps (:func:`scaled_error`, dimensionless); resolved () bool, every tick's
     estimate <= ``RESOLVED_ERROR`` (and not diverged); worst_error_time () s, the tick with the
-    largest estimate.
+    largest estimate; refined_ticks () int, the ticks integrated again with
+    ``RolloutConfig.refine_substeps`` because their first estimate exceeded the tolerance (their
+    local_error is the refined one).
     """
 
     t: jax.Array
@@ -104,6 +112,7 @@ class Trajectory(NamedTuple):
     local_error: jax.Array = None
     resolved: jax.Array = None
     worst_error_time: jax.Array = None
+    refined_ticks: jax.Array = None
 
 
 def error_scale(state_c: PlantState, p: Params) -> PlantState:
@@ -125,19 +134,35 @@ def scaled_error(error, scale):
 def accuracy_summary(traj: Trajectory) -> dict:
     """Plain-Python summary of a trajectory's accuracy diagnostic (for ``simulate``'s summary,
     the sweeps and the tuner): {"resolved", "max_local_error", "worst_error_time",
-    "unresolved_ticks", "tolerance"}; "resolved" is None when the solver gave no estimate."""
+    "unresolved_ticks", "tolerance", "refined_ticks"}; "resolved" is None when the solver gave
+    no estimate."""
     import numpy as np
 
     if traj.local_error is None:
         return {"resolved": None, "max_local_error": None, "worst_error_time": None,
-                "unresolved_ticks": None, "tolerance": RESOLVED_ERROR}
+                "unresolved_ticks": None, "tolerance": RESOLVED_ERROR, "refined_ticks": None}
     err = np.asarray(traj.local_error)
     if not np.any(np.isfinite(err)):
         return {"resolved": None, "max_local_error": None, "worst_error_time": None,
-                "unresolved_ticks": None, "tolerance": RESOLVED_ERROR}
+                "unresolved_ticks": None, "tolerance": RESOLVED_ERROR, "refined_ticks": None}
     return {"resolved": bool(traj.resolved), "max_local_error": float(np.nanmax(err)),
             "worst_error_time": float(traj.worst_error_time),
-            "unresolved_ticks": int(np.sum(err > RESOLVED_ERROR)), "tolerance": RESOLVED_ERROR}
+            "unresolved_ticks": int(np.sum(err > RESOLVED_ERROR)), "tolerance": RESOLVED_ERROR,
+            "refined_ticks": None if traj.refined_ticks is None else int(traj.refined_ticks)}
+
+
+def accuracy_line(traj: Trajectory) -> str:
+    """One line for a summary: whether the step resolved the rollout, from its diagnostic."""
+    s = accuracy_summary(traj)
+    if s["resolved"] is None:
+        return "step: no accuracy estimate (solver without one)"
+    refined = "" if not s["refined_ticks"] else f"; {s['refined_ticks']} tick(s) refined"
+    if s["resolved"]:
+        return (f"step: resolved (largest local error estimate {s['max_local_error']:.1e} <= "
+                f"{s['tolerance']:.0e}{refined})")
+    return (f"step: NOT RESOLVED - local error estimate {s['max_local_error']:.1e} > "
+            f"{s['tolerance']:.0e} at t = {s['worst_error_time']:.3f} s "
+            f"({s['unresolved_ticks']} tick(s) over{refined}); rerun with more --substeps")
 
 
 def reference_samples(reference: Reference, p: Params) -> ReferenceSample:
@@ -189,6 +214,25 @@ def _measure(t, q, x1, noise_displacement, noise_attitude, sensor_config) -> Mea
                        sens.measure_attitude(q + noise_attitude, None, sensor_config))
 
 
+def integrate_tick(p: Params, state_c: PlantState, u_c, wrench_c, config: RolloutConfig):
+    """The plant over one control period with the input ``u_c`` (..., 3) held: the solver's
+    ``config.substeps`` steps and, where its scaled error estimate exceeds ``RESOLVED_ERROR``,
+    the tick again with ``config.refine_substeps`` (see :class:`RolloutConfig`).
+
+    ``state_c`` in component form (``plant.state_components``), ``wrench_c`` None or (force,
+    torque) component tuples. Returns (new state_c, (tick_error, refined)): the scaled error
+    estimate of the tick (NaN for a solver without one) and whether it was refined."""
+    rhs = lambda s: plant_rhs_components(s, u_c, p, wrench_c, config.plant)  # noqa: E731
+    # the reduced model's pressures and the ideal valve's spool are algebraic (refreshed below);
+    # their rates are zero, so they add nothing to the estimate
+    scale = error_scale(state_c, jax.lax.stop_gradient(p))
+    norm = lambda err: scaled_error(jax.lax.stop_gradient(err), scale)  # noqa: E731
+    new, tick_error, refined = config.solver.integrate_checked(
+        rhs, state_c, config.dt, config.substeps, norm, config.refine_substeps, RESOLVED_ERROR,
+        config.substep_unroll, config.stage_loop)
+    return finalize_state_components(new, u_c, p, config.plant), (tick_error, refined)
+
+
 def run_closed_loop(p: Params, controller: Controller, gains: Any, refs: ReferenceSample,
             state0: PlantState, key, sensor_config: sens.SensorConfig,
             config: RolloutConfig = RolloutConfig(), disturbance=None) -> Trajectory:
@@ -224,20 +268,8 @@ def run_closed_loop(p: Params, controller: Controller, gains: Any, refs: Referen
         x1 = actuator_displacement_components(state_c.q, p)
         return _measure(t, stack_vec(state_c.q), x1, nd, na, sensor_config)
 
-    solver = config.solver
-
     def advance(state_c: PlantState, u_c, wrench_c):
-        rhs = lambda s: plant_rhs_components(s, u_c, p, wrench_c, plant_config)  # noqa: E731
-        new, err = solver.integrate(rhs, state_c, config.dt, config.substeps,
-                                    config.substep_unroll, config.stage_loop)
-        if err is None:
-            tick_error = jnp.full(jnp.shape(state_c.q[0]), jnp.nan, dtype)
-        else:
-            # only the dynamic states carry an error (the reduced model's pressures and the
-            # ideal valve's spool are algebraic, refreshed below)
-            tick_error = scaled_error(jax.lax.stop_gradient(err),
-                                      error_scale(state_c, jax.lax.stop_gradient(p)))
-        return finalize_state_components(new, u_c, p, plant_config), tick_error
+        return integrate_tick(p, state_c, u_c, wrench_c, config)
 
     if config.checkpoint:
         advance = jax.checkpoint(advance)
@@ -256,7 +288,7 @@ def run_closed_loop(p: Params, controller: Controller, gains: Any, refs: Referen
         new, tick_error = advance(state_c, u, wrench_c)
         return (new, ctrl), (state_c, u, tick_error)
 
-    _, (states_c, u, local_error) = jax.lax.scan(tick, (state0_c, ctrl0),
+    _, (states_c, u, (local_error, refined)) = jax.lax.scan(tick, (state0_c, ctrl0),
                                                  (refs, noise_d, noise_a, wrenches),
                                                  unroll=config.unroll)
     states = state_arrays(states_c)                       # fields (N, 3)
@@ -268,7 +300,7 @@ def run_closed_loop(p: Params, controller: Controller, gains: Any, refs: Referen
     return Trajectory(refs.t, states.q, states.omega, refs.q, refs.qdot, out.leg_lengths,
                       out.displacement, refs.displacement, out.velocity, out.pressure_a,
                       out.pressure_b, states.spool_position, u, out.actuator_force, diverged,
-                      first_bad, local_error, resolved, refs.t[worst])
+                      first_bad, local_error, resolved, refs.t[worst], jnp.sum(refined))
 
 
 def run_from_rest(p: Params, controller: Controller, gains: Any, refs: ReferenceSample, key,

@@ -15,6 +15,13 @@ For a trajectory of N samples at the control period dt (s):
   end_stop                   bool, end_stop_time > 0
   diverged                   bool, the rollout's divergence flag (or non-finite q)
   first_bad_time             s, first divergent sample (inf if none)
+  local_error                -, the rollout's largest scaled local error estimate (its step's
+                             accuracy diagnostic, ``rollout.scaled_error``; NaN if the solver
+                             gives none)
+  resolved                   bool, local_error <= ``rollout.RESOLVED_ERROR`` and not diverged
+                             (True when the solver gives no estimate)
+  worst_error_time           s, the tick with the largest estimate
+  refined_ticks              -, ticks integrated again with RolloutConfig.refine_substeps
 
 A diverged run gives NaN for every z_c, yaw, force and pressure statistic (nothing is averaged
 over garbage); its saturation and end-stop times count the samples before it diverged.
@@ -31,8 +38,9 @@ __all__ = ["METRICS", "BOOL_METRICS", "sample_metrics"]
 METRICS = ("zc_mean", "zc_peak", "zc_rms", "zc_mean_whole", "zc_peak_whole", "zc_smooth_mean",
            "yaw_error_peak", "yaw_error_rms", "peak_leg_force", "peak_pressure", "min_pressure",
            "saturation_time", "end_stop_time", "max_overtravel", "end_stop", "diverged",
-           "first_bad_time")
-BOOL_METRICS = ("end_stop", "diverged")
+           "first_bad_time", "local_error", "resolved", "worst_error_time",
+           "refined_ticks")
+BOOL_METRICS = ("end_stop", "diverged", "resolved")
 
 
 def sample_metrics(traj, stroke, t_start, dt) -> dict:
@@ -77,4 +85,18 @@ def sample_metrics(traj, stroke, t_start, dt) -> dict:
         "end_stop": jnp.any(outside),
         "diverged": div,
         "first_bad_time": jnp.asarray(traj.first_bad_time, dtype),
+        **_accuracy(traj, dtype),
     }
+
+
+def _accuracy(traj, dtype) -> dict:
+    """The accuracy diagnostic's metrics (a Trajectory built without it: NaN / True / NaN)."""
+    nan = jnp.asarray(jnp.nan, dtype)
+    if traj.local_error is None:
+        return {"local_error": nan, "resolved": jnp.asarray(True), "worst_error_time": nan,
+                "refined_ticks": jnp.asarray(0, dtype)}
+    est = jnp.asarray(traj.local_error, dtype)
+    return {"local_error": jnp.where(jnp.all(jnp.isnan(est)), nan, jnp.nanmax(est)),
+            "resolved": jnp.asarray(traj.resolved, bool),
+            "worst_error_time": jnp.asarray(traj.worst_error_time, dtype),
+            "refined_ticks": jnp.asarray(traj.refined_ticks, dtype)}

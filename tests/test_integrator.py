@@ -1,0 +1,143 @@
+"""Low-pressure physics (mixture bulk modulus) and the rollout's solver and accuracy diagnostic
+(docs/model.md sections 4 and 6)."""
+
+import json
+import pathlib
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ups3s_jax as ups
+from ups3s_jax import hydraulics as hyd
+from ups3s_jax.integrate import RK4, RK4Embedded, SOLVERS, integrate_fixed
+from ups3s_jax.metrics import error_report
+from ups3s_jax.rollout import RESOLVED_ERROR, RolloutConfig, accuracy_summary
+from ups3s_jax.simulation import UnresolvedStepWarning
+
+P = ups.default_params()
+DATA = pathlib.Path(__file__).parent / "data"
+
+
+# --- mixture bulk modulus ------------------------------------------------------------------
+
+def test_mixture_modulus_limits():
+    e, pv = float(P.bulk_modulus), float(P.cavitation_pressure)
+    n, alpha, patm = (float(P.air_polytropic_index), float(P.air_fraction),
+                      float(P.atmospheric_pressure))
+    # high pressure: the liquid's modulus, softened by the air left at that pressure:
+    # 1 - E/E' ~ alpha p_atm E' / (n P^2) (0.5 % at the nominal 3.9 MPa, 0.07 % at supply)
+    for pres in (3.856e6, 1.01e7):
+        ratio = float(hyd.effective_bulk_modulus(pres, P)) / e
+        assert 1.0 - ratio == pytest.approx(alpha * patm * e / (n * pres**2), rel=0.05)
+    # the definition of the bulk modulus, E = -V dP/dV, for a volume of liquid (constant
+    # modulus E') holding undissolved air that follows p V^n = const (alpha of the liquid's
+    # volume at p_atm), with the air's pressure P - p_v: an independent
+    # derivation of the mixture law (it differs only by the liquid's own compression, < 1 %,
+    # and, below ~6 p_v, by the law's smooth floor)
+    def volume(pres):
+        liquid = jnp.exp(-(pres - patm) / e)
+        return liquid + alpha * (patm / (pres - pv)) ** (1.0 / n)
+
+    for pres in (10 * pv, 1e5, 1e6, 1e7):
+        definition = -volume(pres) / jax.grad(volume)(pres)
+        assert float(hyd.effective_bulk_modulus(pres, P)) == pytest.approx(float(definition),
+                                                                           rel=0.02), pres
+    # so near p_v the modulus vanishes like the air's (gas law): E ~ n (P - p_v) / theta
+    # positive everywhere, also below p_v and below zero (an integrator's overshoot recovers)
+    grid = jnp.concatenate([-jnp.logspace(2, 6, 20), jnp.linspace(0.0, 2e7, 200)])
+    mod = hyd.effective_bulk_modulus(grid, P)
+    assert bool(jnp.all(mod > 0)) and bool(jnp.all(jnp.isfinite(jax.vmap(jax.grad(
+        lambda x: hyd.effective_bulk_modulus(x, P)))(grid))))
+    # increasing in P (stiffer under pressure) and bounded by the liquid's
+    assert bool(jnp.all(jnp.diff(mod[20:]) > 0)) and bool(jnp.all(mod <= e))
+    # no air: the liquid, a constant modulus
+    pure = P.replace(air_fraction=jnp.asarray(0.0))
+    np.testing.assert_allclose(hyd.effective_bulk_modulus(grid[20:], pure), e, rtol=1e-14)
+    # adiabatic air is stiffer than isothermal air near the floor (n = 1.4 and less air volume
+    # at the same pressure)
+    adiabatic = P.replace(air_polytropic_index=jnp.asarray(1.4))
+    assert (float(hyd.effective_bulk_modulus(20 * pv, adiabatic))
+            > 1.4 * float(hyd.effective_bulk_modulus(20 * pv, P)))
+
+
+def test_mixture_parameters_validated():
+    with pytest.raises(ValueError, match="air_fraction"):
+        ups.validate_params(P.replace(air_fraction=jnp.asarray(-0.1)))
+    with pytest.raises(ValueError, match="air_polytropic_index"):
+        ups.validate_params(P.replace(air_polytropic_index=jnp.asarray(2.0)))
+    with pytest.raises(ValueError, match="cavitation_pressure"):
+        ups.validate_params(P.replace(cavitation_pressure=jnp.asarray(2e5)))
+
+
+def test_nominal_results_close_to_previous_law():
+    """The nominal plant's chambers stay above 1.7 MPa, where the mixture is within 0.6 % of the
+    liquid: mean and peak z_c over 1-3 s move by < 0.5 % from the previous law's results
+    (tests/data/nominal_before_gas_law.json, measured: PID +0.32 %, compound -0.03 % mean).
+    The peak leg force is set by the start-up transient and moves more (< 15 %)."""
+    ref = json.loads((DATA / "nominal_before_gas_law.json").read_text())["results"]
+    for name in ("pid", "compound"):
+        traj = ups.simulate(P, name, duration=3.0)
+        stats = error_report(traj, t_start=1.0).after_transient
+        old = ref[name]
+        assert float(stats.zc_mean) == pytest.approx(old["zc_mean"], rel=5e-3), name
+        assert float(stats.zc_peak) == pytest.approx(old["zc_peak"], rel=5e-3), name
+        peak_force = float(jnp.max(jnp.abs(traj.actuator_force)))
+        assert peak_force == pytest.approx(old["peak_force"], rel=0.15), name
+        assert float(jnp.minimum(traj.pressure_a.min(), traj.pressure_b.min())) > 1.5e6
+
+
+# --- solvers --------------------------------------------------------------------------------
+
+def test_solvers_are_hashable_values():
+    assert RK4Embedded() == RK4Embedded() and hash(RK4Embedded()) == hash(RK4Embedded())
+    assert RK4() != RK4Embedded()
+    assert RolloutConfig() == RolloutConfig() and hash(RolloutConfig()) == hash(RolloutConfig())
+    assert set(SOLVERS) == {"rk4", "rk4_embedded"}
+    with pytest.raises(ValueError, match="substeps"):
+        RK4().integrate(lambda s: s, jnp.ones(2), 1e-3, 0)
+
+
+def test_embedded_error_estimate_is_third_order_and_rk4_states_unchanged():
+    # y' = -y^2 + sin(y): the estimate (h/6)(k4 - k5) falls like h^4 (third-order embedded pair)
+    rhs = lambda y: -y * y + jnp.sin(y)  # noqa: E731
+    y0 = jnp.asarray(1.3)
+    errs = []
+    for h in (0.1, 0.05, 0.025):
+        new, err = RK4Embedded().integrate(rhs, y0, h, 1)
+        ref = integrate_fixed(rhs, y0, h, 1)
+        assert float(new) == float(ref)                  # the same RK4 states, bit for bit
+        errs.append(float(err))
+    orders = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    assert np.all((orders > 3.7) & (orders < 4.3)), orders
+    assert RK4().integrate(rhs, y0, 0.1, 2)[1] is None
+    # several substeps: the largest per-component estimate over them
+    _, e2 = RK4Embedded().integrate(rhs, y0, 0.1, 2)
+    _, e_first = RK4Embedded().integrate(rhs, y0, 0.05, 1)
+    assert float(e2) >= float(e_first)
+
+
+def test_rollout_diagnostic_rk4_identical_and_pid_kp3000_warns():
+    # issue 17.7: PID with kp = 3000 saturates the valves and pulls chambers to the vapour
+    # pressure; at the default step the estimate exceeds the tolerance early on (t ~ 0.1 s)
+    pid = ups.control.get_controller("pid")
+    hot = pid.default_gains()._replace(kp=jnp.asarray(3000.0))
+    with pytest.warns(UnresolvedStepWarning, match="substeps"):
+        traj = ups.simulate(P, pid, hot, duration=0.3)
+    s = accuracy_summary(traj)
+    assert s["resolved"] is False and s["max_local_error"] > RESOLVED_ERROR
+    assert 0.0 <= s["worst_error_time"] < 0.3 and s["unresolved_ticks"] >= 1
+    assert traj.local_error.shape == (300,) and not bool(traj.resolved)
+    # the old RK4 path: the same states, no estimate, no warning
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UnresolvedStepWarning)
+        plain = ups.simulate(P, pid, hot, duration=0.3, config=RolloutConfig(solver=RK4()))
+    np.testing.assert_array_equal(np.asarray(plain.q), np.asarray(traj.q))
+    assert accuracy_summary(plain)["resolved"] is None
+    # the hand-set gains on the nominal plant are resolved, 1000x inside the tolerance
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UnresolvedStepWarning)
+        nominal = ups.simulate(P, pid, duration=0.3)
+    assert bool(nominal.resolved) and float(jnp.max(nominal.local_error)) < 1e-3 * RESOLVED_ERROR
