@@ -17,6 +17,11 @@ runs. Sections (default: all):
             host device (one core: XLA:CPU runs a rollout loop on one thread) and sharded over
             one host device per core (``shard_map``, as ``ups3s sweep`` runs a batch).
   horizon   single rollout at 1, 10, 60 s.
+  solvers   before / after in one run: today's default RolloutConfig (RK4Embedded with its
+            in-scan error estimate and refinement of unresolved ticks) against the former path
+            (``RolloutConfig(solver=RK4(), refine_substeps=0)``, the same states without the
+            estimate): a 10 s compound rollout, and a batch of 256 2 s rollouts sharded over the
+            host devices (bulk modulus 2e8 .. 1.4e9 Pa), in ms per simulated second; ratios.
   gradient  gradient of a tuning loss (mean smooth z_c^2, w.r.t. the controller gains) through
             the rollout: time as a multiple of the forward loss, XLA memory analysis, and the
             process RSS from /proc (fresh subprocess; peak reset at its start, since a child
@@ -58,7 +63,8 @@ import time
 HERE = pathlib.Path(__file__).resolve().parent
 ROOT = HERE.parent
 RECOMMENDED_XLA_FLAGS = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000"
-ALL_SECTIONS = ("peer", "compile", "single", "substeps", "batch", "horizon", "gradient", "float32")
+ALL_SECTIONS = ("peer", "compile", "single", "substeps", "batch", "horizon", "solvers",
+                "gradient", "float32")
 QUICK_SECTIONS = ("peer", "compile", "single", "batch", "gradient", "float32")
 
 
@@ -226,11 +232,44 @@ class Bench:
             out["per_substep_us"] = b
         return out
 
-    def batch_fn(self, duration, name=None, devices=None, sensors=None):
+    def section_solvers(self, duration, batch_duration, size, repeats):
+        from ups3s_jax.integrate import RK4
+        jax, jnp, ups = self.jax, self.jnp, self.ups
+        configs = {"before (RK4, no estimate)": ups.RolloutConfig(solver=RK4(),
+                                                                  refine_substeps=0),
+                   "after (default)": ups.RolloutConfig()}
+        out = {"duration_s": duration, "batch_duration_s": batch_duration, "batch": size,
+               "controller": self.controller_name, "rows": {}}
+        devices = jax.local_devices()
+        moduli = jnp.linspace(2e8, 1.4e9, size, dtype=self.p.bulk_modulus.dtype)
+        keys = jax.random.split(jax.random.PRNGKey(1), size)
+        for label, config in configs.items():
+            compiled, run, t = self.compile_rollout(duration, config=config)
+            run()
+            single = _timed(run, repeats)
+            batch = self.batch_fn(batch_duration, devices=devices, config=config)
+            cb = batch.lower(moduli, keys).compile()
+            brun = lambda: jax.block_until_ready(cb(moduli, keys))  # noqa: E731
+            brun()
+            btimes = _timed(brun, max(2, repeats // 2))
+            _, _, div = brun()
+            out["rows"][label] = {
+                "single_median_s": _median(single), "single_runs_s": single,
+                "single_ms_per_sim_s": _median(single) / duration * 1e3,
+                "compile_s": t["compile_s"], "batch_median_s": _median(btimes),
+                "batch_runs_s": btimes, "devices": len(devices),
+                "batch_ms_per_sim_s_per_sample": _median(btimes) / batch_duration / size * 1e3,
+                "batch_diverged": int(jnp.sum(div))}
+        b, a = (out["rows"][k] for k in configs)
+        out["single_ratio_after_over_before"] = a["single_median_s"] / b["single_median_s"]
+        out["batch_ratio_after_over_before"] = a["batch_median_s"] / b["batch_median_s"]
+        return out
+
+    def batch_fn(self, duration, name=None, devices=None, sensors=None, config=None):
         """jit of the vmapped batch; with ``devices`` (more than one) the batch axis is sharded
         over them by ``shard_map`` (each device runs its share as one vmapped rollout loop)."""
         jax, jnp, ups = self.jax, self.jnp, self.ups
-        ctrl, gains, sensors, config, _ = self.rollout_fn(name, sensors)
+        ctrl, gains, sensors, config, _ = self.rollout_fn(name, sensors, config)
         ref = self.reference(duration, self.p.stroke.dtype)
         base = self.p
         rollout = self.compiled_rollout
@@ -604,6 +643,18 @@ def markdown(res) -> str:
                          f"| {_fmt(r['per_rollout_s'])} "
                          f"| {_fmt(r['compile_s'])} | {r['diverged']} |")
         lines.append("")
+    sv = res.get("solvers")
+    if sv:
+        lines += [f"## Solvers, before / after (same run; {sv['controller']}, single "
+                  f"{sv['duration_s']:g} s rollout, batch of {sv['batch']} "
+                  f"{sv['batch_duration_s']:g} s rollouts sharded over the host devices)", "",
+                  "| config | single: ms per simulated s | compile | batch: ms per simulated s "
+                  "per sample | devices |", "|---|---:|---:|---:|---:|"]
+        for label, r in sv["rows"].items():
+            lines.append(f"| {label} | {r['single_ms_per_sim_s']:.2f} | {_fmt(r['compile_s'])} "
+                         f"| {r['batch_ms_per_sim_s_per_sample']:.2f} | {r['devices']} |")
+        lines += ["", f"after / before: single {sv['single_ratio_after_over_before']:.2f}x, "
+                  f"batch {sv['batch_ratio_after_over_before']:.2f}x", ""]
     return "\n".join(lines) + "\n"
 
 
@@ -680,6 +731,10 @@ def main(argv=None):
     if "horizon" in sections:
         log("horizon ...")
         res["horizon"] = bench.section_horizon([1.0, 10.0, 60.0], 3)
+    if "solvers" in sections:
+        log("solvers ...")
+        res["solvers"] = bench.section_solvers(horizon, 0.5 if quick else 2.0,
+                                               64 if quick else 256, reps)
     if "gradient" in sections:
         log("gradient (subprocess) ...")
         res["gradient"] = _run_worker("gradient", {"duration": horizon, "repeats": 3,

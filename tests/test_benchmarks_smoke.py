@@ -51,3 +51,21 @@ def test_profile_script_attributes_the_rhs_kernels(tmp_path):
     assert len(rows) == min(40, summary["kernels"]) and sum(shares) <= 100.0 + 1e-6
     assert shares == sorted(shares, reverse=True)
     assert any("exponential" in line and "log-plus-one" in line for line in rows), report
+
+
+def test_gpu_script_cpu_smoke(tmp_path):
+    """benchmarks/gpu.py at tiny sizes on the CPU: both dtypes run, float64 on the CPU matches
+    its own CPU reference exactly and float32 stays close (the paper motion, 0.3 s)."""
+    out = tmp_path / "gpu"
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "gpu.py"), "--sizes", "4", "--duration",
+           "0.3", "--check", "4", "--repeats", "1", "--controller", "pid", "--out", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    res = json.loads(out.with_suffix(".json").read_text())
+    rows = {r["dtype"]: r for r in res["rows"]}
+    assert set(rows) == {"float32", "float64"}
+    for r in rows.values():
+        assert r["samples_per_s"] > 0 and r["diverged"] == 0 and r["size"] == 4
+    assert rows["float64"]["q_end_dev_max_rad"] == 0.0
+    assert 0.0 < rows["float32"]["q_end_dev_max_rad"] < 1e-4
+    assert "float32" in out.with_suffix(".md").read_text()
