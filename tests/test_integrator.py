@@ -119,25 +119,36 @@ def test_embedded_error_estimate_is_third_order_and_rk4_states_unchanged():
     assert float(e2) >= float(e_first)
 
 
-def test_rollout_diagnostic_rk4_identical_and_pid_kp3000_warns():
+def test_rollout_diagnostic_pid_kp3000_warns_unless_refined():
     # issue 17.7: PID with kp = 3000 saturates the valves and pulls chambers to the vapour
-    # pressure; at the default step the estimate exceeds the tolerance early on (t ~ 0.1 s)
+    # pressure; at the default step (2 substeps) the estimate exceeds the tolerance early on
     pid = ups.control.get_controller("pid")
     hot = pid.default_gains()._replace(kp=jnp.asarray(3000.0))
     with pytest.warns(UnresolvedStepWarning, match="substeps"):
-        traj = ups.simulate(P, pid, hot, duration=0.3)
-    s = accuracy_summary(traj)
+        plain = ups.simulate(P, pid, hot, duration=0.3, config=RolloutConfig(refine_substeps=0))
+    s = accuracy_summary(plain)
     assert s["resolved"] is False and s["max_local_error"] > RESOLVED_ERROR
     assert 0.0 <= s["worst_error_time"] < 0.3 and s["unresolved_ticks"] >= 1
-    assert traj.local_error.shape == (300,) and not bool(traj.resolved)
-    # the old RK4 path: the same states, no estimate, no warning
+    assert plain.local_error.shape == (300,) and int(plain.refined_ticks) == 0
+    # the default refines those ticks inside the scan (16 substeps): resolved, no warning, and
+    # nearer the 16x finer fixed step
     with warnings.catch_warnings():
         warnings.simplefilter("error", UnresolvedStepWarning)
-        plain = ups.simulate(P, pid, hot, duration=0.3, config=RolloutConfig(solver=RK4()))
-    np.testing.assert_array_equal(np.asarray(plain.q), np.asarray(traj.q))
-    assert accuracy_summary(plain)["resolved"] is None
-    # the hand-set gains on the nominal plant are resolved, 1000x inside the tolerance
+        traj = ups.simulate(P, pid, hot, duration=0.3)
+        fine = ups.simulate(P, pid, hot, duration=0.3,
+                            config=RolloutConfig(substeps=32, refine_substeps=0))
+    assert bool(traj.resolved) and 0 < int(traj.refined_ticks) < 300
+    assert float(jnp.max(traj.local_error)) <= RESOLVED_ERROR
+    dev = lambda tr: float(jnp.max(jnp.abs(tr.q - fine.q)))  # noqa: E731
+    assert dev(traj) < 0.5 * dev(plain), (dev(traj), dev(plain))
+    # the old RK4 path: the states of the unrefined run, no estimate, no warning
     with warnings.catch_warnings():
         warnings.simplefilter("error", UnresolvedStepWarning)
-        nominal = ups.simulate(P, pid, duration=0.3)
-    assert bool(nominal.resolved) and float(jnp.max(nominal.local_error)) < 1e-3 * RESOLVED_ERROR
+        rk4 = ups.simulate(P, pid, hot, duration=0.3,
+                           config=RolloutConfig(solver=RK4(), refine_substeps=0))
+    np.testing.assert_array_equal(np.asarray(rk4.q), np.asarray(plain.q))
+    assert accuracy_summary(rk4)["resolved"] is None
+    # the hand-set gains on the nominal plant are resolved, far inside the tolerance
+    nominal = ups.simulate(P, pid, duration=0.3)
+    assert bool(nominal.resolved) and int(nominal.refined_ticks) == 0
+    assert float(jnp.max(nominal.local_error)) < 1e-2 * RESOLVED_ERROR

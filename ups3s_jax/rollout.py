@@ -70,7 +70,7 @@ class RolloutConfig(NamedTuple):
     substep_unroll: int = 1
     stage_loop: bool = True
     solver: Solver = RK4Embedded()
-    refine_substeps: int = 8
+    refine_substeps: int = 16
 
 
 class Trajectory(NamedTuple):
