@@ -2,7 +2,8 @@
 float64 on the CPU (issue 14 item 6).
 
 Each batch is B closed-loop rollouts of the paper motion (compound controller by default, full
-plant, the default RolloutConfig, prototype sensors, one noise key per sample) on plants whose
+plant, the default RolloutConfig, ideal sensors so that the dtypes compare, one key per sample)
+on plants whose
 bulk modulus spans 2e8 .. 1.4e9 Pa and payload 0.5 .. 2x across the batch, reduced inside the
 compiled function to the sweep metrics (``sweeps.metrics.sample_metrics``), as a sweep runs
 them. Per (dtype, B): compile time, median wall time, samples/s, the XLA memory estimate
@@ -56,7 +57,8 @@ def batch_program(controller_name: str, duration: float, dtype, device):
     ctrl = get_controller(controller_name)
     gains = jax.tree.map(lambda g: jnp.asarray(g, dtype), ctrl.default_gains())
     ref = paper_motion(control_times(duration, 1e-3, dtype))
-    sensors = jax.tree.map(lambda x: jnp.asarray(x, dtype), ups.SensorConfig())
+    # ideal sensors: float32 and float64 would draw different noise from one key
+    sensors = jax.tree.map(lambda x: jnp.asarray(x, dtype), ups.SensorConfig.ideal())
     config = ups.RolloutConfig()
 
     def one(modulus, mass, key):

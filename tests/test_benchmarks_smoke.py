@@ -67,5 +67,5 @@ def test_gpu_script_cpu_smoke(tmp_path):
     for r in rows.values():
         assert r["samples_per_s"] > 0 and r["diverged"] == 0 and r["size"] == 4
     assert rows["float64"]["q_end_dev_max_rad"] == 0.0
-    assert 0.0 < rows["float32"]["q_end_dev_max_rad"] < 1e-4
+    assert 0.0 < rows["float32"]["q_end_dev_max_rad"] < 1e-5
     assert "float32" in out.with_suffix(".md").read_text()
