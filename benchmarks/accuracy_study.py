@@ -64,7 +64,8 @@ def spec_for(dist: str, n: int, seed: int = 0):
 
 def controller_and_gains(name: str):
     if name == "compound tuned":
-        return "compound", json.loads(TUNED.read_text())["nominal-tuned"]
+        data = json.loads(TUNED.read_text())
+        return "compound", data.get("candidates", data)["nominal-tuned"]
     return name.split()[0], None
 
 

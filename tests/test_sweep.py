@@ -397,22 +397,30 @@ def test_sensitivity_gradient_matches_finite_differences():
     assert "| 1 |" in res["table"]
 
 
-def test_summary_reports_samples_with_unresolved_cavitation():
-    """Samples whose chambers went far below zero absolute pressure are listed (the default step
-    may not resolve them, benchmarks/results/step_convergence.md); diverged ones are not, they
-    are failures already."""
+def test_summary_reports_samples_the_step_does_not_resolve():
+    """Samples whose accuracy diagnostic failed (metric ``resolved`` False) are listed;
+    diverged ones are not, they are failures already. Results saved before the diagnostic
+    (no ``resolved`` metric) fall back to the former -10 kPa rule."""
     from ups3s_jax.sweeps.metrics import METRICS
     from ups3s_jax.sweeps.runner import UNRESOLVED_PRESSURE_PA, SweepResult, summarize
     n = 5
+
+    def summary(metrics):
+        res = SweepResult(spec=small_spec(), metrics=metrics, values={},
+                          grid_index=np.zeros(n, int), mc_index=np.arange(n),
+                          process_index=np.zeros(n, int), done=np.ones(n, bool), config={})
+        return summarize(res)
+
     metrics = {k: np.zeros(n) for k in METRICS}
-    metrics["min_pressure"] = np.array([1.6e6, -2e4, -5e3, -3e4, 2e5])
+    metrics["resolved"] = np.array([1, 0, 1, 0, 1], float)
     metrics["diverged"] = np.array([0, 0, 0, 1, 0], float)
-    res = SweepResult(spec=small_spec(), metrics=metrics, values={},
-                      grid_index=np.zeros(n, int), mc_index=np.arange(n),
-                      process_index=np.zeros(n, int), done=np.ones(n, bool), config={})
-    s = summarize(res)
+    metrics["zc_mean_whole"] = np.array([1e-3, 1e-3, 1e-3, np.nan, 1e-3])
+    s = summary(metrics)
+    assert s["n_unresolved"] == 1 and s["unresolved_samples"] == [1]
+    old = {k: v for k, v in metrics.items() if k != "resolved"}
+    old["min_pressure"] = np.array([1.6e6, -2e4, -5e3, -3e4, 2e5])
     assert UNRESOLVED_PRESSURE_PA == -1e4
-    assert s["n_cavitation_unresolved"] == 1 and s["cavitation_unresolved_samples"] == [1]
+    assert summary(old)["unresolved_samples"] == [1]
 
 
 def test_suspect_samples_are_rerun_with_more_substeps_and_resumed(tmp_path):

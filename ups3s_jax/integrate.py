@@ -207,9 +207,9 @@ class RK4Embedded(Solver):
     and a call of ``integrate`` one more (the first k1). The states are those of :class:`RK4`;
     ``error`` holds |h/6 (k4 - k5)| per component.
 
-    :meth:`integrate_checked` (what the rollout calls) runs the whole control period, and its
-    optional refinement, as one loop over right-hand-side evaluations: the program holds the
-    right-hand side once (compile time as for the RK4 stage loop; ``stage_loop`` is ignored)."""
+    :meth:`integrate_checked` (what the rollout calls) runs the control period as one loop over
+    right-hand-side evaluations (``_fsal_rk4_pass``; ``stage_loop`` is ignored), and its
+    refinement as a second such loop behind a ``cond``."""
 
     name = "rk4_embedded"
     has_error_estimate = True
@@ -228,67 +228,62 @@ class RK4Embedded(Solver):
                           stage_loop: bool = True):
         if substeps < 1:
             raise ValueError(f"substeps = {substeps} is not allowed: must be an integer >= 1")
-        fine = refine_substeps if refine_substeps > substeps else 0
-        n_coarse = 1 + 4 * substeps                 # k1, then k2 k3 k4 k5 per substep
-        n_total = n_coarse + 4 * fine               # the refinement reuses the tick's k1
-        leaves = jax.tree.leaves(state)
-        dtype = jnp.result_type(*leaves) if leaves else jnp.float32
-        h_coarse = jnp.asarray(interval / substeps, dtype)
-        h_fine = jnp.asarray(interval / max(fine, 1), dtype)
-        # stage s of a substep: state y_sub + a_s h k_prev + b_s h total; s = 3 is the rate at
-        # the substep's end (k5 = next k1); evaluation 0 (the tick's k1) is an s = 3 at y0
-        a_tab = jnp.asarray([0.5, 0.5, 1.0, 0.0], dtype)
-        b_tab = jnp.asarray([0.0, 0.0, 0.0, 1.0 / 6.0], dtype)
-        w_tab = jnp.asarray([2.0, 2.0, 1.0, 0.0], dtype)
-        tmap = jax.tree.map
-        zero = tmap(jnp.zeros_like, state)
-        err0 = jnp.zeros(jnp.shape(error_norm(zero)), dtype)
-        false = jnp.zeros(jnp.shape(err0), bool)
-
-        def evaluate(j, c):
-            y_sub, k_prev, total, k4, err, h, k1_0, refining, y_c, err_c = c
-            fine_phase = j >= n_coarse
-            s = jnp.where(j == 0, 3, jnp.where(fine_phase, (j - n_coarse) % 4, (j - 1) % 4))
-            a, b = a_tab[s] * h, b_tab[s] * h
-            k = rhs(tmap(lambda y, kp, t: (y + a * kp) + b * t, y_sub, k_prev, total))
-            at_end = s == 3
-            new_y = tmap(lambda y, kp, t: jnp.where(at_end, (y + a * kp) + b * t, y),
-                         y_sub, k_prev, total)
-            step_err = error_norm(tmap(lambda u, v: jnp.abs((h / 6.0) * (u - v)), k4, k))
-            err = jnp.where(at_end & (j > 0), jnp.maximum(err, step_err), err)
-            total = tmap(lambda t, kk: jnp.where(at_end, kk, t + w_tab[s] * kk), total, k)
-            k4 = tmap(lambda old, kk: jnp.where(s == 2, kk, old), k4, k)
-            k1_0 = tmap(lambda old, kk: jnp.where(j == 0, kk, old), k1_0, k)
-            return (new_y, k, total, k4, err, h, k1_0, refining, y_c, err_c)
-
-        def body(j, c):
-            if fine:
-                # the end of the coarse pass: keep its result, restart where its estimate is over
-                c = jax.lax.cond(j == n_coarse, lambda c: _restart(c, state, h_fine, tolerance),
-                                 lambda c: c, c)
-                return jax.lax.cond((j < n_coarse) | batch_any(c[7]),
-                                    lambda c: evaluate(j, c), lambda c: c, c)
-            return evaluate(j, c)
-
-        carry = (state, zero, zero, zero, err0, h_coarse, zero, false, state, err0)
-        carry = jax.lax.fori_loop(0, n_total, body, carry, unroll=unroll)
-        y_end, err = carry[0], carry[4]
-        if not fine:
-            return y_end, err, false
-        refining, y_c, err_c = carry[7], carry[8], carry[9]
-        return (tmap(lambda f, c: jnp.where(refining, f, c), y_end, y_c),
-                jnp.where(refining, err, err_c), refining)
+        new, err, k1 = _fsal_rk4_pass(rhs, state, interval / substeps, substeps, error_norm)
+        refined = jnp.zeros(jnp.shape(err), bool)
+        if refine_substeps <= substeps:
+            return new, err, refined
+        over = err > tolerance
+        # the fine pass is a second loop (a second copy of the right-hand side in the program)
+        # behind a cond that the batch takes only where some sample needs it; a skipped branch
+        # costs nothing, unlike skipped iterations of one long loop (each copies the carry)
+        fine, fine_err, _ = jax.lax.cond(
+            batch_any(over),
+            lambda: _fsal_rk4_pass(rhs, state, interval / refine_substeps, refine_substeps,
+                                   error_norm, k1),
+            lambda: (new, err, k1))
+        return (jax.tree.map(lambda f, c: jnp.where(over, f, c), fine, new),
+                jnp.where(over, fine_err, err), over)
 
 
-def _restart(c, y0, h_fine, tolerance):
-    """After the coarse pass: save its (state, error); samples over ``tolerance`` start again
-    from the tick's start with the fine step (their k1 is the tick's first rate)."""
-    y_sub, k_prev, total, k4, err, h, k1_0, _, _, _ = c
-    refining = err > tolerance
-    sel = lambda a, b: jax.tree.map(lambda u, v: jnp.where(refining, u, v), a, b)  # noqa: E731
-    return (sel(y0, y_sub), sel(k1_0, k_prev), sel(k1_0, total), k4,
-            jnp.where(refining, jnp.zeros_like(err), err), jnp.where(refining, h_fine, h), k1_0,
-            refining, y_sub, err)
+def _fsal_rk4_pass(rhs, y0, h, substeps: int, error_norm, k1=None):
+    """``substeps`` RK4 steps of h from y0 with the FSAL third-order estimate, as one loop over
+    right-hand-side evaluations (k1, then k2 k3 k4 k5 per step; k5 is the next step's k1;
+    ``k1`` given: the first evaluation is skipped). Returns (state, largest ``error_norm`` of
+    (h/6)(k4 - k5) over the steps, the k1 at y0). The stage states and the weighted sum are
+    those of :func:`rk4_step_looped`, so the states are RK4's bit for bit."""
+    leaves = jax.tree.leaves(y0)
+    dtype = jnp.result_type(*leaves) if leaves else jnp.float32
+    h = jnp.asarray(h, dtype)
+    # stage s of a step: y_sub + (a_s h) k_prev + (b_s h) total; s = 3 is the step's end (k5)
+    a_tab = jnp.asarray([0.5, 0.5, 1.0, 0.0], dtype) * h
+    b_tab = jnp.asarray([0.0, 0.0, 0.0, 1.0 / 6.0], dtype) * h
+    w_tab = jnp.asarray([2.0, 2.0, 1.0, 0.0], dtype)
+    tmap = jax.tree.map
+    err0 = jnp.zeros(jnp.shape(error_norm(tmap(jnp.zeros_like, y0))), dtype)
+    # without k1, evaluation 0 is an end-of-step stage at y0 with zero rates (y0 + 0 + 0): the
+    # right-hand side stays one copy in the program
+    first = 1 if k1 is None else 0
+
+    def body(j, c):
+        y_sub, k_prev, total, k4, err, k_first = c
+        s = (j - first) % 4 if first == 0 else jnp.where(j == 0, 3, (j - 1) % 4)
+        a, b = a_tab[s], b_tab[s]
+        y_stage = tmap(lambda y, kp, t: (y + a * kp) + b * t, y_sub, k_prev, total)
+        k = rhs(y_stage)
+        at_end = s == 3
+        step_err = error_norm(tmap(lambda u, v: jnp.abs((h / 6.0) * (u - v)), k4, k))
+        err = jnp.where(at_end & (j >= first), jnp.maximum(err, step_err), err)
+        y_sub = tmap(lambda y, ys: jnp.where(at_end, ys, y), y_sub, y_stage)
+        total = tmap(lambda t, kk: jnp.where(at_end, kk, t + w_tab[s] * kk), total, k)
+        k4 = tmap(lambda old, kk: jnp.where(s == 2, kk, old), k4, k)
+        if first:
+            k_first = tmap(lambda old, kk: jnp.where(j == 0, kk, old), k_first, k)
+        return (y_sub, k, total, k4, err, k_first)
+
+    start = tmap(jnp.zeros_like, y0) if k1 is None else k1
+    y_end, _, _, _, err, k1 = jax.lax.fori_loop(0, first + 4 * substeps, body,
+                                                (y0, start, start, start, err0, start))
+    return y_end, err, k1
 
 
 SOLVERS = {"rk4": RK4, "rk4_embedded": RK4Embedded}

@@ -138,14 +138,13 @@ def print_summary(result, stream=None) -> None:
     if s.get("n_refined"):
         shown = s["refined_samples"][:10]
         p(f"  {s['n_refined']} sample(s) rerun with {s['refine_substeps']} substeps (diverged or "
-          f"a chamber below -10 kPa at the sweep's step; their results are the rerun's): {shown}"
-          + (" ..." if s["n_refined"] > 10 else ""))
-    if s.get("n_cavitation_unresolved"):
-        shown = s["cavitation_unresolved_samples"][:10]
-        p(f"  {s['n_cavitation_unresolved']} sample(s) took a chamber below -10 kPa absolute "
-          f"(cavitation the RK4 step may not resolve; rerun them with more --substeps, "
-          f"docs/model.md section 6): {shown}"
-          + (" ..." if s["n_cavitation_unresolved"] > 10 else ""))
+          f"flagged unresolved by the step's error estimate; their results are the rerun's): "
+          f"{shown}" + (" ..." if s["n_refined"] > 10 else ""))
+    if s.get("n_unresolved"):
+        shown = s["unresolved_samples"][:10]
+        p(f"  {s['n_unresolved']} sample(s) NOT RESOLVED by the step (local error estimate over "
+          f"its tolerance; rerun them with more --substeps, docs/model.md section 6): {shown}"
+          + (" ..." if s["n_unresolved"] > 10 else ""))
     if isinstance(result.timing.get("refinement"), str):
         p(f"  refinement {result.timing['refinement']}")
     if s["diverged_samples"]:

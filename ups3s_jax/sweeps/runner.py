@@ -325,7 +325,7 @@ def summarize(result: SweepResult, list_limit: int = 1000) -> dict:
     div = result.diverged
     end = done & m["end_stop"].astype(bool)
     sat = done & (m["saturation_time"] > 0)
-    unresolved = ok & _cavitation_unresolved(m)
+    unresolved = ok & _unresolved(m)
     refined = done & (np.asarray(m.get("refined_substeps", np.zeros(result.n))) > 0)
     out = {
         "n_samples": result.n,
@@ -335,11 +335,14 @@ def summarize(result: SweepResult, list_limit: int = 1000) -> dict:
         "n_end_stop": int(end.sum()),
         "n_saturated": int(sat.sum()),
         "n_failed": int(result.failed.sum()),
-        "n_cavitation_unresolved": int(unresolved.sum()),
+        "n_unresolved": int(unresolved.sum()),
         "n_refined": int(refined.sum()),
         "refined_samples": np.flatnonzero(refined)[:list_limit].tolist(),
         "refine_substeps": int(np.max(m["refined_substeps"])) if refined.any() else 0,
-        "cavitation_unresolved_samples": np.flatnonzero(unresolved)[:list_limit].tolist(),
+        "unresolved_samples": np.flatnonzero(unresolved)[:list_limit].tolist(),
+        "unresolved_definition": "the rollout's local error estimate above "
+                                 "rollout.RESOLVED_ERROR after its in-scan refinement "
+                                 "(docs/model.md section 6)",
         "failure_definition": "diverged or end-stop contact (displacement outside [0, S])",
         "statistics_exclude": "diverged samples (and samples not yet done)",
         "diverged_samples": np.flatnonzero(div)[:list_limit].tolist(),
@@ -921,17 +924,22 @@ def gather_results(inputs: SweepInputs, plan: SweepPlan, state: LoopState,
 # stage 6: refine the samples the step may not resolve
 
 
-def _cavitation_unresolved(metrics) -> np.ndarray:
-    """(n,) bool: a chamber went below UNRESOLVED_PRESSURE_PA (NaN, i.e. diverged or not done:
-    False)."""
+def _unresolved(metrics) -> np.ndarray:
+    """(n,) bool: the rollout's accuracy diagnostic flags the sample (metric ``resolved`` False:
+    its local error estimate exceeded ``rollout.RESOLVED_ERROR`` even after the in-scan
+    refinement); results saved before the diagnostic existed fall back to the former rule (a
+    chamber below ``UNRESOLVED_PRESSURE_PA``). Diverged or not done: False (failures already)."""
+    if "resolved" in metrics:
+        done = np.isfinite(np.asarray(metrics["zc_mean_whole"], float))
+        return done & ~np.asarray(metrics["resolved"]).astype(bool)
     low = np.nan_to_num(np.asarray(metrics["min_pressure"], float), nan=np.inf)
     return low < UNRESOLVED_PRESSURE_PA
 
 
 def _needs_refinement(metrics) -> np.ndarray:
-    """Samples the rollout's fixed step may not resolve: diverged, or a chamber pressure below
-    UNRESOLVED_PRESSURE_PA (benchmarks/results/step_convergence.md)."""
-    return metrics["diverged"].astype(bool) | _cavitation_unresolved(metrics)
+    """Samples to rerun with more substeps, the diagnostic's fallback: diverged, or flagged
+    by :func:`_unresolved`."""
+    return metrics["diverged"].astype(bool) | _unresolved(metrics)
 
 
 def refine_results(metrics: dict, runner: ChunkRunner, store: SweepStore | None,
@@ -1005,7 +1013,8 @@ def run_sweep(spec: SweepSpec, controller: str | Controller = "pid", gains=None,
       log: called with a one-line message when the folder needs attention (a foreign, edited
         or damaged chunk recomputed, a damaged config.json or refined.npz); default: stderr.
       refine_substeps: once every sample is done, rerun the samples the step may not resolve -
-        diverged, or a chamber below ``UNRESOLVED_PRESSURE_PA`` - with this many RK4 substeps
+        diverged, or flagged by the rollout's accuracy diagnostic (metric ``resolved``) - with
+        this many RK4 substeps
         per tick (same plants and noise keys) and report those results instead, marked in the
         ``refined_substeps`` metric (0: not rerun). None or 0, or no more substeps than
         ``config``: no refinement. Single-process runs only (a multi-process run reports the
