@@ -49,7 +49,9 @@ DISTRIBUTIONS = ("standard", "wider")
 def configs():
     from ups3s_jax.rollout import RolloutConfig
     return {"default": RolloutConfig(), "plain": RolloutConfig(refine_substeps=0),
-            "fine": RolloutConfig(substeps=32, refine_substeps=0)}
+            "fine": RolloutConfig(substeps=32, refine_substeps=0),
+            "tight": RolloutConfig(error_tolerance=1e-4),
+            "plain_tight": RolloutConfig(refine_substeps=0, error_tolerance=1e-4)}
 
 
 def spec_for(dist: str, n: int, seed: int = 0):
@@ -90,15 +92,19 @@ def run_sweeps(out_dir: pathlib.Path, n: int, duration: float, which=("fine", "d
 def sweep_table(out_dir: pathlib.Path, n: int, duration: float) -> str:
     rows = [f"# Default step against 16x finer, {n}-sample Monte-Carlo sweeps, paper motion "
             f"{duration:g} s (benchmarks/accuracy_study.py)", "",
-            "| gains | distribution | flagged (default) | refined samples (ticks) | wrong among "
-            "unflagged (> 1 %) | max rel. error unflagged | plain RK4: flagged / wrong (> 1 %) "
-            "/ max rel. error | fine: flagged | wall default / plain / fine (s) |",
-            "|---|---|---:|---:|---:|---:|---|---:|---|"]
+            "Per run: flagged (resolved False) / wrong = unflagged and off by > 1 % in mean z_c "
+            "from the fine run / largest relative error among the unflagged; refined: samples "
+            "(ticks) refined inside the scan. default: tolerance 1e-3 with refinement at 16 "
+            "substeps; tight: tolerance 1e-4 with refinement; plain: no refinement, judged at "
+            "1e-3 and (re-thresholding its local_error metric) at 1e-4; fine: 32 substeps.", "",
+            "| gains | distribution | default: flagged / wrong / max err | refined | "
+            "tight: flagged / wrong / max err | refined | plain @1e-3 | plain @1e-4 | "
+            "fine: flagged |", "|---|---|---|---:|---|---:|---|---|---:|"]
     for dist in DISTRIBUTIONS:
         for gname in GAINS:
             base = out_dir / f"{gname.replace(' ', '_')}_{dist}"
             res = {}
-            for label in ("default", "plain", "fine"):
+            for label in ("default", "tight", "plain", "fine"):
                 f = pathlib.Path(f"{base}_{label}") / "results.npz"
                 if f.exists():
                     res[label] = np.load(f)
@@ -106,38 +112,31 @@ def sweep_table(out_dir: pathlib.Path, n: int, duration: float) -> str:
                 continue
             ref = res["fine"]["metric/zc_mean"]
 
-            def stats(a):
+            def stats(a, tol=None):
                 zc = a["metric/zc_mean"]
-                flagged = ~a["metric/resolved"].astype(bool)
+                if tol is None:
+                    flagged = ~a["metric/resolved"].astype(bool)
+                else:
+                    le = np.nan_to_num(a["metric/local_error"], nan=np.inf)
+                    flagged = (le > tol) | a["metric/diverged"].astype(bool)
                 rel = np.abs(zc - ref) / np.abs(ref)
                 rel = np.where(np.isfinite(rel), rel, np.inf)
                 unfl = ~flagged
                 wrong = int(np.sum(unfl & (rel > 0.01)))
                 worst = float(np.max(rel[unfl])) if unfl.any() else float("nan")
-                return int(flagged.sum()), wrong, worst
+                return f"{int(flagged.sum())} / {wrong} / {worst:.1e}"
 
-            def wall(label):
-                s = pathlib.Path(f"{base}_{label}") / "summary.json"
-                if not s.exists():
-                    return "-"
-                t = json.loads(s.read_text()).get("timing", {})
-                return f"{t.get('wall_s', float('nan')):.0f}" if t else "-"
+            def refined(a):
+                rt = a["metric/refined_ticks"]
+                return f"{int(np.sum(rt > 0))} ({int(np.sum(rt))})"
 
             cells = [gname, dist]
-            if "default" in res:
-                fl, wr, worst = stats(res["default"])
-                rt = res["default"].get("metric/refined_ticks")
-                refined = "-" if rt is None else f"{int(np.sum(rt > 0))} ({int(np.sum(rt))})"
-                cells += [str(fl), refined, str(wr), f"{worst:.1e}"]
-            else:
-                cells += ["-"] * 4
-            if "plain" in res:
-                fl, wr, worst = stats(res["plain"])
-                cells.append(f"{fl} / {wr} / {worst:.1e}")
-            else:
-                cells.append("-")
+            for label in ("default", "tight"):
+                cells += ([stats(res[label]), refined(res[label])] if label in res
+                          else ["-", "-"])
+            cells += ([stats(res["plain"]), stats(res["plain"], 1e-4)] if "plain" in res
+                      else ["-", "-"])
             cells.append(str(int(np.sum(~res["fine"]["metric/resolved"].astype(bool)))))
-            cells.append(" / ".join(wall(x) for x in ("default", "plain", "fine")))
             rows.append("| " + " | ".join(cells) + " |")
     return "\n".join(rows) + "\n"
 

@@ -18,9 +18,8 @@ runs. Sections (default: all):
             one host device per core (``shard_map``, as ``ups3s sweep`` runs a batch).
   horizon   single rollout at 1, 10, 60 s.
   solvers   before / after in one run: today's default RolloutConfig (RK4Embedded with its
-            in-scan error estimate and refinement of unresolved ticks) against the former path
-            (``RolloutConfig(solver=RK4(), refine_substeps=0)``, the same states without the
-            estimate): a 10 s compound rollout, and a batch of 256 2 s rollouts sharded over the
+            in-scan error estimate) against the former path (``RolloutConfig(solver=RK4())``,
+            the same states without the estimate): a 10 s compound rollout, and a batch of 256 2 s rollouts sharded over the
             host devices (bulk modulus 2e8 .. 1.4e9 Pa), in ms per simulated second; ratios.
   gradient  gradient of a tuning loss (mean smooth z_c^2, w.r.t. the controller gains) through
             the rollout: time as a multiple of the forward loss, XLA memory analysis, and the
@@ -235,8 +234,7 @@ class Bench:
     def section_solvers(self, duration, batch_duration, size, repeats):
         from ups3s_jax.integrate import RK4
         jax, jnp, ups = self.jax, self.jnp, self.ups
-        configs = {"before (RK4, no estimate)": ups.RolloutConfig(solver=RK4(),
-                                                                  refine_substeps=0),
+        configs = {"before (RK4, no estimate)": ups.RolloutConfig(solver=RK4()),
                    "after (default)": ups.RolloutConfig()}
         out = {"duration_s": duration, "batch_duration_s": batch_duration, "batch": size,
                "controller": self.controller_name, "rows": {}}

@@ -119,22 +119,22 @@ def test_embedded_error_estimate_is_third_order_and_rk4_states_unchanged():
     assert float(e2) >= float(e_first)
 
 
-def test_rollout_diagnostic_pid_kp3000_warns_unless_refined():
+def test_rollout_diagnostic_pid_kp3000_warns_and_refinement_resolves_it():
     # issue 17.7: PID with kp = 3000 saturates the valves and pulls chambers to the vapour
     # pressure; at the default step (2 substeps) the estimate exceeds the tolerance early on
     pid = ups.control.get_controller("pid")
     hot = pid.default_gains()._replace(kp=jnp.asarray(3000.0))
     with pytest.warns(UnresolvedStepWarning, match="substeps"):
-        plain = ups.simulate(P, pid, hot, duration=0.3, config=RolloutConfig(refine_substeps=0))
+        plain = ups.simulate(P, pid, hot, duration=0.3)          # the default: flagged
     s = accuracy_summary(plain)
     assert s["resolved"] is False and s["max_local_error"] > RESOLVED_ERROR
     assert 0.0 <= s["worst_error_time"] < 0.3 and s["unresolved_ticks"] >= 1
     assert plain.local_error.shape == (300,) and int(plain.refined_ticks) == 0
-    # the default refines those ticks inside the scan (16 substeps): resolved, no warning, and
+    # the optional in-scan refinement of those ticks (16 substeps): resolved, no warning, and
     # nearer the 16x finer fixed step
     with warnings.catch_warnings():
         warnings.simplefilter("error", UnresolvedStepWarning)
-        traj = ups.simulate(P, pid, hot, duration=0.3)
+        traj = ups.simulate(P, pid, hot, duration=0.3, config=RolloutConfig(refine_substeps=16))
         fine = ups.simulate(P, pid, hot, duration=0.3,
                             config=RolloutConfig(substeps=32, refine_substeps=0))
     assert bool(traj.resolved) and 0 < int(traj.refined_ticks) < 300

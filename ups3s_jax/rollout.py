@@ -55,7 +55,9 @@ class RolloutConfig(NamedTuple):
     ``integrate.rk4_step_looped``); solver: the scheme, a frozen ``integrate.Solver`` value
     (default ``RK4Embedded()``: RK4 with the in-scan local error estimate that sets
     ``Trajectory.resolved``; ``integrate.RK4()`` is the same states without the estimate).
-    refine_substeps: a tick whose scaled error estimate exceeds ``RESOLVED_ERROR`` is
+    error_tolerance: the largest scaled local error estimate of a resolved tick (default
+    ``RESOLVED_ERROR``); refine_substeps (default 0: off, the rollout is flagged instead; see
+    docs/model.md section 6 for why): a tick whose estimate exceeds the tolerance is
     integrated again with this many substeps (inside the scan; 0: off; only with a solver that
     estimates its error). Under vmap the whole batch takes the refined branch at such a tick and
     each sample keeps its own result. A fixed finer step for checks:
@@ -70,7 +72,8 @@ class RolloutConfig(NamedTuple):
     substep_unroll: int = 1
     stage_loop: bool = True
     solver: Solver = RK4Embedded()
-    refine_substeps: int = 16
+    refine_substeps: int = 0
+    error_tolerance: float = RESOLVED_ERROR
 
 
 class Trajectory(NamedTuple):
@@ -131,7 +134,7 @@ def scaled_error(error, scale):
     return jnp.max(jnp.stack(parts))
 
 
-def accuracy_summary(traj: Trajectory) -> dict:
+def accuracy_summary(traj: Trajectory, tolerance: float = RESOLVED_ERROR) -> dict:
     """Plain-Python summary of a trajectory's accuracy diagnostic (for ``simulate``'s summary,
     the sweeps and the tuner): {"resolved", "max_local_error", "worst_error_time",
     "unresolved_ticks", "tolerance", "refined_ticks"}; "resolved" is None when the solver gave
@@ -140,20 +143,20 @@ def accuracy_summary(traj: Trajectory) -> dict:
 
     if traj.local_error is None:
         return {"resolved": None, "max_local_error": None, "worst_error_time": None,
-                "unresolved_ticks": None, "tolerance": RESOLVED_ERROR, "refined_ticks": None}
+                "unresolved_ticks": None, "tolerance": tolerance, "refined_ticks": None}
     err = np.asarray(traj.local_error)
     if not np.any(np.isfinite(err)):
         return {"resolved": None, "max_local_error": None, "worst_error_time": None,
-                "unresolved_ticks": None, "tolerance": RESOLVED_ERROR, "refined_ticks": None}
+                "unresolved_ticks": None, "tolerance": tolerance, "refined_ticks": None}
     return {"resolved": bool(traj.resolved), "max_local_error": float(np.nanmax(err)),
             "worst_error_time": float(traj.worst_error_time),
-            "unresolved_ticks": int(np.sum(err > RESOLVED_ERROR)), "tolerance": RESOLVED_ERROR,
+            "unresolved_ticks": int(np.sum(err > tolerance)), "tolerance": tolerance,
             "refined_ticks": None if traj.refined_ticks is None else int(traj.refined_ticks)}
 
 
-def accuracy_line(traj: Trajectory) -> str:
+def accuracy_line(traj: Trajectory, tolerance: float = RESOLVED_ERROR) -> str:
     """One line for a summary: whether the step resolved the rollout, from its diagnostic."""
-    s = accuracy_summary(traj)
+    s = accuracy_summary(traj, tolerance)
     if s["resolved"] is None:
         return "step: no accuracy estimate (solver without one)"
     refined = "" if not s["refined_ticks"] else f"; {s['refined_ticks']} tick(s) refined"
@@ -228,7 +231,8 @@ def integrate_tick(p: Params, state_c: PlantState, u_c, wrench_c, config: Rollou
     scale = error_scale(state_c, jax.lax.stop_gradient(p))
     norm = lambda err: scaled_error(jax.lax.stop_gradient(err), scale)  # noqa: E731
     new, tick_error, refined = config.solver.integrate_checked(
-        rhs, state_c, config.dt, config.substeps, norm, config.refine_substeps, RESOLVED_ERROR,
+        rhs, state_c, config.dt, config.substeps, norm, config.refine_substeps,
+        config.error_tolerance,
         config.substep_unroll, config.stage_loop)
     return finalize_state_components(new, u_c, p, config.plant), (tick_error, refined)
 
@@ -296,7 +300,7 @@ def run_closed_loop(p: Params, controller: Controller, gains: Any, refs: Referen
     diverged, first_bad = divergence(refs.t, states.q, out.pressure_a, out.pressure_b, p)
     estimate = jnp.where(jnp.isnan(local_error), -jnp.inf, local_error)
     worst = jnp.argmax(estimate)
-    resolved = ~diverged & jnp.all(~(local_error > RESOLVED_ERROR))
+    resolved = ~diverged & jnp.all(~(local_error > config.error_tolerance))
     return Trajectory(refs.t, states.q, states.omega, refs.q, refs.qdot, out.leg_lengths,
                       out.displacement, refs.displacement, out.velocity, out.pressure_a,
                       out.pressure_b, states.spool_position, u, out.actuator_force, diverged,

@@ -100,7 +100,7 @@ class UnresolvedStepWarning(UserWarning):
 def unresolved_message(traj: Trajectory, config: RolloutConfig) -> str | None:
     """The warning text for a rollout that is not resolved by its step, None if it is (or if
     the solver gives no estimate, or the run diverged: that is reported on its own)."""
-    s = accuracy_summary(traj)
+    s = accuracy_summary(traj, config.error_tolerance)
     if s["resolved"] is not False or bool(traj.diverged):
         return None
     return (f"the step may not resolve this rollout: local error estimate "
