@@ -32,8 +32,9 @@ __all__ = ["simulate", "control_times", "compiled_rollout", "rollout_memory",
 # (arguments, temporaries and output), of which the Trajectory is 320 (40 floats per step).
 _WORKING_FACTOR = 2.5
 # floats per step of a Trajectory: t, and (N, 3) for every field but t, diverged, first_bad_time
-# (the accuracy diagnostic adds local_error (N,) and three scalars)
-_TRAJECTORY_FLOATS = 1 + 3 * (len(Trajectory._fields) - 7) + 1
+# and the four accuracy-diagnostic fields (local_error (N,) adds 1 float per step, 2.5 %, inside
+# the working factor's margin; the other three are scalars)
+_TRAJECTORY_FLOATS = 1 + 3 * (len(Trajectory._fields) - 7)
 
 
 def rollout_memory(n_steps: int, dtype=jnp.float64) -> dict:
