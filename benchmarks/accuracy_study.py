@@ -4,13 +4,12 @@ Part 1, sweeps: Monte-Carlo sweeps (hand-set compound, hand-set PID, and the nom
 compound gains of ``benchmarks/results/tuning_nominal_vs_robust_compound_gains.json``) on the
 standard distributions (``sweeps.standard``) and on wider ones (bulk modulus log-uniform down to
 1e8 Pa, payload log-uniform up to 3x), each run three times on the same plants and noise:
-  * default   the default RolloutConfig (RK4Embedded, 2 substeps, in-scan refinement of
-              unresolved ticks at 8 substeps),
-  * plain     the same step without the refinement (refine_substeps=0),
+  * plain     the default RolloutConfig (RK4Embedded, 2 substeps, the diagnostic flags),
+  * refined   the same with the in-scan refinement of flagged ticks at 16 substeps,
   * fine      16x finer fixed step (32 substeps, no refinement): the reference.
-The sweeps' own rerun pass is off (refine_substeps=0 in run_sweep). Per sweep it counts the
-samples the default flags (``resolved`` False), the unflagged ones off by more than 1 % in mean
-z_c against the fine step ("wrong"), and the largest relative error among unflagged samples.
+The sweeps' own rerun pass is off (refine_substeps=0 in run_sweep). Per run it counts the
+samples flagged (``resolved`` False), the unflagged ones off by more than 1 % in mean z_c against
+the fine step ("wrong"), and the largest relative error among unflagged samples.
 
 Part 2, stiff reference: open loop (the zero-mean valve sine of ``validation``) and closed loop
 (PID, paper motion, ideal sensors) against scipy Radau at rtol 1e-9, at E' = 1e8, 2e8, 7e8 and
@@ -48,10 +47,10 @@ DISTRIBUTIONS = ("standard", "wider")
 
 def configs():
     from ups3s_jax.rollout import RolloutConfig
-    return {"default": RolloutConfig(), "plain": RolloutConfig(refine_substeps=0),
+    return {"plain": RolloutConfig(),                       # the default: flag, no refinement
+            "refined": RolloutConfig(refine_substeps=16),  # refine flagged ticks in the scan
             "fine": RolloutConfig(substeps=32, refine_substeps=0),
-            "tight": RolloutConfig(error_tolerance=1e-4),
-            "plain_tight": RolloutConfig(refine_substeps=0, error_tolerance=1e-4)}
+            "tight": RolloutConfig(refine_substeps=16, error_tolerance=1e-4)}
 
 
 def spec_for(dist: str, n: int, seed: int = 0):
@@ -71,7 +70,7 @@ def controller_and_gains(name: str):
     return name.split()[0], None
 
 
-def run_sweeps(out_dir: pathlib.Path, n: int, duration: float, which=("fine", "default", "plain")):
+def run_sweeps(out_dir: pathlib.Path, n: int, duration: float, which=("fine", "plain", "refined")):
     from ups3s_jax.sweeps import run_sweep
     cfgs = configs()
     for label in which:
@@ -94,17 +93,18 @@ def sweep_table(out_dir: pathlib.Path, n: int, duration: float) -> str:
             f"{duration:g} s (benchmarks/accuracy_study.py)", "",
             "Per run: flagged (resolved False) / wrong = unflagged and off by > 1 % in mean z_c "
             "from the fine run / largest relative error among the unflagged; refined: samples "
-            "(ticks) refined inside the scan. default: tolerance 1e-3 with refinement at 16 "
-            "substeps; tight: tolerance 1e-4 with refinement; plain: no refinement, judged at "
-            "1e-3 and (re-thresholding its local_error metric) at 1e-4; fine: 32 substeps.", "",
-            "| gains | distribution | default: flagged / wrong / max err | refined | "
+            "(ticks) refined inside the scan. plain: the default RolloutConfig() (no refinement), "
+            "judged at 1e-3 and (re-thresholding its local_error metric) at 1e-4; refined: "
+            "tolerance 1e-3 with refinement at 16 substeps; tight: tolerance 1e-4 with "
+            "refinement; fine: 32 substeps.", "",
+            "| gains | distribution | refined: flagged / wrong / max err | refined | "
             "tight: flagged / wrong / max err | refined | plain @1e-3 | plain @1e-4 | "
             "fine: flagged |", "|---|---|---|---:|---|---:|---|---|---:|"]
     for dist in DISTRIBUTIONS:
         for gname in GAINS:
             base = out_dir / f"{gname.replace(' ', '_')}_{dist}"
             res = {}
-            for label in ("default", "tight", "plain", "fine"):
+            for label in ("refined", "tight", "plain", "fine"):
                 f = pathlib.Path(f"{base}_{label}") / "results.npz"
                 if f.exists():
                     res[label] = np.load(f)
@@ -131,7 +131,7 @@ def sweep_table(out_dir: pathlib.Path, n: int, duration: float) -> str:
                 return f"{int(np.sum(rt > 0))} ({int(np.sum(rt))})"
 
             cells = [gname, dist]
-            for label in ("default", "tight"):
+            for label in ("refined", "tight"):
                 cells += ([stats(res[label]), refined(res[label])] if label in res
                           else ["-", "-"])
             cells += ([stats(res["plain"]), stats(res["plain"], 1e-4)] if "plain" in res
@@ -166,7 +166,7 @@ def radau_table(duration: float, moduli=(1e8, 2e8, 7e8, 1.4e9)) -> str:
         t0 = time.perf_counter()
         stiff = open_loop_radau(p, state0, u)
         t_radau = time.perf_counter() - t0
-        for label in ("default", "plain"):
+        for label in ("plain", "refined"):
             fixed, err = jax.jit(open_loop_fixed_step, static_argnames=("rollout",))(
                 p, state0, u, rollout=cfgs[label])
             dq = float(jnp.max(jnp.abs(fixed.q - stiff.q)))
@@ -182,7 +182,7 @@ def radau_table(duration: float, moduli=(1e8, 2e8, 7e8, 1.4e9)) -> str:
         t0 = time.perf_counter()
         states, _ = closed_loop_radau(p, pid, pid.default_gains(), refs, state0)
         t_radau = time.perf_counter() - t0
-        for label in ("default", "plain"):
+        for label in ("plain", "refined"):
             tr = jax.jit(run_closed_loop, static_argnames=("controller", "config"))(
                 p, pid, pid.default_gains(), refs, state0, jax.random.PRNGKey(0),
                 SensorConfig.ideal(), cfgs[label])
@@ -203,7 +203,7 @@ def main(argv=None):
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--radau-duration", type=float, default=2.0)
     ap.add_argument("--parts", default="sweeps,radau")
-    ap.add_argument("--configs", default="fine,default,plain")
+    ap.add_argument("--configs", default="fine,plain,refined")
     ap.add_argument("--table-only", action="store_true")
     a = ap.parse_args(argv)
     out = pathlib.Path(a.out_dir)
