@@ -149,8 +149,9 @@ def locked_leg_stiffness(p: Params, q=None, pressure_a=None, pressure_b=None):
     """Axial stiffness of each leg with its valve locked shut (N/m, (3,)): the two trapped oil
     columns in parallel, k = E(P_A) A1^2 / V_A + E(P_B) A2^2 / V_B (Eq. 13 with the flows zero:
     dP_A = -E A1 dx1 / V_A, dP_B = +E A2 dx1 / V_B, dF = A1 dP_A - A2 dP_B). E(P) is the
-    effective modulus at the chamber pressures (default: E' itself, as at the ~4-6 MPa of the
-    home trim, where E(P) = E' to 1e-7)."""
+    effective modulus at the chamber pressures (default: E' itself; with the entrained air of
+    docs/model.md section 4 the mixture is 0.2-0.5 % softer at the ~4-6 MPa of the home trim,
+    which :func:`locked_valve_modes` takes into account)."""
     q = home_attitude(p) if q is None else jnp.asarray(q)
     a1, a2 = piston_areas(p)
     va, vb = chamber_volumes(actuator_displacement(q, p), p)
@@ -165,7 +166,9 @@ def locked_valve_modes(p: Params, q=None):
     undamped natural frequencies from K v = w^2 H v. Returns (frequencies Hz (3,) ascending,
     mode shapes (3, 3) columns in omega coordinates) as numpy arrays."""
     q = home_attitude(p) if q is None else jnp.asarray(q)
-    k = np.asarray(locked_leg_stiffness(p, q))
+    from ..plant import initial_state
+    trim = initial_state(q, p)        # the modulus at the static-equilibrium pressures
+    k = np.asarray(locked_leg_stiffness(p, q, trim.pressure_a, trim.pressure_b))
     j = np.asarray(leg_jacobian(q, p))
     h = np.asarray(mass_matrix(q, p))
     chol = np.linalg.cholesky(h)                      # H = L L^T
