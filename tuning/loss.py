@@ -109,8 +109,9 @@ def check_loss_config(cfg: LossConfig, where: str = "loss") -> LossConfig:
 class LossTerms(NamedTuple):
     """The loss, its weighted-in terms (unweighted values) and the true figures (window t >=
     t_start, forces and pressures over the whole run); jnp scalars. min_pressure: Pa absolute,
-    the lowest chamber pressure; unresolved: the problem's trust test failed (a chamber below
-    ``ups3s_jax.rollout.UNRESOLVED_PRESSURE_PA``: the rollout's step may not resolve it), set by
+    the lowest chamber pressure; unresolved: the problem's trust test failed (the rollout's accuracy diagnostic
+    ``Trajectory.resolved`` is false, or a chamber fell below
+    ``ups3s_jax.rollout.UNRESOLVED_PRESSURE_PA``: the step may not resolve it), set by
     :class:`tuning.problem.TuningProblem`, which then treats the rollout as a failure."""
 
     loss: jax.Array

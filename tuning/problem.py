@@ -12,14 +12,16 @@ are vmapped over it and the per-sample losses are aggregated by ``risk``: "mean"
 mean of the worst ceil(cvar_alpha n) samples). Any diverged sample makes the aggregated loss NaN
 (never averaged in; the optimiser skips the step and counts it).
 
-Trusted rollouts only (``trust_pressure``, default ``ups3s_jax.rollout.UNRESOLVED_PRESSURE_PA``
-= -10 kPa absolute): a rollout whose lowest chamber pressure falls below it may not be resolved
-by the fixed RK4 step (docs/model.md section 6; the sweeps rerun such samples finer). The tuner
+Trusted rollouts only: a rollout that its solver's own accuracy diagnostic does not resolve
+(``Trajectory.resolved`` false: a tick's local error estimate above the tolerance,
+docs/model.md section 6), or whose lowest chamber pressure falls below ``trust_pressure``
+(default ``ups3s_jax.rollout.UNRESOLVED_PRESSURE_PA`` = -10 kPa absolute, the test for solvers
+without an estimate), may be mis-integrated by the fixed step. The tuner
 must not learn from it - a robust tuner that found gains whose loss looks low *because* the
 step mis-integrates a soft-oil sample would be optimising an artefact - so such a rollout is a
 failure exactly like a diverged one: NaN loss, ``LossTerms.unresolved`` set, and in a batch the
 whole batch is a failure (never averaged in, never dropped from the average: dropping would
-reward gains that make hard samples unresolved). ``trust_pressure=None`` switches the test off.
+reward gains that make hard samples unresolved). ``trust_pressure=None`` switches both tests off.
 
 Constraints (``constraints``, tuning/constraints.py): the objective also returns the scaled
 constraint values g (k,) (the worst over a batch of plants); ``al_objective`` is the augmented
@@ -160,10 +162,14 @@ class TuningProblem:
             return "forward" if self.space.size <= AUTO_FORWARD_MAX else "reverse"
         return self.grad_mode
 
-    def _trust(self, loss, terms: LossTerms):
+    def _trust(self, loss, terms: LossTerms, traj):
         if self.trust_pressure is None:
             return loss, terms
+        # the rollout's own accuracy diagnostic (Trajectory.resolved) where its solver gives
+        # one; the chamber-pressure test stays for solvers without an estimate
         unresolved = terms.min_pressure < self.trust_pressure
+        if traj.resolved is not None:
+            unresolved = unresolved | ~jnp.asarray(traj.resolved)
         loss = jnp.where(unresolved, jnp.asarray(jnp.nan, loss.dtype), loss)
         return loss, terms._replace(loss=loss, unresolved=unresolved)
 
@@ -173,12 +179,12 @@ class TuningProblem:
         traj = self.rollout(theta, p, key)
         if residuals:
             r, terms = trajectory_residuals(traj, self.loss_config)
-            _, terms = self._trust(terms.loss, terms)
+            _, terms = self._trust(terms.loss, terms, traj)
             r = jnp.where(terms.unresolved, jnp.asarray(jnp.nan, r.dtype), r)
             first = r
         else:
             loss, terms = trajectory_loss(traj, self.loss_config)
-            first, terms = self._trust(loss, terms)
+            first, terms = self._trust(loss, terms, traj)
         g, g_true = constraint_values(traj, self.constraints, self.loss_config)
         return first, terms, g, g_true
 
