@@ -20,7 +20,6 @@ each coordinate. A non-finite loss is given to it as 1e12 (it needs an order) an
 from __future__ import annotations
 
 import math
-import pathlib
 import time
 from typing import Any, NamedTuple
 
@@ -183,12 +182,11 @@ def format_comparison_table(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def plot_comparison(results: list[dict], path) -> pathlib.Path:
-    """Best loss vs rollouts spent (log y), Adam and Nelder-Mead, one panel per result."""
-    from ups3s_jax.plotting import save_figure, subplots
+def plot_comparison(results: list[dict]):
+    """A Figure of best loss vs rollouts spent (log y), Adam and Nelder-Mead, one panel per
+    result."""
+    from ups3s_jax.plotting import subplots
 
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig, axes = subplots(1, len(results), figsize=(5.5 * len(results), 4), squeeze=False)
     for ax, r in zip(axes[0], results):
         ax.semilogy(*r["adam_curve"], "o-", ms=3, label="Adam (gradient)")
@@ -200,5 +198,4 @@ def plot_comparison(results: list[dict], path) -> pathlib.Path:
         ax.grid(alpha=0.3, which="both")
         ax.legend()
     fig.tight_layout()
-    save_figure(fig, path, 110, bbox_inches=None)
-    return path
+    return fig

@@ -32,6 +32,7 @@ import time
 
 from ups3s_jax.control import save_gains
 from ups3s_jax.io import atomic_write_text
+from ups3s_jax.plotting import save_figure
 from ups3s_jax.rollout import RolloutConfig
 
 __all__ = ["gradient_free_study", "nominal_vs_robust", "methods_study", "main",
@@ -65,7 +66,8 @@ def gradient_free_study(controllers=("compound", "pid"), horizon: float = 2.0, s
             f"({r['wall_s']:.0f} s)")
     table = format_comparison_table(results)
     atomic_write_text(out / "gradient_vs_gradient_free.md", table + "\n")
-    plot = plot_comparison(results, out / "gradient_vs_gradient_free.png")
+    plot = save_figure(plot_comparison(results), out / "gradient_vs_gradient_free.png", 110,
+                       bbox_inches=None)
     slim = [{k: v for k, v in r.items() if k not in ("adam_curve", "nm_curve", "adam_best_theta",
                                                       "nm_best_theta")} for r in results]
     atomic_write_text(out / "gradient_vs_gradient_free.json", json.dumps(slim, indent=2, default=str))
@@ -291,7 +293,7 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
     table = format_methods_table(study["problems"], study.get("rich_vs_compound"),
                                  eval_duration)
     (out / "tuning_methods.md").write_text(table + "\n")
-    plot_methods(study, out / "tuning_methods.png")
+    save_figure(plot_methods(study), out / "tuning_methods.png", 110, bbox_inches=None)
     return {"table": table, "study": study}
 
 
@@ -349,7 +351,7 @@ def merge_studies(paths, out="benchmarks/results", eval_duration: float = 10.0) 
     table = format_methods_table(study["problems"], study.get("rich_vs_compound"),
                                  eval_duration)
     (out / "tuning_methods.md").write_text(table + "\n")
-    plot_methods(study, out / "tuning_methods.png")
+    save_figure(plot_methods(study), out / "tuning_methods.png", 110, bbox_inches=None)
     return {"table": table, "study": study}
 
 
@@ -417,18 +419,15 @@ def format_methods_table(problems: dict, rich_vs_compound: dict | None = None,
     return "\n".join(lines)
 
 
-def plot_methods(study: dict, path) -> pathlib.Path:
-    """Best loss so far against wall seconds (compile excluded), one panel per problem, one
-    colour per method, one line per seed; log y."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def plot_methods(study: dict):
+    """A Figure of best loss so far against wall seconds (compile excluded), one panel per
+    problem, one colour per method, one line per seed; log y."""
     import numpy as np
 
-    path = pathlib.Path(path)
+    from ups3s_jax.plotting import subplots
+
     probs = study["problems"]
-    fig, axes = plt.subplots(1, max(len(probs), 1), figsize=(5 * max(len(probs), 1), 4),
+    fig, axes = subplots(1, max(len(probs), 1), figsize=(5 * max(len(probs), 1), 4),
                              squeeze=False)
     colours = {}
     for ax, (pname, e) in zip(axes[0], probs.items()):
@@ -447,9 +446,7 @@ def plot_methods(study: dict, path) -> pathlib.Path:
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return fig
 
 
 def main(argv=None):

@@ -39,13 +39,11 @@ from .robust import validation_plants
 __all__ = ["run_tune", "plot_before_after"]
 
 
-def plot_before_after(trajs: dict, path, t_start: float = 1.0) -> pathlib.Path:
-    """z_c(t) and yaw error(t) of several {label: trajectory} runs, one figure."""
-    from ups3s_jax.plotting import save_figure, subplots
-
+def plot_before_after(trajs: dict, t_start: float = 1.0):
+    """A Figure of z_c(t) and yaw error(t) of several {label: trajectory} runs."""
     from ups3s_jax.metrics import comprehensive_error
+    from ups3s_jax.plotting import subplots
 
-    path = pathlib.Path(path)
     fig, axes = subplots(2, 1, figsize=(9, 6), sharex=True)
     for label, traj in trajs.items():
         t = np.asarray(traj.t)
@@ -61,8 +59,7 @@ def plot_before_after(trajs: dict, path, t_start: float = 1.0) -> pathlib.Path:
         ax.legend(fontsize=8)
     fig.suptitle("hand-set vs tuned gains, paper motion (dotted: start of the reported window)")
     fig.tight_layout()
-    save_figure(fig, path, 110, bbox_inches=None)
-    return path
+    return fig
 
 
 def _problem(cfg: TuneConfig, name: str, free, bounds, init):
@@ -95,7 +92,7 @@ def run_tune(cfg: TuneConfig, log=print, progress: bool = True) -> dict:
     table, rows, files, wall times, the tuning results and ``status`` ("ok", or "failed" when
     some controller's tuning found no trusted finite rollout: its gains are then not written
     as tuned, and the table and summary say so)."""
-    from ups3s_jax.plotting import plot_trajectory, save_figures
+    from ups3s_jax.plotting import plot_trajectory, save_figure, save_figures
 
     t_all = time.perf_counter()
     out = pathlib.Path(cfg.out)
@@ -176,9 +173,11 @@ def run_tune(cfg: TuneConfig, log=print, progress: bool = True) -> dict:
                                   "provenance": provenance(controller=problem.controller,
                                                            gains=res.best_gains, seed=cfg.seed,
                                                            config=_jsonable(cfg))}))
-    files.append(plot_loss_curves({problems[n].controller.name: results[n].history
-                                   for n, _, _, _ in jobs}, out / "loss_curve.png"))
-    files.append(plot_before_after(trajs, out / "tracking_before_after.png"))
+    files.append(save_figure(plot_loss_curves({problems[n].controller.name: results[n].history
+                                               for n, _, _, _ in jobs}),
+                             out / "loss_curve.png", 110, bbox_inches=None))
+    files.append(save_figure(plot_before_after(trajs), out / "tracking_before_after.png", 110,
+                             bbox_inches=None))
     labels = ("hand-set", "tuned") if results[cfg.controller].ok else ("hand-set",)
     for label in labels:
         files += save_figures(plot_trajectory(

@@ -104,16 +104,14 @@ def format_table(rows: list[dict], duration: float, t_start: float = 1.0) -> str
     return "\n".join(lines)
 
 
-def plot_loss_curves(histories: dict, path) -> pathlib.Path:
-    """Loss and best loss so far for each {label: history}; log y. A ``tuning.tune`` history
+def plot_loss_curves(histories: dict):
+    """A Figure of the loss and best loss so far for each {label: history}; log y. A ``tuning.tune`` history
     (one entry per objective evaluation, with ``elapsed_s``) is drawn against wall seconds
     (compile excluded); a Tuner history (steps x starts) against the step, best start. Failed
     evaluations (NaN) are gaps; a history with no finite loss at all is named in the legend
-    ("all rollouts failed") instead of raising."""
-    from ups3s_jax.plotting import save_figure, subplots
+    ("all rollouts failed") instead of raising. Save it with ``ups3s_jax.plotting.save_figure``."""
+    from ups3s_jax.plotting import subplots
 
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig, ax = subplots(figsize=(7, 4))
     xlabel = "optimiser step"
     drawn = False
@@ -149,8 +147,7 @@ def plot_loss_curves(histories: dict, path) -> pathlib.Path:
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    save_figure(fig, path, 110, bbox_inches=None)
-    return path
+    return fig
 
 
 def write_gains(path, controller_name: str, gains, extra: dict | None = None) -> pathlib.Path:

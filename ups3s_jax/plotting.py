@@ -40,10 +40,13 @@ def save_figure(fig, path, dpi: int = 110, bbox_inches="tight", **kwargs) -> pat
     return path
 
 
-def save_figures(figures: dict, out_dir, prefix: str = "", dpi: int = 110) -> list[pathlib.Path]:
-    """{name: Figure} -> ``out_dir/<prefix><name>.png`` each; returns the paths."""
+def save_figures(figures: dict, out_dir, prefix: str = "", dpi: int = 110,
+                 **kwargs) -> list[pathlib.Path]:
+    """{name: Figure} -> ``out_dir/<prefix><name>.png`` each (``kwargs`` as for
+    :func:`save_figure`); returns the paths."""
     out = pathlib.Path(out_dir)
-    return [save_figure(fig, out / f"{prefix}{name}.png", dpi) for name, fig in figures.items()]
+    return [save_figure(fig, out / f"{prefix}{name}.png", dpi, **kwargs)
+            for name, fig in figures.items()]
 
 
 def plot_trajectory(traj, title: str = "") -> dict:

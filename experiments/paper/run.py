@@ -18,6 +18,7 @@ import time
 import numpy as np
 
 from ups3s_jax.io import atomic_write_text
+from ups3s_jax.plotting import save_figures
 
 # Fig. 13 of the paper, read off the text (Section 5): rad
 PAPER_MEASURED = {
@@ -67,12 +68,13 @@ def _markdown(rows, duration, t_start):
     return "\n".join(lines) + "\n"
 
 
-def _figures(trajs, out, t_start):
+def paper_figures(trajs: dict, t_start: float = 1.0) -> dict:
+    """The paper's Figs. 10-14 from {controller name: trajectory}: {file stem: Figure} (save
+    them with ``ups3s_jax.plotting.save_figures``)."""
     from ups3s_jax.metrics import binned_error_vs_speed, command_speed, comprehensive_error
+    from ups3s_jax.plotting import subplots
 
-    from ups3s_jax.plotting import save_figure, subplots
-
-    paths = []
+    figures = {}
     styles = {"pid": ("tab:red", "PID"), "joint": ("tab:green", "joint-only impedance"),
               "compound": ("tab:blue", "compound impedance"),
               "compound_ff": ("tab:purple", CONTROLLER_LABELS["compound_ff"])}
@@ -82,8 +84,7 @@ def _figures(trajs, out, t_start):
 
     def save(fig, name):
         fig.tight_layout()
-        path = out / name
-        paths.append(save_figure(fig, path, 110, bbox_inches=None))
+        figures[name] = fig
 
     for fig_no, axis, label in ((10, 0, "roll"), (11, 1, "pitch")):
         fig, ax = subplots(figsize=(8, 4))
@@ -97,7 +98,7 @@ def _figures(trajs, out, t_start):
         ax.set_title(f"Fig. {fig_no}: {label} tracking")
         ax.legend()
         ax.grid(alpha=0.3)
-        save(fig, f"fig{fig_no}_{label}_tracking.png")
+        save(fig, f"fig{fig_no}_{label}_tracking")
 
     fig, ax = subplots(figsize=(6, 6))
     ax.plot(q_ref[:, 1], q_ref[:, 0], "k--", lw=1, label="command")
@@ -110,7 +111,7 @@ def _figures(trajs, out, t_start):
     ax.set_title("Fig. 12: pitch-roll plane")
     ax.legend()
     ax.grid(alpha=0.3)
-    save(fig, "fig12_pitch_roll_plane.png")
+    save(fig, "fig12_pitch_roll_plane")
 
     fig, ax = subplots(figsize=(8, 4))
     for name, traj in trajs.items():
@@ -122,7 +123,7 @@ def _figures(trajs, out, t_start):
     ax.set_title("Fig. 13: comprehensive error")
     ax.legend()
     ax.grid(alpha=0.3)
-    save(fig, "fig13_comprehensive_error.png")
+    save(fig, "fig13_comprehensive_error")
 
     fig, ax = subplots(figsize=(8, 4))
     for name, traj in trajs.items():
@@ -137,8 +138,8 @@ def _figures(trajs, out, t_start):
     ax.set_title(f"Fig. 14: z_c against command speed (t >= {t_start:g} s)")
     ax.legend()
     ax.grid(alpha=0.3)
-    save(fig, "fig14_error_vs_speed.png")
-    return paths
+    save(fig, "fig14_error_vs_speed")
+    return figures
 
 
 def run_paper(out_dir="out/paper", duration: float = 20.0, controllers=("pid", "joint", "compound"),
@@ -188,7 +189,7 @@ def run_paper(out_dir="out/paper", duration: float = 20.0, controllers=("pid", "
         bar.finish()
         progress(f"  {CONTROLLER_LABELS[name]}: {time.perf_counter() - t0:.1f} s "
                  f"(mean z_c from {t_start:g} s = {rows[-1]['zc_mean']:.2e} rad)")
-    files = _figures(trajs, out, t_start)
+    files = save_figures(paper_figures(trajs, t_start), out, bbox_inches=None)
     table = _markdown(rows, duration, t_start)
     atomic_write_text(out / "table.md", table)
     record = provenance(params=p, seed=0, config=ups.RolloutConfig(),

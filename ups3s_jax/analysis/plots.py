@@ -1,5 +1,5 @@
 """Figures of the linear analysis (matplotlib ``Figure`` objects, built without pyplot, so no
-backend is chosen here; save them with ``fig.savefig(path)``)."""
+backend is chosen here; save them with ``ups3s_jax.plotting.save_figure``)."""
 
 from __future__ import annotations
 

@@ -21,8 +21,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..control import get_controller, load_gains
-from ..io import atomic_write_bytes, atomic_write_text
+from ..io import atomic_write_text
 from ..params import Params, default_params
+from ..plotting import save_figure
 from ..references import paper_motion
 from ..simulation import control_times
 from . import experiments as ex
@@ -107,9 +108,7 @@ def run_analysis(out_dir="out/analysis", cases=HAND_SET_CASES, p: Params | None 
         return path
 
     def save(fig, name):
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=110)
-        files.append(atomic_write_bytes(out / name, buf.getvalue()))
+        files.append(save_figure(fig, out / name, 110, bbox_inches=None))
 
     def write_csv(name, columns, header):
         buf = io.StringIO()
