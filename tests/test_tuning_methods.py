@@ -206,3 +206,41 @@ def test_tuning_where_every_rollout_diverges(tmp_path):
     assert summary["status"] == "failed" and summary["tuning"]["pid"]["status"] == "failed"
     assert summary["tuning"]["pid"]["best_loss"] is None
     assert (out / "loss_curve.png").stat().st_size > 0
+
+
+# --------------------------------------------------------------------------- Ctrl-C
+
+
+def test_ctrl_c_during_tune_keeps_the_checkpoint_and_the_rerun_resumes(tmp_path, capsys,
+                                                                       monkeypatch):
+    # issue 17 class 6: `ups3s tune` interrupted after its first evaluation: one line, exit
+    # 130, no traceback, no temporary file, and the checkpoint holds the finished evaluation
+    # (saved on the interrupt, not only every 30 s), so `--resume` continues from it
+    import re
+
+    from tuning import report
+    from ups3s.cli import main
+
+    def interrupt(self, step, total, info):
+        raise KeyboardInterrupt
+
+    out = tmp_path / "tune"
+    argv = ["tune", "--controller", "pid", "--no-pid", "--horizon", "0.31", "--method",
+            "nelder-mead", "--max-evals", "3", "--eval-duration", "1.01", "--sensors", "ideal",
+            "--out", str(out)]
+    monkeypatch.setattr(report.ProgressBar, "__call__", interrupt)
+    rc = main(argv)
+    err = capsys.readouterr().err
+    assert rc == 130
+    assert f"ups3s tune: interrupted: the checkpoints in {out} are kept; rerun the same " \
+           "command with --resume to continue" in err, err
+    assert "Traceback" not in err
+    assert (out / "checkpoint_pid.npz").exists()
+    assert not [p for p in out.rglob("*") if ".tmp" in p.name]
+    monkeypatch.undo()
+    rc = main(argv + ["--resume", "--quiet"])
+    text = capsys.readouterr().out
+    assert rc == 0
+    m = re.search(r"resuming from .*checkpoint_pid.npz \((\d+) logged calls\)", text)
+    assert m and int(m.group(1)) >= 1, text
+    assert (out / "pid_tuned_gains.json").exists()

@@ -50,7 +50,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import pathlib
 import time
 from typing import Any, Callable, ClassVar
@@ -60,6 +59,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ups3s_jax.control import strict_json
+from ups3s_jax.io import atomic_savez
 
 from .problem import TuningProblem
 
@@ -397,9 +397,8 @@ class Evaluator:
         meta = {"format": CHECKPOINT_FORMAT, "fingerprint": self.fingerprint,
                 "entries": entries, "sizes": sizes}
         data = np.frombuffer(b"".join(blobs), np.uint8) if blobs else np.zeros(0, np.uint8)
-        tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez(tmp, meta=np.asarray(strict_json(meta)), data=data)
-        os.replace(tmp, path)
+        # atomic, and no temporary file left by a failed write or a second Ctrl-C
+        atomic_savez(path, {"meta": np.asarray(strict_json(meta)), "data": data})
         self._last_ckpt = time.perf_counter()
         return path
 
@@ -949,6 +948,12 @@ def tune(problem: TuningProblem, method: Method | None = None, max_time_s: float
         theta, reason = method.run(ev, x0, tol)
     except BudgetExhausted as e:
         theta, reason = None, f"budget ({e})"
+    except KeyboardInterrupt:
+        # Ctrl-C: keep every finished evaluation, so that a rerun with resume continues from
+        # here (not from the last periodic save, up to checkpoint_every_s earlier)
+        if ev.checkpoint is not None and not ev._replay:
+            ev.save()
+        raise
     start_loss = math.nan
     if ev.first_theta is not None and np.array_equal(ev.first_theta, x0.astype(ev.dtype)):
         start_loss = ev.history["loss"][0]
