@@ -97,6 +97,9 @@ def test_cli_reports_file_errors_in_one_line_before_computing(tmp_path, capsys):
     rc = main(["simulate", "--controller", "pid", "--duration", "0.05", "--seed", "4", "--csv",
                "--out", str(tmp_path / "sim")])
     assert rc == 0
+    # a run shorter than the 1 s metric window says so instead of printing "nan" (issue 17)
+    out = capsys.readouterr().out
+    assert "[from 1 s]: no samples (the run ends at 0.049 s)" in out and "nan" not in out, out
     meta = ups.read_provenance(tmp_path / "sim" / "pid_trajectory.npz")
     assert meta["seed"] == 4 and meta["controller"]["name"] == "pid" and "command" in meta
     assert (tmp_path / "sim" / "pid_trajectory.csv").exists()
@@ -114,3 +117,24 @@ def test_spec_file_errors_name_the_file(tmp_path):
         with pytest.raises(ValueError) as err:
             spec_from_options(path)
         assert str(err.value).startswith(f"spec file {path}: ") and text in str(err.value)
+
+
+def test_ctrl_c_before_a_subcommand_starts_and_bad_paper_gains(tmp_path, capsys, monkeypatch):
+    # Ctrl-C while the command line still imports or parses: one line, exit 130, no traceback
+    from ups3s import cli
+
+    def interrupted():
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(cli, "build_parser", interrupted)
+        assert cli.main(["info"]) == 130
+    assert capsys.readouterr().err.strip() == "ups3s: interrupted"
+    # `ups3s paper` refuses a bad gains file before it announces any compiling (issue 17)
+    bad = tmp_path / "g.json"
+    bad.write_text('{"controller": "pid", "gains": {"kp": NaN}}')
+    assert cli.main(["paper", "--duration", "2", "--gains", str(bad), "--out",
+                     str(tmp_path / "p")]) == 1
+    err = capsys.readouterr().err
+    assert err.strip() == (f"ups3s paper: gains file {bad}: gain kp = nan is not allowed: must "
+                           "be finite, >= 0 (1/m), shape () or (3,)"), err

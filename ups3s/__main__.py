@@ -2,6 +2,10 @@
 
 import sys
 
-from .cli import main
+try:
+    from .cli import main
+except KeyboardInterrupt:            # Ctrl-C while Python imports the command line
+    sys.stderr.write("\nups3s: interrupted\n")
+    sys.exit(130)
 
 sys.exit(main())

@@ -87,7 +87,11 @@ def print_summary(label, traj):
     if bool(traj.diverged):
         print(f"{label}: DIVERGED at t = {float(traj.first_bad_time):.4f} s")
         return
-    for name, s in (("whole run", rep.whole_run), ("from 1 s", rep.after_transient)):
+    windows = [("whole run", rep.whole_run), ("from 1 s", rep.after_transient)]
+    if float(traj.t[-1]) < 1.0:         # no sample in the window: say so, not "nan"
+        windows = windows[:1]
+        print(f"{label} [from 1 s]: no samples (the run ends at {float(traj.t[-1]):.3g} s)")
+    for name, s in windows:
         print(f"{label} [{name}]: z_c mean {float(s.zc_mean):.3e} rad, peak {float(s.zc_peak):.3e} rad, "
               f"RMS {float(s.zc_rms):.3e} rad; yaw error peak {float(s.err_peak[2]):.3e} rad")
     print(f"{label}: peak leg force {force:.0f} N")
@@ -175,10 +179,16 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_paper(args) -> int:
-    from experiments.paper.run import run_paper
+    _enable_x64()
+    from experiments.paper.run import paper_gains, run_paper
 
     if not np.isfinite(args.duration) or args.duration < 2.0:
         raise ValueError(f"--duration = {args.duration} is not allowed: must be >= 2 s")
+    import warnings
+
+    with warnings.catch_warnings():          # run_paper says its notes; here only refuse
+        warnings.simplefilter("ignore")
+        paper_gains(args.gains)              # a bad gains file, before any rollout
     _writable(args.out)
     print(f"ups3s paper: PID, joint-only and compound impedance on the paper motion, "
           f"{args.duration:g} s each")
@@ -553,6 +563,16 @@ def describe_error(err: BaseException) -> str:
 
 
 def main(argv=None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:        # Ctrl-C before a subcommand started (imports, parsing)
+        if "--debug" in (sys.argv[1:] if argv is None else argv):
+            raise
+        sys.stderr.write("\nups3s: interrupted\n")
+        return EXIT_INTERRUPTED
+
+
+def _main(argv=None) -> int:
     import warnings
 
     import matplotlib

@@ -142,6 +142,25 @@ def paper_figures(trajs: dict, t_start: float = 1.0) -> dict:
     return figures
 
 
+def paper_gains(gains_files=(), controllers=("pid", "joint", "compound")) -> tuple:
+    """(controllers, {controller: gains}) of ``run_paper``: each gains file replaces the
+    hand-set gains of the controller it names (a tuned family beyond the paper's is added);
+    ``ValueError`` naming the file for anything wrong, before any rollout."""
+    from ups3s_jax.control import get_controller, load_gains, read_gains_file
+
+    overrides = {}
+    controllers = tuple(controllers)
+    for path in gains_files or ():
+        named = read_gains_file(path).controller
+        if named in CONTROLLER_LABELS and named not in controllers:
+            controllers += (named,)     # a tuned family beyond the paper's (e.g. compound_ff)
+        if named not in controllers:
+            raise ValueError(f"gains file {path}: names controller {named!r}; expected one of "
+                             f"{list(controllers)}")
+        overrides[named] = load_gains(path, get_controller(named))
+    return controllers, overrides
+
+
 def run_paper(out_dir="out/paper", duration: float = 20.0, controllers=("pid", "joint", "compound"),
               gains_files=(), t_start: float = 1.0, progress=print,
               progress_bar: bool = False) -> dict:
@@ -156,22 +175,12 @@ def run_paper(out_dir="out/paper", duration: float = 20.0, controllers=("pid", "
 
     jax.config.update("jax_enable_x64", True)
     import ups3s_jax as ups
-    from ups3s_jax.control import (gains_to_dict, get_controller, load_gains, read_gains_file,
-                                   strict_json)
+    from ups3s_jax.control import gains_to_dict, get_controller, strict_json
     from ups3s_jax.provenance import controller_record, provenance
 
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    overrides = {}
-    controllers = tuple(controllers)
-    for path in gains_files or ():
-        named = read_gains_file(path).controller
-        if named in CONTROLLER_LABELS and named not in controllers:
-            controllers += (named,)     # a tuned family beyond the paper's (e.g. compound_ff)
-        if named not in controllers:
-            raise ValueError(f"gains file {path}: names controller {named!r}; expected one of "
-                             f"{list(controllers)}")
-        overrides[named] = load_gains(path, get_controller(named))
+    controllers, overrides = paper_gains(gains_files, controllers)
     p = ups.default_params()
     trajs, rows = {}, []
     from ups3s_jax.progress import ProgressBar
