@@ -438,6 +438,15 @@ def test_config_errors_name_key_value_and_allowed(tmp_path, capsys):
     assert "horizon" in err and "'long'" in err and len(err.strip().splitlines()) == 1
     assert main(["tune", "--steps", "0"]) == 1
     assert "steps = 0" in capsys.readouterr().err
+    # file problems name the file (issue 17 class 2): missing, a folder, binary, not TOML
+    (tmp_path / "bin.toml").write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
+    (tmp_path / "bad.toml").write_text("horizon = = 3")
+    for bad, what in ((tmp_path / "none.toml", "not found"), (tmp_path, "is a directory"),
+                      (tmp_path / "bin.toml", "is not a text (TOML) file"),
+                      (tmp_path / "bad.toml", "not valid TOML")):
+        with pytest.raises(ValueError) as err:
+            load_config(bad)
+        assert str(bad) in str(err.value) and what in str(err.value), str(err.value)
     assert TuneConfig().controller == "compound"
 
 

@@ -313,9 +313,15 @@ def load_config(path, base: TuneConfig | None = None) -> TuneConfig:
     """Read a TOML file into a validated TuneConfig (ValueError for anything invalid)."""
     path = pathlib.Path(path)
     try:
-        text = path.read_text()
+        text = path.read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        raise ValueError(f"config file {path}: not found") from None
+    except IsADirectoryError:
+        raise ValueError(f"config file {path}: is a directory, not a TOML file") from None
     except OSError as err:
-        raise ValueError(f"config = {str(path)!r} is not allowed: cannot read it ({err})") from None
+        raise ValueError(f"config file {path}: cannot be read ({err.strerror or err})") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"config file {path}: is not a text (TOML) file") from None
     try:
         values = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
