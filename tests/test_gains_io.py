@@ -111,6 +111,10 @@ def test_api_and_sweep_refuse_invalid_gains():
     p = ups.default_params()
     with pytest.raises(ValueError, match=r"gain kp = -30 is not allowed: must be finite, >= 0"):
         ups.simulate(p, PID, gains=PIDGains(-30.0, 400.0, 0.0), duration=0.01)
+    # another family's gains: refused by name, not an AttributeError inside the rollout
+    with pytest.raises(ValueError, match=r"gains of type CompoundImpedanceGains given to "
+                                         r"controller 'pid': must be PIDGains"):
+        ups.simulate(p, "pid", gains=COMP.default_gains(), duration=0.01)
     with pytest.raises(ValueError, match="gain K = .* not allowed"):
         validate_gains(COMP.default_gains()._replace(K=jnp.asarray([1.0, -1.0, 0.0])))
     with pytest.raises(ValueError, match="gain kp = nan"):

@@ -174,7 +174,8 @@ def simulate(p: Params, controller: str | Controller = "pid", gains=None, durati
         reference = paper_motion(control_times(duration, config.dt, p.stroke.dtype))
     check_reference(reference, p, dt=config.dt)
     check_equilibrium(reference.q[0], p)
-    gains = controller.default_gains() if gains is None else validate_gains(gains)
+    gains = controller.default_gains() if gains is None else validate_gains(
+        gains, controller=controller)
     key = jax.random.PRNGKey(0) if key is None else key
     sensors = validate_sensors(SensorConfig() if sensors is None else sensors)
     traj = compiled_rollout(_strong(p), controller, _strong(gains), reference, key,

@@ -144,10 +144,15 @@ def _info(gains_type) -> dict:
     return info
 
 
-def validate_gains(gains, where: str = "gains"):
+def validate_gains(gains, where: str = "gains", controller=None):
     """Check concrete gains against their type's ``fields_info`` (finite, real, allowed shape and
     range); ``ValueError`` naming ``where``, the field, its value and the allowed range.
-    Returns ``gains``. (Traced values are not checked: validate before ``jit``.)"""
+    ``controller``: the gains must also be its ``gains_type`` (another family's gains are
+    refused by name). Returns ``gains``. (Traced values are not checked: validate before
+    ``jit``.)"""
+    if controller is not None and not isinstance(gains, controller.gains_type):
+        raise ValueError(f"gains of type {type(gains).__name__} given to controller "
+                         f"{controller.name!r}: must be {controller.gains_type.__name__}")
     info = _info(type(gains))
     for name in gains._fields:
         value = getattr(gains, name)

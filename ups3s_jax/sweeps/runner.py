@@ -392,10 +392,7 @@ def _resolve_gains(controller: Controller, gains):
             raise ValueError(f"gains for controller {named!r} given to controller "
                              f"{controller.name!r}")
         return gains_from_dict(controller, values), "given"
-    if not isinstance(gains, controller.gains_type):
-        raise ValueError(f"gains of type {type(gains).__name__} given to controller "
-                         f"{controller.name!r}: must be {controller.gains_type.__name__}")
-    return validate_gains(gains), "given"
+    return validate_gains(gains, controller=controller), "given"
 
 
 def _params_dict(p: Params) -> dict:
