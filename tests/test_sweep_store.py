@@ -106,6 +106,7 @@ def test_damaged_refined_file_and_config_are_recomputed(reference, tmp_path):
     store = runner.SweepStore(tmp_path, plan, msgs.append)
     store.refined_path.write_bytes(b"\x00garbage")
     assert store.load_refined(8) == {} and "refined.npz is damaged" in msgs[-1]
+    assert "(not an .npz file)" in msgs[-1] and "pickled" not in msgs[-1], msgs[-1]
     store.save_refined(8, {3: {k: 1.0 for k in sw.METRICS}})
     assert list(store.load_refined(8)) == [3] and store.load_refined(16) == {}
     # a damaged config.json: rewritten, the chunks checked against the fingerprint

@@ -244,3 +244,17 @@ def test_ctrl_c_during_tune_keeps_the_checkpoint_and_the_rerun_resumes(tmp_path,
     m = re.search(r"resuming from .*checkpoint_pid.npz \((\d+) logged calls\)", text)
     assert m and int(m.group(1)) >= 1, text
     assert (out / "pid_tuned_gains.json").exists()
+
+
+def test_a_damaged_checkpoint_is_refused_by_name(tmp_path):
+    # issue 17 class 3: a cut-off or foreign file is named, not a BadZipFile / "pickled data"
+    from tuning.methods import load_log
+
+    path = tmp_path / "checkpoint_pid.npz"
+    for damage, what in ((b"PK\x03\x04 cut off", "not a complete .npz file"),
+                         (b"\x00garbage", "not an .npz file")):
+        path.write_bytes(damage)
+        with pytest.raises(ValueError) as err:
+            load_log(path, {})
+        assert str(err.value).startswith(f"checkpoint {path}: damaged or not a tuning "
+                                         f"checkpoint ({what}") and "delete it" in str(err.value)

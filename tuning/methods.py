@@ -52,6 +52,7 @@ import json
 import math
 import pathlib
 import time
+import zipfile
 from typing import Any, Callable, ClassVar
 
 import jax
@@ -59,7 +60,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ups3s_jax.control import strict_json
-from ups3s_jax.io import atomic_savez
+from ups3s_jax.io import atomic_savez, npz_damage
 
 from .problem import TuningProblem
 
@@ -411,9 +412,9 @@ def load_log(path, fingerprint: dict) -> list:
         with np.load(path, allow_pickle=False) as z:
             meta = json.loads(str(z["meta"]))
             data = z["data"].tobytes()
-    except (OSError, ValueError, KeyError, EOFError) as err:
-        raise ValueError(f"checkpoint {path}: cannot be read as a tuning checkpoint ({err}); "
-                         "delete it to start fresh") from None
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
+        raise ValueError(f"checkpoint {path}: damaged or not a tuning checkpoint "
+                         f"({npz_damage(err)}); delete it to start fresh") from None
     if meta.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"checkpoint {path}: unknown format {meta.get('format')!r}")
     mine = json.loads(strict_json(fingerprint))

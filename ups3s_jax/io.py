@@ -17,7 +17,7 @@ import tempfile
 import numpy as np
 
 __all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_savez", "atomic_open",
-           "check_writable", "read_json_object"]
+           "check_writable", "read_json_object", "npz_damage"]
 
 
 @contextlib.contextmanager
@@ -92,6 +92,22 @@ def read_json_object(path, what: str = "file") -> dict:
     if not isinstance(data, dict):
         raise ValueError(f"{what} {p}: expected a JSON object, got {type(data).__name__}")
     return data
+
+
+def npz_damage(err: BaseException) -> str:
+    """What is wrong with a file that ``np.load(..., allow_pickle=False)`` could not read, in
+    plain words: NumPy reports a file that is not an .npz at all as "pickled data" (it falls
+    back to a pickle and refuses it), a cut-off one as a zip or EOF error."""
+    import zipfile
+
+    text = " ".join(str(err).split())
+    if isinstance(err, ValueError) and "pickled" in text:
+        return "not an .npz file"
+    if isinstance(err, (zipfile.BadZipFile, EOFError)):
+        return f"not a complete .npz file ({text or type(err).__name__})"
+    if isinstance(err, KeyError):
+        return f"lacks the entry {text}"
+    return f"{type(err).__name__}: {text}"
 
 
 def check_writable(folder) -> pathlib.Path:

@@ -14,7 +14,7 @@ import zipfile
 
 import numpy as np
 
-from .io import atomic_open, atomic_savez
+from .io import atomic_open, atomic_savez, npz_damage
 
 __all__ = ["save_trajectory", "load_trajectory", "read_provenance", "trajectory_to_csv"]
 
@@ -41,8 +41,8 @@ def _open(path) -> dict:
     except IsADirectoryError:
         raise ValueError(f"trajectory file {p}: is a directory") from None
     except (OSError, EOFError, ValueError, zipfile.BadZipFile) as err:
-        raise ValueError(f"trajectory file {p}: not a trajectory npz ({type(err).__name__}: "
-                         f"{err})") from None
+        raise ValueError(f"trajectory file {p}: not a trajectory npz ({npz_damage(err)})") \
+            from None
 
 
 def load_trajectory(path):

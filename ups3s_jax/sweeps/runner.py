@@ -66,7 +66,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from ..control import (Controller, gains_from_dict, gains_to_dict, get_controller,
                        validate_gains)
 from ..params import Params, default_params, validate_params
-from ..io import atomic_open, atomic_savez, atomic_write_text
+from ..io import atomic_open, atomic_savez, atomic_write_text, npz_damage
 from ..provenance import code_version
 from ..references import Reference, check_reference, paper_motion
 from ..rollout import (UNRESOLVED_PRESSURE_PA, RolloutConfig, reference_samples,
@@ -591,7 +591,7 @@ class SweepStore:
             with np.load(path, allow_pickle=False) as z:
                 data = {k: z[k] for k in z.files}
         except Exception as err:  # noqa: BLE001 - a damaged file of any kind is recomputed
-            self.log(f"{name} is damaged ({type(err).__name__}: {err}); recomputing it")
+            self.log(f"{name} is damaged ({npz_damage(err)}); recomputing it")
             return None
         found = str(data["fingerprint"]) if "fingerprint" in data else None
         if found != self.plan.fingerprint:
@@ -643,7 +643,7 @@ class SweepStore:
                 return {int(i): {k: z[f"metric/{k}"][j] for k in METRICS}
                         for j, i in enumerate(z["sample_index"])}
         except Exception as err:  # noqa: BLE001 - damaged: recompute
-            self.log(f"{path.name} is damaged ({type(err).__name__}: {err}); recomputing the "
+            self.log(f"{path.name} is damaged ({npz_damage(err)}); recomputing the "
                      "refinement")
             return {}
 
@@ -1077,7 +1077,7 @@ def load_sweep(out_dir) -> SweepResult:
         try:
             return _load_results(res_path, out, spec, cfg)
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
-            raise ValueError(f"{res_path}: damaged ({type(err).__name__}: {err}); rerun the "
+            raise ValueError(f"{res_path}: damaged ({npz_damage(err)}); rerun the "
                              "sweep to rewrite it") from None
     done = np.zeros(n, bool)
     metrics = {k: np.full(n, False if k in BOOL_METRICS else np.nan,
