@@ -180,6 +180,31 @@ def test_constraints_are_satisfied_on_a_toy_problem(inner):
     np.testing.assert_allclose(res_free.best_theta, ToyProblem.a, atol=1e-4)
 
 
+def test_checkpoint_every_calls_saves_as_it_goes(tmp_path):
+    # `ups3s tune --checkpoint-every N` was accepted and ignored (saves came every 30 s only):
+    # a SIGKILL then lost every evaluation; now the log is on disk every N calls (issue 17)
+    path = tmp_path / "ckpt.npz"
+    on_disk = []
+
+    def watch(done, total, info):
+        if path.exists():
+            with np.load(path) as z:
+                on_disk.append(len(json.loads(str(z["meta"]))["entries"]))
+        else:
+            on_disk.append(0)
+
+    free = ToyProblem()
+    free.constraints = Constraints()
+    tune(free, NelderMead(), max_evals=6, checkpoint=path, checkpoint_every_calls=2,
+         progress=watch)
+    # progress runs before the save of the same call: after calls 2, 4 the file holds 2, 4
+    assert on_disk[:5] == [0, 0, 2, 2, 4], on_disk
+    on_disk.clear()
+    path.unlink()
+    tune(free, NelderMead(), max_evals=6, checkpoint=path, progress=watch)  # by time only
+    assert set(on_disk) == {0} and path.exists()                         # and at the end
+
+
 # --------------------------------------------------------------------------- all diverge
 
 

@@ -20,7 +20,8 @@ A TOML file holds any of these keys (all optional; the values shown are the defa
     pid_baseline = true           # also tune PID the same way, for the table
     eval_duration = 10.0          # s of the before/after evaluation rollouts
     out = "out/tune"
-    checkpoint_every = 5          # steps between checkpoints (0: only at the end)
+    checkpoint_every = 5          # evaluations between checkpoints (0: every 30 s only); also
+                                  # written at the end and on Ctrl-C
     resume = false                # continue from the checkpoints in `out`
 
     [bounds]                      # name = [lo, hi] in gain units

@@ -125,6 +125,7 @@ class Evaluator:
       problem: TuningProblem; seed: int (keys and the methods' own randomness);
       max_time_s, max_evals: budget (None: none of that kind); progress: callable
       ``progress(done, total, info)``; checkpoint: path or None; checkpoint_every_s: s;
+      checkpoint_every_calls: also save after this many new calls (0: by time only);
       replay: the log of a checkpoint to answer calls from (resume); programs: a dict of
       compiled programs shared with other Evaluators of the *same* problem.
     """
@@ -132,7 +133,8 @@ class Evaluator:
     def __init__(self, problem: TuningProblem, seed: int = 0, max_time_s: float | None = None,
                  max_evals: int | None = None, progress: Callable | None = None,
                  checkpoint=None, checkpoint_every_s: float = 30.0, replay=None,
-                 fingerprint: dict | None = None, programs: dict | None = None):
+                 fingerprint: dict | None = None, programs: dict | None = None,
+                 checkpoint_every_calls: int = 0):
         self.problem = problem
         self.seed = int(seed)
         self._wall0 = time.perf_counter()
@@ -141,6 +143,8 @@ class Evaluator:
         self.progress = progress
         self.checkpoint = None if checkpoint is None else pathlib.Path(checkpoint)
         self.checkpoint_every_s = checkpoint_every_s
+        self.checkpoint_every_calls = int(checkpoint_every_calls or 0)
+        self._saved_calls = 0
         self.fingerprint = fingerprint or {}
         dtype = problem.reference.t.dtype
         self.dtype = dtype
@@ -255,7 +259,9 @@ class Evaluator:
         if self.progress is not None:
             self._report()
         if (self.checkpoint is not None and not self._replay
-                and time.perf_counter() - self._last_ckpt >= self.checkpoint_every_s):
+                and (time.perf_counter() - self._last_ckpt >= self.checkpoint_every_s
+                     or (self.checkpoint_every_calls and len(self._log) - self._saved_calls
+                         >= self.checkpoint_every_calls))):
             self.save()
         return outputs
 
@@ -401,6 +407,7 @@ class Evaluator:
         # atomic, and no temporary file left by a failed write or a second Ctrl-C
         atomic_savez(path, {"meta": np.asarray(strict_json(meta)), "data": data})
         self._last_ckpt = time.perf_counter()
+        self._saved_calls = len(self._log)
         return path
 
 
@@ -905,14 +912,16 @@ def tune(problem: TuningProblem, method: Method | None = None, max_time_s: float
          max_evals: int | None = None, tol: Tolerance = Tolerance(),
          progress: Callable | None = None, seed: int = 0, checkpoint=None,
          resume: bool = False, checkpoint_every_s: float = 30.0, theta0=None,
-         log: Callable | None = None, programs: dict | None = None) -> TuneResult:
+         log: Callable | None = None, programs: dict | None = None,
+         checkpoint_every_calls: int = 0) -> TuneResult:
     """Tune ``problem`` with ``method`` (None: :func:`default_method`) until it converges
     (``tol``) or the budget is spent (``max_time_s`` wall seconds, compile excluded;
     ``max_evals`` objective evaluations; neither: 200 evaluations). With constraints on the
     problem the method runs inside :class:`AugmentedLagrangian` (unless it is one).
 
-    checkpoint: path of the log (module docstring); resume: continue from it if it exists
-    (a message through ``log`` says whether it did). theta0: the start (default the problem's,
+    checkpoint: path of the log (module docstring), written every ``checkpoint_every_s`` s,
+    every ``checkpoint_every_calls`` calls (0: by time only), at the end and on Ctrl-C;
+    resume: continue from it if it exists (a message through ``log`` says whether it did). theta0: the start (default the problem's,
     the hand-set gains). progress(done, total, info). programs: a dict to share compiled
     programs between calls on the same problem (benchmarks). ``history["wall_s"]`` is wall
     seconds since the call began, compile included. Returns :class:`TuneResult`.
@@ -943,7 +952,7 @@ def tune(problem: TuningProblem, method: Method | None = None, max_time_s: float
         elif log:
             log(f"no checkpoint at {checkpoint}: starting fresh")
     ev = Evaluator(problem, seed, max_time_s, max_evals, progress, checkpoint,
-                   checkpoint_every_s, replay, fingerprint, programs)
+                   checkpoint_every_s, replay, fingerprint, programs, checkpoint_every_calls)
     x0 = np.asarray(problem.space.theta0 if theta0 is None else theta0, float)
     try:
         theta, reason = method.run(ev, x0, tol)

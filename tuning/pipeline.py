@@ -119,7 +119,8 @@ def run_tune(cfg: TuneConfig, log=print, progress: bool = True) -> dict:
             + " (compiling first: ~20-60 s)")
         bar = ProgressBar(f"  {problem.controller.name:>8s}") if progress else None
         res = tune(problem, method, progress=bar, seed=cfg.seed, checkpoint=ckpt,
-                   resume=cfg.resume, log=log, **budget)
+                   resume=cfg.resume, log=log, checkpoint_every_calls=cfg.checkpoint_every,
+                   **budget)
         if bar is not None:
             bar.finish()
         files.append(ckpt)

@@ -441,7 +441,8 @@ def _add_tune_arguments(tun, controllers) -> None:
                      help="skip the PID baseline tuned the same way")
     tun.add_argument("--seed", type=int, help="PRNG seed (0)")
     tun.add_argument("--checkpoint-every", dest="checkpoint_every", type=int,
-                     help="steps between checkpoints (5)")
+                     help="objective evaluations between checkpoints (5; 0: every 30 s "
+                          "only); one is also written at the end and on Ctrl-C")
     tun.add_argument("--resume", action="store_true",
                      help="continue from the checkpoints in the output folder")
     tun.add_argument("--quiet", action="store_true", help="no progress bar")
