@@ -268,18 +268,12 @@ class Evaluator:
     def _violation(self, g_true) -> float:
         """Largest violation of the constraints by their true values, in their scaled units
         (0: feasible)."""
+        from .constraints import scaled_excess
+
         c = self.problem.constraints
         worst = 0.0
         for i, name in enumerate(c.active):
-            v, lim = float(g_true[i]), float(getattr(c, name))
-            if not math.isfinite(v):
-                return math.inf
-            if name == "p_min":
-                worst = max(worst, (lim - v) / 1e5)
-            elif name == "force_max":
-                worst = max(worst, (v - lim) / lim)
-            else:
-                worst = max(worst, (v - lim) / max(lim, 0.01))
+            worst = max(worst, scaled_excess(name, float(g_true[i]), float(getattr(c, name))))
         return worst
 
     def _record(self, kind, elapsed, theta, terms, objective, g, g_true, bad_grad=False):
@@ -598,7 +592,7 @@ class LBFGS(Method):
     ``max_restarts`` times."""
 
     memory: int = 10
-    max_restarts: int = 10
+    max_restarts: int = 50
     name: ClassVar[str] = "lbfgs"
     gradient: ClassVar[bool] = True
 
@@ -613,16 +607,27 @@ class LBFGS(Method):
 
         x = np.asarray(theta0, float)
         reason = "budget"
+        prev_best = math.inf
         try:
             for restart in range(self.max_restarts + 1):
                 res = minimize(fun, x, jac=True, method="L-BFGS-B",
                                options={"maxcor": self.memory, "ftol": tol.rtol * 1e-2,
                                         "gtol": tol.gtol, "maxiter": 100000,
                                         "maxfun": 100000})
-                if res.success:
+                best_val, best = ev.sub_best
+                # scipy's FACTR test looks at one iteration's relative reduction: a short
+                # line-search step on a curved valley stops it while the loss still falls
+                # (measured: 3.76 on the 7-gain problem where Gauss-Newton reaches 3.00). A
+                # restart from the best point (a fresh curvature memory) continues; the run
+                # has converged when a whole restart improved the best by less than rtol.
+                if res.success and "FACTR" not in str(res.message):
                     reason = f"converged (scipy: {res.message})"
                     break
-                best = ev.sub_best[1]
+                if (prev_best - best_val) <= tol.rtol * max(abs(best_val), 1e-12):
+                    reason = (f"converged (scipy: {res.message}; a restart improved by < "
+                              f"{tol.rtol:g})")
+                    break
+                prev_best = best_val
                 x = np.asarray(best if best is not None else res.x, float)
                 reason = f"stopped (scipy: {res.message}; {restart} restarts)"
         except BudgetExhausted as e:
@@ -638,12 +643,26 @@ class GaussNewton(Method):
     J^T r leave the program), then trial steps (forward evaluations) solving
     (J^T J + lambda diag(J^T J)) d = -J^T r. A trial that lowers the loss is accepted and lambda
     shrinks by the gain ratio (Nielsen's rule, at most x ``down``); a worse or failed one is
-    rejected and lambda grows x ``up``. Key index 0."""
+    rejected and lambda grows x ``up``. Key index 0 (on a stochastic problem: one fixed batch of
+    plant samples, a sample-average approximation).
+
+    ``resample`` (stochastic problems): a fresh batch of plant samples (key index) for every
+    Jacobian, the trial steps compared on that same batch (common random numbers), so that the
+    iterates see many plants instead of fitting one batch; the result is then the final point
+    (the best value of changing batches would pick the luckiest batch), the convergence tests
+    are off and only the budget stops it.
+
+    ``trials`` > 1: per Jacobian, the steps for ``trials`` damping values (lambda x 10^k,
+    k = -1, 0, 1, ...) are evaluated as one vmapped batch and the best is taken (when a Jacobian
+    costs many forward rollouts - 65 tangents - a batch of trial rollouts is cheap beside it and
+    saves the Jacobians that rejected steps would cost)."""
 
     damping: float = 1e-3
     up: float = 4.0
     down: float = 1 / 3
     max_damping: float = 1e10
+    resample: bool = False
+    trials: int = 1
     name: ClassVar[str] = "gauss-newton"
     gradient: ClassVar[bool] = True
 
@@ -652,8 +671,17 @@ class GaussNewton(Method):
         lam = self.damping
         stall = _Stall(tol)
         reason = "budget"
+        stochastic = _is_stochastic(ev.problem)
+        resample = self.resample and stochastic
+        batch = 0
         try:
-            val, a, b = ev.gn(x)
+            val, a, b = ev.gn(x, batch)
+            # a batch of plant samples on which the start fails (a diverged or unresolved
+            # sample fails the batch) cannot be descended from: draw the next batch
+            while stochastic and not (math.isfinite(val) and np.all(np.isfinite(a))) \
+                    and batch < 9:
+                batch += 1
+                val, a, b = ev.gn(x, batch)
             if not (math.isfinite(val) and np.all(np.isfinite(a))):
                 return None, "failed (the start's rollout failed)"
             while True:
@@ -663,12 +691,39 @@ class GaussNewton(Method):
                 except np.linalg.LinAlgError:
                     lam *= self.up
                     continue
+                if self.trials > 1:
+                    lams = lam * 10.0 ** np.arange(-1, self.trials - 1)
+                    steps = []
+                    for lk in lams:
+                        try:
+                            steps.append(np.linalg.solve(a + lk * np.diag(d_diag), -b))
+                        except np.linalg.LinAlgError:
+                            steps.append(step)
+                    vals = ev.f_batch(x + np.asarray(steps), batch)
+                    vals = np.where(np.isfinite(vals), vals, np.inf)
+                    k = int(np.argmin(vals))
+                    step, lam = steps[k], float(lams[k])
+                    trial = float(vals[k]) if math.isfinite(vals[k]) else math.nan
+                    if not trial < val:
+                        lam = float(lams[-1])      # all worse: grow beyond the largest tried
+                else:
+                    trial = None
                 pred = -(2 * step @ b + step @ a @ step)
-                trial = ev.f(x + step)
+                if trial is None:
+                    trial = ev.f(x + step, batch)
                 if math.isfinite(trial) and trial < val:
                     rho = (val - trial) / max(pred, 1e-300)
                     x = x + step
                     lam *= max(self.down, 1 - (2 * rho - 1) ** 3)
+                    if resample:
+                        batch += 1
+                        nxt = ev.gn(x, batch)
+                        if math.isfinite(nxt[0]) and np.all(np.isfinite(nxt[1])):
+                            val, a, b = nxt
+                        else:           # a batch the new point fails on: back to the last one
+                            batch -= 1
+                            val, a, b = ev.gn(x, batch)
+                        continue
                     if np.linalg.norm(step) <= tol.xtol:
                         reason = f"converged (step < {tol.xtol:g})"
                         break
@@ -676,17 +731,26 @@ class GaussNewton(Method):
                         reason = (f"converged (relative improvement < {tol.rtol:g} over "
                                   f"{tol.patience} steps)")
                         break
-                    val, a, b = ev.gn(x)
+                    val, a, b = ev.gn(x, batch)
                     if np.linalg.norm(2 * b) <= tol.gtol * max(1.0, abs(val)):
                         reason = "converged (gradient norm)"
                         break
                 else:
                     lam *= self.up
                     if lam > self.max_damping:
+                        if resample:        # stuck on this batch: try the next one
+                            batch += 1
+                            nxt = ev.gn(x, batch)
+                            if math.isfinite(nxt[0]) and np.all(np.isfinite(nxt[1])):
+                                val, a, b = nxt
+                            lam = self.damping
+                            continue
                         reason = "converged (damping limit: no descent left)"
                         break
         except BudgetExhausted as e:
             reason = f"budget ({e})"
+        if resample:
+            return x, reason
         return None, reason
 
 
@@ -747,7 +811,12 @@ class CMAES(Method):
         es = cma.CMAEvolutionStrategy(x0, self.sigma0, opts)
         ev.f(x0)                          # the start's loss (cma never evaluates its mean)
         stochastic = _is_stochastic(ev.problem)
-        stall = _Stall(dataclasses.replace(tol, patience=tol.patience * 4))
+        # an evolution strategy's best can sit still for many generations while its
+        # distribution adapts (measured: 2 of 3 seeds stopped by a 20-generation test at 4.00
+        # and 3.63 on the 7-gain problem where the third, run to the budget, reached 3.03), and
+        # longer in many dimensions: at least 100 generations, 20 per 7 parameters
+        patience = max(100, tol.patience * 4 * math.ceil(x0.size / 7))
+        stall = _Stall(dataclasses.replace(tol, patience=patience))
         gen = 0
         reason = "budget"
         try:
@@ -759,7 +828,7 @@ class CMAES(Method):
                 gen += 1
                 if not stochastic and stall(ev.sub_best[0]):
                     reason = (f"converged (relative improvement < {tol.rtol:g} over "
-                              f"{tol.patience * 4} generations)")
+                              f"{patience} generations)")
                     break
             else:
                 reason = f"converged (cma: {dict(es.stop())})"
@@ -777,7 +846,10 @@ class AugmentedLagrangian(Method):
     then lambda <- max(0, lambda + mu g), and mu grows x ``mu_growth`` when the worst violation
     did not fall below ``decrease`` x the previous one; ``outer_iterations`` at most. Each inner
     solve starts from the previous one's best point. Used automatically when the problem has
-    constraints."""
+    constraints. The penalty starts at mu0 x max(1, |loss at the start|), so that a clear
+    violation (g = 1) costs about mu0 / 2 times the loss whatever the loss's scale (measured:
+    with mu0 = 10 unscaled, a 0.2 s compound problem of loss ~50 spent its first inner solve
+    ignoring the constraint)."""
 
     inner: Method = dataclasses.field(default_factory=lambda: LBFGS())
     mu0: float = 10.0
@@ -794,8 +866,11 @@ class AugmentedLagrangian(Method):
 
     def run(self, ev: Evaluator, theta0, tol: Tolerance):
         x = np.asarray(theta0, float)
-        ev.mu = np.asarray(self.mu0, ev.dtype)
         ev.lam = np.zeros(ev.k, ev.dtype)
+        ev.mu = np.asarray(self.mu0, ev.dtype)
+        loss0 = float(ev.evaluate_terms(x)[0].loss)
+        ev.mu = np.asarray(self.mu0 * max(1.0, abs(loss0) if math.isfinite(loss0) else 1.0),
+                           ev.dtype)
         prev_viol = math.inf
         prev_loss = math.inf
         reason = "outer iterations"
