@@ -413,6 +413,9 @@ def test_config_errors_name_key_value_and_allowed(tmp_path, capsys):
         ({"robust": {"bulk_modulus": [1e9, 1e8]}}, ["robust.bulk_modulus", "lo <= hi"]),
         ({"free": ["K1", "kp"]}, ["free", "'kp'", "K2"]),
         ({"optimizer": {"schedule": "linear"}}, ["optimizer.schedule", "'linear'", "cosine"]),
+        ({"constraints": {"yaw_damping_min": 1.5}}, ["yaw_damping_min", "1.5", "(-1, 1)"]),
+        ({"constraints": {"gain_margin_min": 0.5}}, ["gain_margin_min", "0.5", "> 1"]),
+        ({"constraints": {"damping": 0.1}}, ["constraints.damping", "yaw_damping_min"]),
     ]
     for values, words in cases:
         with pytest.raises(ValueError) as err:
@@ -424,9 +427,12 @@ def test_config_errors_name_key_value_and_allowed(tmp_path, capsys):
     # a TOML file, and flags applied on top of it
     path = tmp_path / "tune.toml"
     path.write_text('steps = 7\nfree = ["K1", "k"]\n[optimizer]\nlearning_rate = 0.05\n'
-                    '[robust]\nsamples = 4\ntorque = 10\n')
+                    '[robust]\nsamples = 4\ntorque = 10\n'
+                    '[constraints]\nyaw_damping_min = 0.05\ngain_margin_min = 2\n')
     cfg = load_config(path)
     assert cfg.steps == 7 and cfg.free == ("K1", "k") and cfg.robust.samples == 4
+    assert cfg.constraints.yaw_damping_min == 0.05 and cfg.constraints.gain_margin_min == 2.0
+    assert cfg.constraints.active == ("yaw_damping_min", "gain_margin_min")
     assert cfg.optimizer.learning_rate == 0.05 and cfg.robust.sampler.torque == 10.0
     cfg2 = config_from_dict({"optimizer": {"warmup_steps": 1}}, "command line", base=cfg)
     assert cfg2.optimizer.learning_rate == 0.05 and cfg2.optimizer.warmup_steps == 1

@@ -205,6 +205,32 @@ def test_checkpoint_every_calls_saves_as_it_goes(tmp_path):
     assert set(on_disk) == {0} and path.exists()                         # and at the end
 
 
+def test_yaw_damping_constraint_is_satisfied_on_a_small_problem():
+    # compound, 0.2 s, one free gain (v_min: lowering it raises the friction-free yaw mode's
+    # damping ratio, -0.044 hand-set); the limit -0.035 is violated at the start. Nelder-Mead
+    # inside the augmented Lagrangian: one compiled program (rollout + linearisation), no
+    # derivative program. The result must hold the limit and the report must say so.
+    from tuning.constraints import loop_values
+
+    limit = -0.035
+    problem = make_problem("compound", horizon=0.2, sensors="ideal", free=["v_min"],
+                           loss=LossConfig(t_start=0.05),
+                           constraints=Constraints(yaw_damping_min=limit))
+    zeta0 = float(loop_values(problem.nominal, problem.controller,
+                              problem.controller.default_gains(), margin=False)[0])
+    assert zeta0 < limit - 5e-3, zeta0
+    res = tune(problem, AugmentedLagrangian(NelderMead(initial_step=0.2), inner_evals=15),
+               max_evals=90)
+    assert isinstance(res.method, AugmentedLagrangian) and res.ok, res.message
+    rep = res.feasibility["yaw_damping_min"]
+    assert res.feasibility["feasible"] and rep["satisfied"], res.feasibility
+    assert rep["limit"] == limit and rep["value"] >= limit - 0.05 * 1e-3   # FEASIBILITY_TOL
+    zeta = float(loop_values(problem.nominal, problem.controller, res.best_gains,
+                             margin=False)[0])
+    np.testing.assert_allclose(zeta, rep["value"], rtol=1e-6)
+    assert res.history["max_violation"][0] > 0          # the start was infeasible
+
+
 # --------------------------------------------------------------------------- all diverge
 
 

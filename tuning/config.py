@@ -17,7 +17,8 @@ A TOML file holds any of these keys (all optional; the values shown are the defa
     grad_mode = "forward"         # forward (jacfwd) or reverse (jax.grad)
     free = []                     # free gains; [] = the controller's default set
     bound_mode = "sigmoid"        # sigmoid or clip
-    pid_baseline = true           # also tune PID the same way, for the table
+    pid_baseline = false          # also tune PID the same way, for the table (doubles the
+                                  # compile time: off by default, docs/tuning.md)
     eval_duration = 10.0          # s of the before/after evaluation rollouts
     out = "out/tune"
     checkpoint_every = 5          # evaluations between checkpoints (0: every 30 s only); also
@@ -35,7 +36,8 @@ A TOML file holds any of these keys (all optional; the values shown are the defa
                                   # validation_samples, and the PlantSampler ranges
     [constraints]                 # hard limits (augmented Lagrangian, tuning/constraints.py);
                                   # absent = off: force_max (N), p_min (Pa absolute),
-                                  # saturation_max (s)
+                                  # saturation_max (s), yaw_damping_min (damping ratio of
+                                  # the yaw mode), gain_margin_min (ratio)
 
 Anything else, or a value of the wrong type or range, is refused with a ``ValueError`` that names
 the key, the value and what is allowed.
@@ -93,7 +95,7 @@ class TuneConfig:
     bound_mode: str = "sigmoid"
     bounds: dict = dataclasses.field(default_factory=dict)
     init: dict = dataclasses.field(default_factory=dict)
-    pid_baseline: bool = True
+    pid_baseline: bool = False
     pid: dict = dataclasses.field(default_factory=dict)
     eval_duration: float = 10.0
     out: str = "out/tune"

@@ -55,7 +55,8 @@ from ups3s_jax.rollout import (UNRESOLVED_PRESSURE_PA, RolloutConfig, reference_
 from ups3s_jax.sensors import SensorConfig
 from ups3s_jax.simulation import control_times
 
-from .constraints import Constraints, check_constraints, constraint_values
+from .constraints import (LOWER_LIMITS, Constraints, check_constraints, constraint_values,
+                          loop_values)
 from .loss import (LossConfig, LossTerms, check_loss_config, trajectory_loss,
                    trajectory_residuals)
 from .params import GainSpace
@@ -185,7 +186,12 @@ class TuningProblem:
         else:
             loss, terms = trajectory_loss(traj, self.loss_config)
             first, terms = self._trust(loss, terms, traj)
-        g, g_true = constraint_values(traj, self.constraints, self.loss_config)
+        c = self.constraints
+        loop = (loop_values(p, self.controller, self.space.to_gains(theta),
+                            damping=c.yaw_damping_min is not None,
+                            margin=c.gain_margin_min is not None)
+                if c.needs_loop else None)
+        g, g_true = constraint_values(traj, self.constraints, self.loss_config, loop)
         return first, terms, g, g_true
 
     def plant_loss(self, theta, p: Params, key):
@@ -203,9 +209,9 @@ class TuningProblem:
         agg, out = aggregate_terms(losses, terms, self.risk, self.cvar_alpha)
         g_max = jnp.max(g, axis=0)
         gt_max = jnp.max(g_true, axis=0)
-        if self.constraints.p_min is not None:        # the worst sample is the lowest pressure
-            i = self.constraints.active.index("p_min")
-            gt_max = gt_max.at[i].set(jnp.min(g_true[:, i]))
+        for i, name in enumerate(self.constraints.active):
+            if name in LOWER_LIMITS:          # the worst sample is the lowest value
+                gt_max = gt_max.at[i].set(jnp.min(g_true[:, i]))
         if residuals:
             if self.risk != "mean":
                 raise ValueError(f"risk = {self.risk!r} has no sum-of-squares form: "

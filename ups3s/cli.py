@@ -288,12 +288,15 @@ def cmd_tune(args) -> int:
              ("controller", "horizon", "steps", "starts", "seed", "sensors", "grad_mode",
               "eval_duration", "out", "checkpoint_every", "method", "max_time_s", "max_evals")
              if getattr(args, key) is not None}
-    limits = {k: getattr(args, k) for k in ("force_max", "p_min", "saturation_max")
+    limits = {k: getattr(args, k) for k in ("force_max", "p_min", "saturation_max",
+                                            "yaw_damping_min", "gain_margin_min")
               if getattr(args, k) is not None}
     if limits:
         flags["constraints"] = limits
     if args.free is not None:
         flags["free"] = [x.strip() for x in args.free.split(",") if x.strip()]
+    if args.pid_baseline:
+        flags["pid_baseline"] = True
     if args.no_pid:
         flags["pid_baseline"] = False
     if args.resume:
@@ -426,6 +429,11 @@ def _add_tune_arguments(tun, controllers) -> None:
                      help="hard constraint: lowest chamber pressure >= PA (absolute)")
     tun.add_argument("--saturation-max", dest="saturation_max", type=float, metavar="S",
                      help="hard constraint: valve saturated for at most S seconds")
+    tun.add_argument("--yaw-damping-min", dest="yaw_damping_min", type=float, metavar="ZETA",
+                     help="hard constraint: damping ratio of the closed loop's yaw mode >= ZETA "
+                          "(linearised at home, docs/analysis.md)")
+    tun.add_argument("--gain-margin-min", dest="gain_margin_min", type=float, metavar="G",
+                     help="hard constraint: simultaneous gain margin >= G (ratio; 2 = 6 dB)")
     tun.add_argument("--steps", type=int, help="Adam's steps when no budget is given (30)")
     tun.add_argument("--starts", type=int, help="multi-start: number of starts (1)")
     tun.add_argument("--lr", type=float, help="peak learning rate (0.1, log-gain units)")
@@ -437,8 +445,11 @@ def _add_tune_arguments(tun, controllers) -> None:
                      help="default forward")
     tun.add_argument("--eval-duration", dest="eval_duration", type=float,
                      help="s of the before/after evaluation runs (10)")
+    tun.add_argument("--pid-baseline", dest="pid_baseline", action="store_true",
+                     help="also tune the PID the same way, for the table (doubles the compile "
+                          "time)")
     tun.add_argument("--no-pid", dest="no_pid", action="store_true",
-                     help="skip the PID baseline tuned the same way")
+                     help="no PID baseline (the default)")
     tun.add_argument("--seed", type=int, help="PRNG seed (0)")
     tun.add_argument("--checkpoint-every", dest="checkpoint_every", type=int,
                      help="objective evaluations between checkpoints (5; 0: every 30 s "
