@@ -30,12 +30,14 @@ import json
 import pathlib
 import time
 
+import jax
+
 from ups3s_jax.control import save_gains
 from ups3s_jax.io import atomic_write_text
 from ups3s_jax.plotting import save_figure
 from ups3s_jax.rollout import RolloutConfig
 
-__all__ = ["gradient_free_study", "nominal_vs_robust", "methods_study", "main",
+__all__ = ["gradient_free_study", "nominal_vs_robust", "methods_study", "yaw_study", "main",
            "METHOD_PROBLEMS"]
 
 
@@ -126,6 +128,130 @@ def nominal_vs_robust(controller: str = "compound", horizon: float = 2.0, steps:
     return result
 
 
+# ------------------------------------------------------------------------- yaw study
+
+
+def yaw_study(zeta_min: float = -0.04, horizon: float = 2.0, max_evals: int = 150,
+              eval_duration: float = 10.0, out="benchmarks/results", log=print,
+              variants=None, bound_factor: float | None = 10.0, tag: str = "") -> dict:
+    """Does the yaw-mode damping constraint keep the tuned 7-gain compound gains from ringing in
+    yaw better than the loss's yaw-rate term? Gauss-Newton (the default), the same start and
+    evaluation budget (``max_evals``, load-independent) on the 2 s problem of the methods
+    benchmark (ideal sensors) with: the yaw-rate term (today's loss, w_yaw_rate 10); neither;
+    the constraint yaw damping >= ``zeta_min`` instead of the term; and both. Each result on the
+    ``eval_duration`` s paper motion (tuning.report.evaluate: nominal plant, prototype sensors):
+    mean / peak z_c, RMS yaw-rate error, peak leg force, and the linearised closed loop's yaw
+    damping ratio and gain margin (tuning.constraints.loop_values). Writes
+    ``tuning_yaw_study<tag>.md`` / ``.json`` in ``out``. ``bound_factor``: every positive free
+    gain is bounded to [hand-set / f, hand-set x f] (sigmoid bounds; None: unbounded; measured:
+    unbounded, the constrained run drove K2 to 0, a degenerate controller that the simulator
+    refuses)."""
+    import dataclasses
+
+    import numpy as np
+
+    from .constraints import Constraints, loop_values
+    from .loss import LossConfig
+    from .methods import GaussNewton, tune
+    from .problem import make_problem
+    from .report import evaluate, write_json
+
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    base = LossConfig()
+    no_rate = base._replace(w_yaw_rate=0.0)
+    damp = Constraints(yaw_damping_min=zeta_min)
+    all_variants = {
+        "yaw-rate term (w_yaw_rate 10)": (base, Constraints()),
+        "neither (w_yaw_rate 0)": (no_rate, Constraints()),
+        f"yaw damping >= {zeta_min:g} (w_yaw_rate 0)": (no_rate, damp),
+        f"both (w_yaw_rate 10, damping >= {zeta_min:g})": (base, damp),
+    }
+    names = list(all_variants) if variants is None else [
+        k for k in all_variants if any(k.startswith(v) for v in variants)]
+    rows = {}
+    base_problem = make_problem("compound", horizon=horizon, sensors="ideal")
+    bounds = None
+    if bound_factor:
+        hand = base_problem.space.describe(base_problem.space.theta0)
+        bounds = {e.name: (hand[e.name] / bound_factor, hand[e.name] * bound_factor)
+                  for e in base_problem.space.entries if e.kind == "log" and hand[e.name] > 0}
+    ctrl = base_problem.controller
+    study = {"zeta_min": zeta_min, "horizon_s": horizon, "max_evals": max_evals,
+             "eval_duration_s": eval_duration, "bound_factor": bound_factor, "rows": rows}
+    with_hand = variants is None or any(v.startswith("hand") for v in variants)
+    for label in (["hand-set"] if with_hand else []) + names:
+        t0 = time.perf_counter()
+        if label == "hand-set":
+            problem = base_problem
+            gains, info = ctrl.default_gains(), {}
+        else:
+            loss, cons = all_variants[label]
+            problem = make_problem("compound", horizon=horizon, sensors="ideal", loss=loss,
+                                   constraints=cons, bounds=bounds)
+            try:
+                res = tune(problem, GaussNewton(), max_evals=max_evals)
+            except Exception as err:          # one broken variant must not lose the study
+                log(f"{label}: raised {err!r}")
+                rows[label] = {"error": repr(err)}
+                continue
+            gains = res.best_gains
+            info = {"status": res.status, "best_loss": res.best_loss,
+                    "n_evals": res.n_evals, "n_failed": res.n_failed,
+                    "stop_reason": res.stop_reason, "compile_s": res.compile_total_s,
+                    "feasibility": res.feasibility,
+                    "gains": problem.space.describe(res.best_theta)}
+        try:
+            _, row = evaluate(ctrl, gains, eval_duration)
+        except ValueError as err:       # gains the simulator refuses (e.g. a gain of 0)
+            log(f"{label}: {err}")
+            rows[label] = {"error": str(err), **info}
+            continue
+        lq = np.asarray(jax.device_get(loop_values(problem.nominal, ctrl, gains)), float)
+        row.update(yaw_damping=float(lq[0]), gain_margin=float(lq[1]), **info,
+                   wall_s=time.perf_counter() - t0)
+        rows[label] = row
+        log(f"{label}: mean z_c {row['zc_mean']:.3e}, peak {row['zc_peak']:.3e}, yaw-rate RMS "
+            f"{row['yaw_rate_rms']:.3e}, force {row['force_peak']:.0f} N, zeta {lq[0]:.3f}, "
+            f"gm {lq[1]:.2f} ({row['wall_s']:.0f} s)")
+        write_json(out / f"tuning_yaw_study{tag}.json", study)      # after every row
+    table = format_yaw_table(study)
+    atomic_write_text(out / f"tuning_yaw_study{tag}.md", table + "\n")
+    return {"table": table, "study": study}
+
+
+def format_yaw_table(study: dict) -> str:
+    """Markdown table of :func:`yaw_study`."""
+    import math
+
+    def f(x, fmt):
+        return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) \
+            else format(x, fmt)
+
+    lines = [f"Compound (7 gains), Gauss-Newton, {study['max_evals']} evaluations on "
+             f"{study['horizon_s']:g} s (ideal sensors); evaluated on "
+             f"{study['eval_duration_s']:g} s of the paper motion (nominal plant, prototype "
+             "sensors, from t = 1 s); yaw damping and gain margin of the linearised loop at "
+             "home.", "",
+             "| tuned with | tuning loss | mean z_c (rad) | peak z_c (rad) | RMS yaw-rate error "
+             "(rad/s) | peak leg force (N) | yaw damping ratio | gain margin | feasible |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---|"]
+    for label, r in study["rows"].items():
+        if r.get("error"):
+            lines.append(f"| {label} | {r['error']} | | | | | | | |")
+            continue
+        if r.get("diverged"):
+            lines.append(f"| {label} | diverged | | | | | | | |")
+            continue
+        feas = r.get("feasibility")
+        lines.append(f"| {label} | {f(r.get('best_loss'), '.4g')} | {f(r['zc_mean'], '.3e')} | "
+                     f"{f(r['zc_peak'], '.3e')} | {f(r['yaw_rate_rms'], '.3e')} | "
+                     f"{f(r['force_peak'], '.0f')} | {f(r['yaw_damping'], '.3f')} | "
+                     f"{f(r['gain_margin'], '.2f')} | "
+                     f"{'' if feas is None else ('yes' if feas['feasible'] else 'NO')} |")
+    return "\n".join(lines)
+
+
 # ------------------------------------------------------------------------- methods benchmark
 
 # The four problems of ``python -m tuning.compare methods`` (name: make_problem arguments; the
@@ -145,7 +271,11 @@ def _method_values():
     from .methods import CMAES, LBFGS, Adam, GaussNewton, NelderMead
 
     return {"adam": Adam(), "lbfgs": LBFGS(), "gauss-newton": GaussNewton(),
-            "nelder-mead": NelderMead(), "cma-es": CMAES()}
+            "nelder-mead": NelderMead(), "cma-es": CMAES(),
+            # stochastic problems: a fresh batch of plant samples per Jacobian
+            "gauss-newton-resample": GaussNewton(resample=True),
+            # 4 damping values per Jacobian as one batch of trial rollouts
+            "gauss-newton-4": GaussNewton(trials=4)}
 
 
 def _curve(res, points: int = 200):
@@ -175,7 +305,8 @@ def _time_to(res, level: float) -> float:
 def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
                   budget_s: float = 120.0, seeds: int = 3, horizon: float = 2.0,
                   validation: int = 16, eval_duration: float = 10.0,
-                  out="benchmarks/results", log=print, budgets: dict | None = None) -> dict:
+                  out="benchmarks/results", log=print, budgets: dict | None = None,
+                  cma_sigma0: dict | None = None) -> dict:
     """Every method on every problem at equal wall time (``budget_s`` per run, compile
     excluded and reported; ``budgets`` {problem: s} overrides per problem). Stochastic runs
     (CMA-ES everywhere; every method on the robust problem, whose plant draws depend on the
@@ -184,12 +315,13 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
     problem's final gains on ``validation`` fixed plant samples over ``eval_duration`` s
     (mean, 95th percentile); the rich controller against the 7-gain compound one on the
     ``eval_duration`` s paper motion (tuning.report.evaluate: nominal plant, prototype
-    sensors)."""
+    sensors). ``cma_sigma0`` {problem: sigma0}: CMA-ES's initial step there (its best setting
+    differs with the dimension: docs/tuning.md)."""
     import math
 
     import numpy as np
 
-    from .methods import tune
+    from .methods import CMAES, tune
     from .problem import make_problem
     from .report import evaluate, robust_comparison, write_json
     from .robust import validation_plants
@@ -211,15 +343,23 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
         stochastic_problem = problem.n_plant_samples > 0
         for mname in methods:
             method = values[mname]
+            if mname == "cma-es" and pname in (cma_sigma0 or {}):
+                method = CMAES(sigma0=float(cma_sigma0[pname]))
             if stochastic_problem and mname in ("lbfgs", "nelder-mead"):
                 continue        # their fixed-batch (SAA) runs are left out to fit the time
             n_seeds = seeds if (method.stochastic or stochastic_problem) else 1
             for seed in range(n_seeds):
                 t0 = time.perf_counter()
-                res = tune(problem, method, max_time_s=budget, seed=seed, programs=programs)
+                try:
+                    res = tune(problem, method, max_time_s=budget, seed=seed,
+                               programs=programs)
+                except Exception as err:       # one broken run must not lose the study
+                    log(f"{pname:9s} {mname:13s} seed {seed}: raised {err!r}; left out")
+                    continue
                 wall = time.perf_counter() - t0
                 t, b = _curve(res)
-                run = {"method": mname, "seed": seed, "best_loss": res.best_loss,
+                run = {"method": mname, "method_value": repr(method), "seed": seed,
+                       "best_loss": res.best_loss,
                        "start_loss": res.start_loss, "n_evals": res.n_evals,
                        "n_failed": res.n_failed, "stop_reason": res.stop_reason,
                        "compile_s": res.compile_s, "wall_s": wall,
@@ -329,10 +469,12 @@ def rich_vs_compound(study: dict, eval_duration: float = 10.0, horizon: float = 
     return rows
 
 
-def merge_studies(paths, out="benchmarks/results", eval_duration: float = 10.0) -> dict:
+def merge_studies(paths, out="benchmarks/results", eval_duration: float = 10.0,
+                  replace=()) -> dict:
     """Merge study JSONs written by :func:`methods_study` (e.g. problems run in separate
     processes), add the rich-vs-compound evaluation when both are there, and write
-    tuning_methods.md / .json / .png in ``out``."""
+    tuning_methods.md / .json / .png in ``out``. ``replace``: (problem, method, path) triples:
+    that method's runs on that problem from the study at path (:func:`replace_method_runs`)."""
     from .report import write_json
 
     out = pathlib.Path(out)
@@ -344,6 +486,8 @@ def merge_studies(paths, out="benchmarks/results", eval_duration: float = 10.0) 
             study = s
         else:
             study["problems"].update(s["problems"])
+    for problem, method, path in replace:
+        replace_method_runs(study, json.loads(pathlib.Path(path).read_text()), problem, method)
     if {"compound", "rich"} <= set(study["problems"]) and not study.get("rich_vs_compound"):
         study["rich_vs_compound"] = rich_vs_compound(study, eval_duration,
                                                      study.get("horizon_s", 2.0))
@@ -355,9 +499,64 @@ def merge_studies(paths, out="benchmarks/results", eval_duration: float = 10.0) 
     return {"table": table, "study": study}
 
 
+def _rows_from_runs(entry: dict, methods) -> list:
+    """The table rows of a study entry recomputed from its stored runs (the time to within 1 %
+    of the best from each run's stored, downsampled curve)."""
+    import math
+
+    import numpy as np
+
+    runs = entry["runs"]
+    finite = [r["best_loss"] for r in runs
+              if r["best_loss"] is not None and math.isfinite(r["best_loss"])]
+    best_any = min(finite) if finite else math.nan
+    entry["best_any"] = best_any
+    rows = []
+    old = {r["method"]: r for r in entry["rows"]}
+    for mname in methods:
+        mine = [r for r in runs if r["method"] == mname]
+        if not mine:
+            continue
+        losses = np.array([math.inf if r["best_loss"] is None else r["best_loss"]
+                           for r in mine], float)
+
+        def t1(r):
+            t, b = (np.asarray(x, float) for x in r["curve"])
+            hit = np.flatnonzero(np.nan_to_num(b, nan=math.inf) <= best_any * 1.01)
+            return float(t[hit[0]]) if hit.size else math.inf
+
+        row = {"method": mname, "n_runs": len(mine), "median": float(np.median(losses)),
+               "min": float(np.min(losses)), "max": float(np.max(losses)),
+               "evals_median": float(np.median([r["n_evals"] for r in mine])),
+               "failed_median": float(np.median([r["n_failed"] for r in mine])),
+               "time_to_1pct_median_s": float(np.median([t1(r) for r in mine])),
+               "compile_s": old.get(mname, {}).get("compile_s", math.nan)}
+        rows.append(row)
+    return rows
+
+
+def replace_method_runs(study: dict, other: dict, problem: str, method: str,
+                        compile_s: float | None = None) -> dict:
+    """``study`` with the runs of ``method`` on ``problem`` taken from ``other`` (a study of
+    the same problem run again, e.g. after a fix to that method), rows recomputed."""
+    e = study["problems"][problem]
+    new_runs = [r for r in other["problems"][problem]["runs"] if r["method"] == method]
+    order = [r["method"] for r in e["rows"]]
+    e["runs"] = [r for r in e["runs"] if r["method"] != method] + new_runs
+    new_row = [r for r in other["problems"][problem]["rows"] if r["method"] == method]
+    e["rows"] = _rows_from_runs(e, order)
+    for r in e["rows"]:
+        if r["method"] == method and new_row:
+            r["compile_s"] = new_row[0]["compile_s"]
+    e.setdefault("replaced", []).append(method)
+    return study
+
+
 def _program_of(method: str, program: str) -> bool:
     return {"adam": program.startswith("adam"), "lbfgs": program in ("fg", "gn"),
-            "gauss-newton": program in ("gn", "f"), "nelder-mead": program == "f",
+            "gauss-newton": program in ("gn", "f"),
+            "gauss-newton-resample": program in ("gn", "f"),
+            "gauss-newton-4": program in ("gn", "f", "f_batch4"), "nelder-mead": program == "f",
             "cma-es": program.startswith("f_batch") or program == "f"}[method]
 
 
@@ -480,24 +679,50 @@ def main(argv=None):
                    "excluded)")
     m.add_argument("--budgets", default="", help="per-problem budgets, e.g. rich=90,robust=60")
     m.add_argument("--seeds", type=int, default=3)
+    m.add_argument("--cma-sigma0", dest="cma_sigma0", default="",
+                   help="CMA-ES initial step per problem, e.g. rich=0.03 (default 0.3)")
     m.add_argument("--horizon", type=float, default=2.0)
     m.add_argument("--validation", type=int, default=16)
     m.add_argument("--eval-duration", dest="eval_duration", type=float, default=10.0)
     m.add_argument("--out", default="benchmarks/results")
+    y = sub.add_parser("yaw", help="yaw-rate loss term against the yaw-damping constraint")
+    y.add_argument("--zeta-min", dest="zeta_min", type=float, default=-0.04)
+    y.add_argument("--bound-factor", dest="bound_factor", type=float, default=10.0,
+                   help="bound each positive gain to [hand-set / F, hand-set x F] (0: none)")
+    y.add_argument("--tag", default="", help="suffix of the output file names")
+    y.add_argument("--horizon", type=float, default=2.0)
+    y.add_argument("--max-evals", dest="max_evals", type=int, default=150)
+    y.add_argument("--eval-duration", dest="eval_duration", type=float, default=10.0)
+    y.add_argument("--variants", default="", help="comma-separated label prefixes")
+    y.add_argument("--out", default="benchmarks/results")
     mr = sub.add_parser("methods-report", help="merge methods-study JSONs, add the rich vs "
                                                "compound evaluation, write the table and plot")
     mr.add_argument("paths", nargs="+")
     mr.add_argument("--eval-duration", dest="eval_duration", type=float, default=10.0)
+    mr.add_argument("--replace", action="append", default=[], metavar="PROBLEM:METHOD=PATH",
+                    help="take that method's runs on that problem from the study at PATH")
     mr.add_argument("--out", default="benchmarks/results")
     a = ap.parse_args(argv)
+    if a.what == "yaw":
+        print(yaw_study(a.zeta_min, a.horizon, a.max_evals, a.eval_duration, a.out,
+                        variants=[v for v in a.variants.split(",") if v] or None,
+                        bound_factor=a.bound_factor or None, tag=a.tag)["table"])
+        return
     if a.what == "methods-report":
-        print(merge_studies(a.paths, a.out, a.eval_duration)["table"])
+        repl = []
+        for x in a.replace:
+            pm, path = x.split("=", 1)
+            prob, meth = pm.split(":", 1)
+            repl.append((prob, meth, path))
+        print(merge_studies(a.paths, a.out, a.eval_duration, replace=repl)["table"])
         return
     if a.what == "methods":
         budgets = {k: float(v) for k, v in (x.split("=") for x in a.budgets.split(",") if x)}
         res = methods_study(a.problems.split(","), a.methods.split(","), a.budget, a.seeds,
                             a.horizon, a.validation, a.eval_duration, a.out,
-                            budgets=budgets)
+                            budgets=budgets,
+                            cma_sigma0={k: float(v) for k, v in (
+                                x.split("=") for x in a.cma_sigma0.split(",") if x)})
         print(res["table"])
         return
     if a.what == "gradient-free":
