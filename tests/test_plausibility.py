@@ -99,3 +99,18 @@ def test_the_xla_setting_is_part_of_the_sweep_fingerprint(tmp_path, monkeypatch)
     monkeypatch.setenv("XLA_FLAGS", flags)
     with pytest.raises(ValueError, match=r"different sweep .*xla"):
         sw.run_sweep(spec, "pid", duration=0.2, t_start=0.1, out_dir=tmp_path, max_chunks=0)
+
+
+def test_the_command_line_refuses_bad_simulate_inputs_before_announcing_a_run(tmp_path, capsys):
+    # the checks of simulate run before "compiling ..." and the progress bar, so the message
+    # is one line of its own (it was glued to the bar's line; found by the hardening probe)
+    from ups3s.cli import main
+
+    for extra, text in ((["--duration", "0"], "duration = 0.0 is not allowed: must be a finite "
+                                               "number > 0 s"),
+                        (["--set", "external_torque=0,0,2000"], "no static equilibrium")):
+        rc = main(["simulate", "--controller", "pid", *extra, "--out", str(tmp_path)])
+        err = capsys.readouterr().err
+        assert rc == 1 and "compiling" not in err and "ETA" not in err, err
+        assert err.startswith("ups3s simulate: ") and text in err
+        assert len(err.strip().splitlines()) == 1, err

@@ -152,15 +152,24 @@ def cmd_simulate(args) -> int:
     controller, gains, config = _controller_and_config(args)
     if args.seed < 0:
         raise ValueError(f"--seed = {args.seed} is not allowed: must be an integer >= 0")
+    import warnings
+
+    from ups3s_jax.simulation import check_inputs
+
+    with warnings.catch_warnings():      # simulate says its warnings; here only refuse
+        warnings.simplefilter("ignore")
+        check_inputs(p, controller, gains, args.duration, sensors=sensors, config=config)
     out = _writable(pathlib.Path(args.out))
     _compiling_notice()
     bar = ProgressBar(f"simulate {controller.name}")
     bar.update(0, 1, "run", extra=f"{args.duration:g} s of paper motion")
-    traj = ups.simulate(p, controller, gains=gains, duration=args.duration, sensors=sensors,
-                        config=config, key=jax.random.PRNGKey(args.seed))
-    traj.q.block_until_ready()
-    bar.update(1, 1, "run")
-    bar.finish()
+    try:
+        traj = ups.simulate(p, controller, gains=gains, duration=args.duration,
+                            sensors=sensors, config=config, key=jax.random.PRNGKey(args.seed))
+        traj.q.block_until_ready()
+        bar.update(1, 1, "run")
+    finally:
+        bar.finish()                     # an error or Ctrl-C starts on a line of its own
     print_summary(controller.name, traj)
     record = provenance(params=p, sensors=sensors, controller=controller,
                         gains=controller.default_gains() if gains is None else gains,

@@ -23,7 +23,7 @@ from .rollout import (RolloutConfig, Trajectory, accuracy_summary, reference_sam
                       run_from_rest)
 from .sensors import SensorConfig, validate_sensors
 
-__all__ = ["simulate", "control_times", "compiled_rollout", "rollout_memory",
+__all__ = ["simulate", "check_inputs", "control_times", "compiled_rollout", "rollout_memory",
            "check_rollout_memory", "UnresolvedStepWarning", "unresolved_message"]
 
 # Memory of one rollout per control step, as a multiple of the Trajectory it returns: the compiled
@@ -144,6 +144,26 @@ def _strong(tree):
     return jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), tree)
 
 
+def check_inputs(p: Params, controller: str | Controller = "pid", gains=None,
+                 duration: float = 10.0, reference: Reference | None = None,
+                 sensors: SensorConfig | None = None, config: RolloutConfig = RolloutConfig()):
+    """The checks :func:`simulate` makes before it compiles anything (its "Raises"), so that a
+    caller can refuse bad inputs before announcing a long run. Returns (controller, gains,
+    reference, sensors) as ``simulate`` uses them (a name resolved, defaults filled in)."""
+    validate_params(p)
+    config.plant.check()
+    if isinstance(controller, str):
+        controller = get_controller(controller, config.dt)
+    if reference is None:
+        reference = paper_motion(control_times(duration, config.dt, p.stroke.dtype))
+    check_reference(reference, p, dt=config.dt)
+    check_equilibrium(reference.q[0], p)
+    gains = controller.default_gains() if gains is None else validate_gains(
+        gains, controller=controller)
+    sensors = validate_sensors(SensorConfig() if sensors is None else sensors)
+    return controller, gains, reference, sensors
+
+
 def simulate(p: Params, controller: str | Controller = "pid", gains=None, duration: float = 10.0,
              reference: Reference | None = None, key=None, sensors: SensorConfig | None = None,
              config: RolloutConfig = RolloutConfig(), disturbance=None) -> Trajectory:
@@ -166,18 +186,9 @@ def simulate(p: Params, controller: str | Controller = "pid", gains=None, durati
       ``config.dt``, a duration whose rollout cannot fit in memory, and a load no actuator force
       can hold at the start (no static equilibrium).
     """
-    validate_params(p)
-    config.plant.check()
-    if isinstance(controller, str):
-        controller = get_controller(controller, config.dt)
-    if reference is None:
-        reference = paper_motion(control_times(duration, config.dt, p.stroke.dtype))
-    check_reference(reference, p, dt=config.dt)
-    check_equilibrium(reference.q[0], p)
-    gains = controller.default_gains() if gains is None else validate_gains(
-        gains, controller=controller)
+    controller, gains, reference, sensors = check_inputs(p, controller, gains, duration,
+                                                         reference, sensors, config)
     key = jax.random.PRNGKey(0) if key is None else key
-    sensors = validate_sensors(SensorConfig() if sensors is None else sensors)
     traj = compiled_rollout(_strong(p), controller, _strong(gains), reference, key,
                             _strong(sensors), config, disturbance)
     message = unresolved_message(traj, config)
