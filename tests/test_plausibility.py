@@ -88,6 +88,20 @@ def test_metric_window_outside_the_run_is_refused():
                          t_start=t_start)
 
 
+def test_sweep_refuses_before_announcing_its_compile(tmp_path, capsys):
+    # every sweep input is checked before "compiling ..." is said (hardening probe)
+    from ups3s.cli import main
+
+    rc = main(["sweep", "--n-samples", "2", "--duration", "0.2", "--t-start", "-3",
+               "--no-progress", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert rc == 1 and "compiling" not in err, err
+    assert err.strip().endswith("t_start = -3.0 s is not allowed: the metric window must start "
+                                "within the run (0 .. 0.199 s)"), err
+    with pytest.raises(ValueError, match=r"seed = -1 is not allowed: must be an integer >= 0"):
+        sw.SweepSpec(n_samples=2, seed=-1)
+
+
 def test_the_xla_setting_is_part_of_the_sweep_fingerprint(tmp_path, monkeypatch):
     flags = "--foo --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1"
     assert result_settings({"XLA_FLAGS": flags}) == {

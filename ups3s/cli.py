@@ -250,15 +250,15 @@ def cmd_sweep(args) -> int:
               f"{len(jax.local_devices())} local device(s) x {jax.process_count()} "
               f"process(es); out {args.out}")
         print(describe(spec))
-    if rank == 0:
-        _compiling_notice("the sweep's chunk program")
     bar = ProgressBar(f"sweep {controller.name}") if (rank == 0 and not args.no_progress) \
         else None
     try:
         result = run_sweep(spec, controller, gains, duration=args.duration, t_start=args.t_start,
                            sensors=sensors, config=config, chunk_size=args.chunk_size,
                            out_dir=out, resume=not args.restart, max_chunks=args.max_chunks,
-                           progress=bar, refine_substeps=args.refine_substeps)
+                           progress=bar, refine_substeps=args.refine_substeps,
+                           on_ready=(lambda: _compiling_notice("the sweep's chunk program"))
+                           if rank == 0 else None)
     finally:
         if bar is not None:
             bar.finish()

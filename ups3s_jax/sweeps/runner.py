@@ -983,7 +983,8 @@ def run_sweep(spec: SweepSpec, controller: str | Controller = "pid", gains=None,
               resume: bool = True, max_chunks: int | None = None,
               progress: Callable[[dict], Any] | None = None, devices=None,
               gather: bool = True, refine_substeps: int | None = 8,
-              log: Callable[[str], Any] | None = None) -> SweepResult:
+              log: Callable[[str], Any] | None = None,
+              on_ready: Callable[[], Any] | None = None) -> SweepResult:
     """Run every sample of ``spec`` with ``controller`` and return a :class:`SweepResult`.
 
     Args:
@@ -1009,6 +1010,8 @@ def run_sweep(spec: SweepSpec, controller: str | Controller = "pid", gains=None,
         the result (and the files written by process 0) hold all of them.
       log: called with a one-line message when the folder needs attention (a foreign, edited
         or damaged chunk recomputed, a damaged config.json or refined.npz); default: stderr.
+      on_ready: called once every input is checked and the folder opened, before anything
+        compiles (the command line announces its compiling there, after any refusal).
       refine_substeps: once every sample is done, rerun the samples the step may not resolve -
         diverged, or flagged by the rollout's accuracy diagnostic (metric ``resolved``) - with
         this many RK4 substeps
@@ -1031,6 +1034,8 @@ def run_sweep(spec: SweepSpec, controller: str | Controller = "pid", gains=None,
                             chunk_size=chunk_size, max_chunks=max_chunks)
     plan = plan_sweep(inputs, devices)
     store = open_store(out_dir, plan, resume, log)
+    if on_ready is not None:
+        on_ready()
     runner = ChunkRunner(inputs, plan)
     state, loop_s = execute_chunks(runner, store, resume, max_chunks, progress)
     done, metrics, values, proc = gather_results(inputs, plan, state, gather)

@@ -388,8 +388,8 @@ class SweepSpec:
         if not isinstance(n_samples, (int, np.integer)) or isinstance(n_samples, bool) \
                 or n_samples < 1:
             raise ValueError(f"n_samples = {n_samples!r} is not allowed: must be an integer >= 1")
-        if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool):
-            raise ValueError(f"seed = {seed!r} is not allowed: must be an integer")
+        if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
+            raise ValueError(f"seed = {seed!r} is not allowed: must be an integer >= 0")
         # a leaf may be set once: by the grid or a distribution, whole or per component
         seen: dict[tuple, str] = {}
         for name, _ in g + d:
