@@ -98,8 +98,10 @@ def test_cli_reports_file_errors_in_one_line_before_computing(tmp_path, capsys):
                "--out", str(tmp_path / "sim")])
     assert rc == 0
     # a run shorter than the 1 s metric window says so instead of printing "nan" (issue 17)
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out, err = captured.out, captured.err
     assert "[from 1 s]: no samples (the run ends at 0.049 s)" in out and "nan" not in out, out
+    assert all(f"{k}/50 ticks" in err for k in range(0, 51, 5)), err   # the bar advances
     meta = ups.read_provenance(tmp_path / "sim" / "pid_trajectory.npz")
     assert meta["seed"] == 4 and meta["controller"]["name"] == "pid" and "command" in meta
     assert (tmp_path / "sim" / "pid_trajectory.csv").exists()

@@ -12,7 +12,7 @@ from ups3s_jax import hydraulics as hyd
 from ups3s_jax.control import PID
 from ups3s_jax.plant import PlantConfig, initial_state, plant_rhs
 from ups3s_jax.references import paper_motion, sine_motion
-from ups3s_jax.rollout import RolloutConfig
+from ups3s_jax.rollout import RolloutConfig, Trajectory
 from ups3s_jax.sensors import SensorConfig
 from ups3s_jax.simulation import compiled_rollout, control_times, simulate
 from ups3s_jax.validation import open_loop_fixed_step, open_loop_radau, open_loop_test_input
@@ -130,6 +130,29 @@ def test_simulate_pid_paper_motion_returns_full_trajectory():
     size = compiled_rollout._cache_size()
     _short_pid(P.replace(bulk_modulus=jnp.asarray(9e8)), 0.5)
     assert compiled_rollout._cache_size() == size
+
+
+def test_simulate_with_progress_runs_in_parts_and_gives_the_one_shot_rollout(monkeypatch):
+    # simulate(progress=...) runs the ticks in equal parts carrying the plant and controller
+    # state between them (one compiled program for all parts); 300 ticks in 7 parts of 43 pad
+    # the last part by one tick. Prototype sensors: the pre-drawn noise is cut into parts too.
+    from ups3s_jax import simulation
+
+    monkeypatch.setattr(simulation, "PROGRESS_PARTS", 7)
+    key = jax.random.PRNGKey(3)
+    calls = []
+    one_shot = simulate(P, "pid", duration=0.3, key=key)
+    size = simulation._parts_ticks._cache_size()
+    in_parts = simulate(P, "pid", duration=0.3, key=key,
+                        progress=lambda done, total: calls.append((done, total)))
+    assert simulation._parts_ticks._cache_size() == size + 1
+    assert calls == [(min(43 * i, 300), 300) for i in range(1, 8)]
+    for field in Trajectory._fields:
+        a, b = np.asarray(getattr(one_shot, field)), np.asarray(getattr(in_parts, field))
+        assert a.shape == b.shape, field
+        scale = np.max(np.abs(a[np.isfinite(a)]), initial=0.0)
+        # identical but for the derived leg forces (1e-14: another fusion of the same sums)
+        np.testing.assert_allclose(b, a, rtol=1e-13, atol=1e-13 * scale, err_msg=field)
 
 
 def test_reference_leaving_the_stroke_is_rejected_before_simulation():

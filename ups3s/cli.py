@@ -162,12 +162,14 @@ def cmd_simulate(args) -> int:
     out = _writable(pathlib.Path(args.out))
     _compiling_notice()
     bar = ProgressBar(f"simulate {controller.name}")
-    bar.update(0, 1, "run", extra=f"{args.duration:g} s of paper motion")
+    extra = f"{args.duration:g} s of paper motion"
+    bar.update(0, max(int(round(args.duration / config.dt)), 1), "ticks", extra=extra)
     try:
         traj = ups.simulate(p, controller, gains=gains, duration=args.duration,
-                            sensors=sensors, config=config, key=jax.random.PRNGKey(args.seed))
+                            sensors=sensors, config=config, key=jax.random.PRNGKey(args.seed),
+                            progress=lambda done, total: bar.update(done, total, "ticks",
+                                                                    extra=extra))
         traj.q.block_until_ready()
-        bar.update(1, 1, "run")
     finally:
         bar.finish()                     # an error or Ctrl-C starts on a line of its own
     print_summary(controller.name, traj)

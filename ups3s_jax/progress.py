@@ -27,7 +27,9 @@ def format_seconds(s: float | None) -> str:
 
 class ProgressBar:
     """``update(done, total, unit, rate=None, eta=None, extra="")`` redraws the line; the ETA
-    defaults to the elapsed time per unit done so far times the units left."""
+    defaults to the time per unit since the first update with some units done (so the
+    compilation before the first unit does not inflate it) times the units left; from the
+    start until then."""
 
     def __init__(self, label: str = "", width: int = 24, stream=None, enabled: bool = True,
                  min_interval: float = 0.0):
@@ -37,12 +39,15 @@ class ProgressBar:
         self.t0 = time.perf_counter()
         self._last = -math.inf
         self._shown = False
+        self._first = None          # (time, done) of the first update with done > 0
 
     def update(self, done, total, unit: str = "", rate: str | None = None,
                eta: float | None = None, extra: str = "") -> None:
         if not self.enabled:
             return
         now = time.perf_counter()
+        if self._first is None and done > 0:
+            self._first = (now, done)
         if done < total and now - self._last < self.min_interval:
             return
         self._last = now
@@ -50,7 +55,8 @@ class ProgressBar:
         frac = done / total if total else 1.0
         fill = int(round(min(max(frac, 0.0), 1.0) * self.width))
         if eta is None and 0 < done < total:
-            eta = elapsed / done * (total - done)
+            t1, d1 = self._first
+            eta = ((now - t1) / (done - d1) if done > d1 else elapsed / done) * (total - done)
         elif done >= total:
             eta = 0.0
         parts = [f"\r{self.label} [{'#' * fill}{'.' * (self.width - fill)}]",

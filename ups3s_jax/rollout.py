@@ -29,7 +29,7 @@ from .plant import (PlantConfig, PlantState, actuator_displacement_components,
 from .references import Reference, leg_reference
 
 __all__ = ["RolloutConfig", "Trajectory", "reference_samples", "run_closed_loop", "run_from_rest",
-           "integrate_tick",
+           "loop_inputs", "loop_start", "loop_ticks", "loop_trajectory", "integrate_tick",
            "divergence", "sensor_noise", "UNRESOLVED_PRESSURE_PA", "RESOLVED_ERROR",
            "error_scale", "scaled_error", "accuracy_summary", "accuracy_line"]
 
@@ -258,19 +258,48 @@ def run_closed_loop(p: Params, controller: Controller, gains: Any, refs: Referen
     ``plant_rhs_components``; the controller sees ordinary (3,) arrays. The per-tick record is the state and the input; the
     derived outputs (leg lengths, x1, x2, forces, pressures) are computed after the scan for all
     samples at once (``plant_outputs`` on (N, 3) arrays: the same function, vectorised).
-    """
-    plant_config = config.plant
-    n = refs.t.shape[0]
-    dtype = state0.q.dtype
-    noise_d, noise_a = sensor_noise(key, n, sensor_config, dtype)
-    if disturbance is None:
-        wrenches = None
-    else:
-        wrenches = (jnp.asarray(disturbance[0]), jnp.asarray(disturbance[1]))
 
-    def measure(state_c: PlantState, t, nd, na) -> Measurement:
-        x1 = actuator_displacement_components(state_c.q, p)
-        return _measure(t, stack_vec(state_c.q), x1, nd, na, sensor_config)
+    The four steps (:func:`loop_inputs` -> :func:`loop_start` -> :func:`loop_ticks` ->
+    :func:`loop_trajectory`) are public so that a caller can run the ticks in parts, carrying
+    the state between them (``simulate(progress=...)`` does, for its progress bar).
+    """
+    inputs = loop_inputs(refs, key, sensor_config, state0.q.dtype, disturbance)
+    carry = loop_start(p, controller, gains, state0, inputs, sensor_config)
+    _, records = loop_ticks(p, controller, gains, carry, inputs, sensor_config, config)
+    return loop_trajectory(p, refs, records, config)
+
+
+def loop_inputs(refs: ReferenceSample, key, sensor_config: sens.SensorConfig, dtype,
+                disturbance=None):
+    """The per-tick inputs of the closed loop's scan, (N,)-leading: (refs, displacement noise,
+    attitude noise, wrenches or None); see :func:`run_closed_loop`."""
+    noise_d, noise_a = sensor_noise(key, refs.t.shape[0], sensor_config, dtype)
+    wrenches = None if disturbance is None else (jnp.asarray(disturbance[0]),
+                                                 jnp.asarray(disturbance[1]))
+    return refs, noise_d, noise_a, wrenches
+
+
+def _measure_components(p: Params, state_c: PlantState, t, nd, na, sensor_config) -> Measurement:
+    x1 = actuator_displacement_components(state_c.q, p)
+    return _measure(t, stack_vec(state_c.q), x1, nd, na, sensor_config)
+
+
+def loop_start(p: Params, controller: Controller, gains: Any, state0: PlantState, inputs,
+               sensor_config: sens.SensorConfig):
+    """The scan's first carry: (plant state in component form, controller state initialised
+    from the first tick's measurement and reference)."""
+    refs, noise_d, noise_a, _ = inputs
+    state0_c = state_components(state0)
+    ref0 = jax.tree.map(lambda a: a[0], refs)
+    measurement = _measure_components(p, state0_c, refs.t[0], noise_d[0], noise_a[0],
+                                      sensor_config)
+    return state0_c, controller.init(measurement, ref0, gains)
+
+
+def loop_ticks(p: Params, controller: Controller, gains: Any, carry, inputs,
+               sensor_config: sens.SensorConfig, config: RolloutConfig = RolloutConfig()):
+    """The scan over the ticks of ``inputs`` (any number of them) from ``carry``: (final carry,
+    records (plant states in component form, u, (local error, refined)) per tick)."""
 
     def advance(state_c: PlantState, u_c, wrench_c):
         return integrate_tick(p, state_c, u_c, wrench_c, config)
@@ -278,25 +307,26 @@ def run_closed_loop(p: Params, controller: Controller, gains: Any, refs: Referen
     if config.checkpoint:
         advance = jax.checkpoint(advance)
 
-    state0_c = state_components(state0)
-    ref0 = jax.tree.map(lambda a: a[0], refs)
-    ctrl0 = controller.init(measure(state0_c, refs.t[0], noise_d[0], noise_a[0]), ref0, gains)
-
     def tick(carry, inputs):
         state_c, ctrl = carry
         ref, nd, na, wrench = inputs
-        measurement = measure(state_c, ref.t, nd, na)
+        measurement = _measure_components(p, state_c, ref.t, nd, na, sensor_config)
         ctrl, u = controller.step(ctrl, measurement, ref, gains)
         u = jnp.asarray(u)
         wrench_c = None if wrench is None else (as_vec(wrench[0]), as_vec(wrench[1]))
         new, tick_error = advance(state_c, u, wrench_c)
         return (new, ctrl), (state_c, u, tick_error)
 
-    _, (states_c, u, (local_error, refined)) = jax.lax.scan(tick, (state0_c, ctrl0),
-                                                 (refs, noise_d, noise_a, wrenches),
-                                                 unroll=config.unroll)
+    return jax.lax.scan(tick, carry, inputs, unroll=config.unroll)
+
+
+def loop_trajectory(p: Params, refs: ReferenceSample, records,
+                    config: RolloutConfig = RolloutConfig()) -> Trajectory:
+    """The Trajectory from the per-tick ``records`` of :func:`loop_ticks` over all of ``refs``:
+    the derived outputs, divergence and the accuracy diagnostic."""
+    states_c, u, (local_error, refined) = records
     states = state_arrays(states_c)                       # fields (N, 3)
-    out = plant_outputs(states, u, p, plant_config)
+    out = plant_outputs(states, u, p, config.plant)
     diverged, first_bad = divergence(refs.t, states.q, out.pressure_a, out.pressure_b, p)
     estimate = jnp.where(jnp.isnan(local_error), -jnp.inf, local_error)
     worst = jnp.argmax(estimate)

@@ -17,14 +17,14 @@ import numpy as np
 
 from .control import Controller, get_controller, validate_gains
 from .params import Params, validate_params
-from .plant import check_equilibrium
+from .plant import check_equilibrium, initial_state
 from .references import Reference, check_reference, paper_motion
-from .rollout import (RolloutConfig, Trajectory, accuracy_summary, reference_samples,
-                      run_from_rest)
+from .rollout import (RolloutConfig, Trajectory, accuracy_summary, loop_inputs, loop_start,
+                      loop_ticks, loop_trajectory, reference_samples, run_from_rest)
 from .sensors import SensorConfig, validate_sensors
 
-__all__ = ["simulate", "check_inputs", "control_times", "compiled_rollout", "rollout_memory",
-           "check_rollout_memory", "UnresolvedStepWarning", "unresolved_message"]
+__all__ = ["simulate", "check_inputs", "control_times", "compiled_rollout", "rollout_in_parts",
+           "rollout_memory", "check_rollout_memory", "UnresolvedStepWarning", "unresolved_message"]
 
 # Memory of one rollout per control step, as a multiple of the Trajectory it returns: the compiled
 # rollout's memory analysis (``compiled_rollout.lower(...).compile().memory_analysis()``, compound
@@ -138,6 +138,65 @@ def compiled_rollout(p, controller, gains, reference: Reference, key, sensor_con
                          sensor_config, config, disturbance)
 
 
+# ``simulate(progress=...)`` runs the ticks in this many equal parts (fewer for a shorter run)
+PROGRESS_PARTS = 10
+
+
+@functools.partial(jax.jit, static_argnames=("controller", "config", "parts"))
+def _parts_start(p, controller, gains, reference: Reference, key, sensor_config,
+                 config: RolloutConfig, disturbance, parts: int):
+    """The first carry and the scan's inputs cut into ``parts`` equal parts (leading axis; the
+    last part padded by repeating the last tick, whose records are dropped)."""
+    refs = reference_samples(reference, p)
+    state0 = initial_state(refs.q[0], p, config.plant)
+    inputs = loop_inputs(refs, key, sensor_config, state0.q.dtype, disturbance)
+    carry = loop_start(p, controller, gains, state0, inputs, sensor_config)
+    n = refs.t.shape[0]
+    length = -(-n // parts)
+
+    def cut(a):
+        a = jnp.concatenate([a, jnp.repeat(a[-1:], parts * length - n, axis=0)])
+        return a.reshape((parts, length) + a.shape[1:])
+
+    return refs, carry, jax.tree.map(cut, inputs)
+
+
+@functools.partial(jax.jit, static_argnames=("controller", "config"))
+def _parts_ticks(p, controller, gains, carry, inputs, sensor_config, config: RolloutConfig):
+    return loop_ticks(p, controller, gains, carry, inputs, sensor_config, config)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _parts_finish(p, refs, records, config: RolloutConfig):
+    n = refs.t.shape[0]
+    joined = jax.tree.map(lambda *a: jnp.concatenate(a)[:n], *records)
+    return loop_trajectory(p, refs, joined, config)
+
+
+def rollout_in_parts(p, controller, gains, reference: Reference, key, sensor_config,
+                     config: RolloutConfig, disturbance=None, progress=None,
+                     parts: int | None = None) -> Trajectory:
+    """:func:`compiled_rollout` with the ticks run in ``parts`` equal parts (one compiled
+    program for all of them), the plant and controller state carried from one to the next, and
+    ``progress(ticks_done, ticks_total)`` called after each: the same trajectory (a test checks
+    it against the one-shot rollout) with progress to show. ``parts``: default
+    ``PROGRESS_PARTS``, at most one per tick."""
+    n = reference.t.shape[0]
+    parts = max(1, min(PROGRESS_PARTS if parts is None else parts, n))
+    refs, carry, inputs = _parts_start(p, controller, gains, reference, key, sensor_config,
+                                       config, disturbance, parts)
+    length = -(-n // parts)
+    records = []
+    for i in range(parts):
+        carry, rec = _parts_ticks(p, controller, gains, carry,
+                                  jax.tree.map(lambda a: a[i], inputs), sensor_config, config)
+        jax.block_until_ready(carry)
+        records.append(rec)
+        if progress is not None:
+            progress(min((i + 1) * length, n), n)
+    return _parts_finish(p, refs, records, config)
+
+
 def _strong(tree):
     """Leaves as strongly typed arrays: a Python float or ``jnp.asarray(0.5)`` is weakly typed,
     and a weak leaf where a strong one was before would make jit compile the rollout again."""
@@ -166,7 +225,8 @@ def check_inputs(p: Params, controller: str | Controller = "pid", gains=None,
 
 def simulate(p: Params, controller: str | Controller = "pid", gains=None, duration: float = 10.0,
              reference: Reference | None = None, key=None, sensors: SensorConfig | None = None,
-             config: RolloutConfig = RolloutConfig(), disturbance=None) -> Trajectory:
+             config: RolloutConfig = RolloutConfig(), disturbance=None,
+             progress=None) -> Trajectory:
     """Closed-loop rollout of ``controller`` on the plant ``p``.
 
     Args:
@@ -178,6 +238,8 @@ def simulate(p: Params, controller: str | Controller = "pid", gains=None, durati
       sensors: SensorConfig (default: the prototype's accuracies).
       config: RolloutConfig (control period, RK4 substeps, plant model).
       disturbance: optional (force (N,3) N, torque (N,3) N m) on the platform.
+      progress: optional ``progress(ticks_done, ticks_total)``, called as the rollout goes: the
+        ticks then run in ``PROGRESS_PARTS`` parts (:func:`rollout_in_parts`, the same result).
     Returns: Trajectory; ``traj.diverged`` flags a run that blew up (and when), and
     ``traj.resolved`` / ``traj.local_error`` carry the step's accuracy diagnostic: an
     :class:`UnresolvedStepWarning` is issued when the estimate exceeds its tolerance.
@@ -189,8 +251,10 @@ def simulate(p: Params, controller: str | Controller = "pid", gains=None, durati
     controller, gains, reference, sensors = check_inputs(p, controller, gains, duration,
                                                          reference, sensors, config)
     key = jax.random.PRNGKey(0) if key is None else key
-    traj = compiled_rollout(_strong(p), controller, _strong(gains), reference, key,
-                            _strong(sensors), config, disturbance)
+    args = (_strong(p), controller, _strong(gains), reference, key, _strong(sensors), config,
+            disturbance)
+    traj = compiled_rollout(*args) if progress is None else \
+        rollout_in_parts(*args, progress=progress)
     message = unresolved_message(traj, config)
     if message is not None:
         warnings.warn(message, UnresolvedStepWarning, stacklevel=2)

@@ -186,15 +186,20 @@ def run_paper(out_dir="out/paper", duration: float = 20.0, controllers=("pid", "
     from ups3s_jax.progress import ProgressBar
 
     bar = ProgressBar("paper", enabled=progress_bar)
+    ticks = int(round(duration / ups.RolloutConfig().dt))
+    total = ticks * len(controllers)
     for i, name in enumerate(controllers):
-        bar.update(i, len(controllers), "controllers", extra=f"running {name}")
+        def show(done, _ticks, i=i, name=name):
+            bar.update(i * ticks + done, total, "ticks", extra=f"running {name}")
+
+        show(0, ticks)
         t0 = time.perf_counter()
-        traj = ups.simulate(p, name, gains=overrides.get(name), duration=duration)
+        traj = ups.simulate(p, name, gains=overrides.get(name), duration=duration,
+                            progress=show if progress_bar else None)
         traj.q.block_until_ready()
         trajs[name] = traj
         rows.append(_row(name, traj, t_start))
         rows[-1]["gains"] = "tuned (" + str(gains_files) + ")" if name in overrides else "hand-set"
-        bar.update(i + 1, len(controllers), "controllers", extra=f"{name} done")
         bar.finish()
         progress(f"  {CONTROLLER_LABELS[name]}: {time.perf_counter() - t0:.1f} s "
                  f"(mean z_c from {t_start:g} s = {rows[-1]['zc_mean']:.2e} rad)")
