@@ -140,3 +140,21 @@ def test_ctrl_c_before_a_subcommand_starts_and_bad_paper_gains(tmp_path, capsys,
     err = capsys.readouterr().err
     assert err.strip() == (f"ups3s paper: gains file {bad}: gain kp = nan is not allowed: must "
                            "be finite, >= 0 (1/m), shape () or (3,)"), err
+
+
+def test_analysis_record_carries_provenance_of_each_case():
+    # analysis.json's "provenance" entry (ups3s_jax.analysis.report): plant, code version, and
+    # per case the controller, the gains' values and the gains file they came from
+    from experiments.analysis.run import CASES
+    from ups3s_jax.analysis.report import _provenance
+    from ups3s_jax.control import gains_to_dict
+
+    rec = _provenance(ups.default_params(), CASES, quick=False)
+    assert rec["code_version"]["ups3s"] == ups.__version__ and "bulk_modulus" in rec["params"]
+    assert rec["config"] == {"quick": False}
+    assert set(rec["cases"]) == {c.label for c in CASES}
+    for case in CASES:
+        ctrl, gains = case.build()
+        entry = rec["cases"][case.label]
+        assert entry["controller"]["name"] == ctrl.name and entry["gains_file"] == case.gains
+        assert entry["gains"] == gains_to_dict(gains)

@@ -124,6 +124,8 @@ def run_analysis(out_dir="out/analysis", cases=HAND_SET_CASES, p: Params | None 
     hand, _ = locked_valve_modes(p)
     results["open_loop"] = dict(modes=_mode_rows(ol), modes_without_coulomb=_mode_rows(ol_nc),
                                 hand_calculation_hz=hand.tolist())
+    results["provenance"] = _provenance(p, cases, quick=quick, sections=list(sections),
+                                        equilibrium=equilibrium, rollouts=rollouts)
     text = ["# Modes at home (static equilibrium)", "",
             "Open loop, default plant:", "", modes_table(ol), "",
             "Open loop without Coulomb friction (F_c = 0):", "", modes_table(ol_nc), "",
@@ -356,3 +358,16 @@ def _json_default(x):
         return [x.real, x.imag]
     return str(x)
 
+
+def _provenance(p: Params, cases, **config) -> dict:
+    """The provenance record of analysis.json (``ups3s_jax.provenance``): the plant, and per
+    case its controller, gains (values) and gains file."""
+    from ..control import gains_to_dict
+    from ..provenance import controller_record, provenance
+
+    record = {}
+    for case in cases:
+        ctrl, gains = case.build()
+        record[case.label] = dict(controller=controller_record(ctrl), gains=gains_to_dict(gains),
+                                  gains_file=case.gains)
+    return provenance(params=p, config=config, cases=record)
