@@ -1,5 +1,6 @@
-"""Getting started: simulate -> tune -> sweep -> analyse, on short horizons (144 s wall on the
-2-core development machine, shared with other jobs, compiles included). Run from the repository
+"""Getting started: simulate -> tune -> sweep -> analyse, on short horizons (154 s of CPU time,
+compiles included, in one run on the 2-core development machine; 127-144 s wall before the
+linear analysis was added to step 4, on a lightly shared machine). Run from the repository
 root:
 
     python experiments/getting_started.py [--out out/getting_started]
@@ -17,12 +18,13 @@ the commands ``ups3s simulate | tune | sweep`` (README.md) and docs/tuning.md, d
    thing, and step 3 is how to check a tuning before trusting it.
 3. sweep: the tuned and the hand-set gains on the same Monte-Carlo plant samples of the
    project's plant-uncertainty table (``ups3s_jax/sweeps/uncertainty.py``).
-4. analyse: z_c binned against the command speed (Fig. 14) of the step-1 run, and the spread of
-   the per-sample statistics over the sweep (``ups3s_jax.metrics``, ``SweepResult``).
-   ``analyse_linear`` is the hook for the linear analysis (issue 15's ``ups3s_jax`` module, when
-   it lands: modes and margins of the loop linearised at the operating point). The parameter
-   sensitivity of docs/sweeps.md (``sweeps.sensitivity``) belongs here too, but its reverse pass
-   through the compound loop compiles for minutes, too long for a first example.
+4. analyse: z_c binned against the command speed (Fig. 14) of the step-1 run, the spread of
+   the per-sample statistics over the sweep (``ups3s_jax.metrics``, ``SweepResult``), and the
+   linear analysis (``ups3s_jax.analysis``, docs/analysis.md): the closed loop of the hand-set
+   and of the tuned gains linearised at home, its modes, stability and gain margin. ``ups3s
+   analyze`` is the full study (margins, bandwidths, steps, FRFs). The parameter sensitivity
+   of docs/sweeps.md (``sweeps.sensitivity``) belongs here too, but its reverse pass through
+   the compound loop compiles for minutes, too long for a first example.
 """
 
 from __future__ import annotations
@@ -40,7 +42,9 @@ import numpy as np  # noqa: E402
 
 import ups3s_jax as ups  # noqa: E402
 import ups3s_jax.sweeps as sw  # noqa: E402
-from ups3s_jax.control import gains_to_dict  # noqa: E402
+from ups3s_jax.control import gains_to_dict, get_controller  # noqa: E402
+from ups3s_jax.io import atomic_write_text  # noqa: E402
+from ups3s_jax.provenance import provenance  # noqa: E402
 from ups3s_jax.sweeps import uncertainty  # noqa: E402
 
 CONTROLLER = "compound"
@@ -81,8 +85,9 @@ def sweep_step(gains, n_samples: int = 8, duration: float = 2.0):
     return results
 
 
-def analyse_step(traj, results: dict):
-    """4. z_c against command speed for the step-1 run, and the spread over the sweep."""
+def analyse_step(traj, results: dict, gains):
+    """4. z_c against command speed for the step-1 run, the spread over the sweep, and the
+    linear analysis at home of the hand-set and the tuned gains."""
     binned = ups.binned_error_vs_speed(traj, n_bins=5, t_start=1.0)
     print("  z_c from 1 s by command speed v_c (Fig. 14):")
     for c, n, z in zip(np.asarray(binned.centers), np.asarray(binned.count),
@@ -98,19 +103,35 @@ def analyse_step(traj, results: dict):
         print(f"  {label:8s}: mean z_c from 1 s, median {table[label]['zc_mean_median_rad']:.3e}"
               f" rad, worst {table[label]['zc_mean_worst_rad']:.3e} rad over {zc.size} "
               f"samples ({table[label]['diverged']} diverged)")
-    table["linear"] = analyse_linear()
+    table["linear"] = analyse_linear({"hand-set": None, "tuned": gains})
     return table
 
 
-def analyse_linear():
-    """Hook for the linear analysis (issue 15): linearise the closed loop at the operating point
-    and report its modes and margins. Returns None until that module is on main."""
-    try:
-        from ups3s_jax import linear  # noqa: F401  (the analysis helper's module, when it lands)
-    except ImportError:
-        print("  linear analysis: not available yet (ups3s_jax.linear)")
-        return None
-    return None   # replace with e.g. linear.closed_loop_modes(...) once it exists
+def analyse_linear(gains_by_label: dict) -> dict:
+    """The sampled-data closed loop linearised at home (``ups3s_jax.analysis``, docs/analysis.md)
+    for each {label: gains} (None: hand-set): its mechanical modes (frequency, damping), its
+    spectral radius (< 1: stable) and its simultaneous gain margin (the factor on all three
+    valve commands at which it loses stability). ``ups3s analyze`` is the full study."""
+    from ups3s_jax import analysis
+    from ups3s_jax.analysis.frequency import gain_margin_from_parts
+
+    ctrl = get_controller(CONTROLLER)
+    p = ups.default_params()
+    out = {}
+    for label, gains in gains_by_label.items():
+        gains = ctrl.default_gains() if gains is None else gains
+        parts = analysis.linearize_loop(p, ctrl, gains)
+        mech = [m for m in analysis.modes(parts.closed)
+                if m.label in ("roll", "pitch", "yaw", "roll/pitch") and 0.1 < m.frequency_hz < 200]
+        rho = float(analysis.spectral_radius(parts.closed.A))
+        margin = float(gain_margin_from_parts(parts))
+        out[label] = {"spectral_radius": rho, "simultaneous_gain_margin": margin,
+                      "modes": [{"label": m.label, "frequency_hz": m.frequency_hz,
+                                 "damping": m.damping} for m in mech]}
+        print(f"  {label:8s}: linearised at home, spectral radius {rho:.4f}, gain margin "
+              f"{margin:.3g} ({20 * np.log10(margin):.1f} dB); modes "
+              + ", ".join(f"{m.label} {m.frequency_hz:.3g} Hz / {m.damping:.2f}" for m in mech))
+    return out
 
 
 def main(argv=None) -> int:
@@ -129,10 +150,13 @@ def main(argv=None) -> int:
     print("3. sweep")
     results = sweep_step(gains, args.samples)
     print("4. analyse")
-    table = analyse_step(traj, results)
+    table = analyse_step(traj, results, gains)
     table["tuned_gains"] = gains_to_dict(gains)
-    path = out / "getting_started.json"
-    path.write_text(json.dumps(table, indent=2, default=float) + "\n")
+    table["provenance"] = provenance(params=ups.default_params(),
+                                     controller=get_controller(CONTROLLER), gains=gains, seed=0,
+                                     config={"steps": args.steps, "samples": args.samples})
+    path = atomic_write_text(out / "getting_started.json",
+                             json.dumps(table, indent=2, default=float) + "\n")
     print(f"wrote {path} ({time.perf_counter() - t0:.0f} s wall)")
     return 0
 
