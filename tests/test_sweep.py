@@ -372,6 +372,22 @@ def test_plots_write_files(tmp_path):
         assert f.exists() and f.stat().st_size > 1000
 
 
+def test_per_sample_table_exports_to_csv(tmp_path):
+    mc = _fake_result(sw.SweepSpec(distributions=sw.standard_distributions(), n_samples=40))
+    path = mc.to_csv(tmp_path / "samples.csv")
+    header = path.read_text().splitlines()[0].split(",")
+    table = np.loadtxt(path, delimiter=",", skiprows=1)
+    assert header[:5] == ["sample", "grid_index", "mc_index", "done", "process_index"]
+    assert table.shape == (40, len(header))
+    for name, v in mc.values.items():
+        v = np.asarray(v, float)
+        cols = [name] if v.ndim == 1 else [f"{name}[{i}]" for i in range(v.shape[1])]
+        np.testing.assert_array_equal(table[:, [header.index(c) for c in cols]],
+                                      v.reshape(40, -1))
+    for name, v in mc.metrics.items():
+        np.testing.assert_array_equal(table[:, header.index(name)], np.asarray(v, float))
+
+
 # ---------------------------------------------------------------------------------------------
 # sensitivity
 
