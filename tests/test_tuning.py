@@ -472,3 +472,28 @@ def test_tuned_gains_json_loads_in_simulate(tmp_path):
 def test_optimizer_config_is_checked():
     with pytest.raises(ValueError, match="clip_norm"):
         make_optimizer(OptimizerConfig(clip_norm=0.0), 10)
+
+
+def test_yaw_default_is_the_damping_constraint_for_the_impedance_controllers():
+    # docs/tuning.md "Yaw-rate term or yaw-damping constraint": ups3s tune's default (yaw =
+    # "auto") tunes compound with the yaw-damping limit, no yaw-rate term and bounded gains;
+    # PID keeps the yaw-rate term; explicit settings win
+    from tuning.config import YAW_DAMPING_DEFAULT
+    from tuning.pipeline import _problem
+
+    comp = _problem(TuneConfig(), "compound", (), {}, {})
+    assert comp.constraints.yaw_damping_min == YAW_DAMPING_DEFAULT
+    assert comp.loss_config.w_yaw_rate == 0.0
+    k1 = {e.name: e for e in comp.space.entries}["K1"]
+    assert k1.lo is not None and k1.hi is not None and k1.hi / k1.lo > 99
+    pid = _problem(TuneConfig(), "pid", (), {}, {})
+    assert pid.constraints.size == 0 and pid.loss_config.w_yaw_rate == 10.0
+    cfg = config_from_dict({"yaw": "rate-term"}, "test")
+    assert _problem(cfg, "compound", (), {}, {}).constraints.size == 0
+    cfg = config_from_dict({"constraints": {"yaw_damping_min": -0.02},
+                            "loss": {"w_yaw_rate": 3.0}, "bounds": {"K1": [1e5, 1e6]}}, "test")
+    own = _problem(cfg, "compound", (), cfg.bounds, {})
+    assert own.constraints.yaw_damping_min == -0.02 and own.loss_config.w_yaw_rate == 3.0
+    assert {e.name: e for e in own.space.entries}["K1"].lo == 1e5
+    with pytest.raises(ValueError, match="yaw"):
+        config_from_dict({"yaw": "off"}, "test")

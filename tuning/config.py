@@ -17,6 +17,12 @@ A TOML file holds any of these keys (all optional; the values shown are the defa
     grad_mode = "forward"         # forward (jacfwd) or reverse (jax.grad)
     free = []                     # free gains; [] = the controller's default set
     bound_mode = "sigmoid"        # sigmoid or clip
+    yaw = "auto"                  # how the yaw mode is kept from ringing: "constraint"
+                                  # (yaw damping >= -0.04 as a hard limit, no yaw-rate loss
+                                  # term, positive gains bounded to [x/10, x10] of hand-set),
+                                  # "rate-term" (the loss's yaw-rate term), "auto" (constraint
+                                  # for compound and compound_ff, rate-term otherwise;
+                                  # docs/tuning.md, "Yaw-rate term or yaw-damping constraint")
     pid_baseline = false          # also tune PID the same way, for the table (doubles the
                                   # compile time: off by default, docs/tuning.md)
     eval_duration = 10.0          # s of the before/after evaluation rollouts
@@ -95,6 +101,7 @@ class TuneConfig:
     bound_mode: str = "sigmoid"
     bounds: dict = dataclasses.field(default_factory=dict)
     init: dict = dataclasses.field(default_factory=dict)
+    yaw: str = "auto"
     pid_baseline: bool = False
     pid: dict = dataclasses.field(default_factory=dict)
     eval_duration: float = 10.0
@@ -108,6 +115,37 @@ class TuneConfig:
 
 
 METHOD_NAMES = ("default", "adam", "lbfgs", "gauss-newton", "nelder-mead", "cma-es")
+
+# yaw = "constraint" (docs/tuning.md, "Yaw-rate term or yaw-damping constraint", measured on the
+# 7-gain compound problem: over 10 s the constrained gains had mean z_c 1.35e-3 rad and RMS
+# yaw-rate error 6.2e-3 rad/s, the yaw-rate term's 2.96e-3 and 1.10 rad/s, ringing at 14 kN)
+YAW_DAMPING_DEFAULT = -0.04          # the hand-set compound gains: -0.044
+YAW_BOUND_FACTOR = 10.0              # bound of each positive free gain around its hand-set value
+YAW_CONSTRAINT_CONTROLLERS = ("compound", "compound_ff")
+
+
+def yaw_settings(cfg: "TuneConfig", controller: str, loss, constraints, bounds: dict,
+                 hand_set: dict):
+    """(loss, constraints, bounds) of one controller's tuning problem under ``cfg.yaw``
+    (module docstring). With the constraint: yaw_damping_min = YAW_DAMPING_DEFAULT unless set,
+    the loss's yaw-rate weight 0 unless set to something other than its default, and every
+    positive free gain without explicit bounds bounded to [hand-set / 10, hand-set x 10]
+    (unbounded, the constrained Gauss-Newton drove K2 to 0). ``hand_set``: {name: value} of the
+    free gains at the hand-set start."""
+    mode = cfg.yaw
+    if mode == "auto":
+        mode = "constraint" if controller in YAW_CONSTRAINT_CONTROLLERS else "rate-term"
+    if mode != "constraint":
+        return loss, constraints, bounds
+    if constraints.yaw_damping_min is None:
+        constraints = dataclasses.replace(constraints, yaw_damping_min=YAW_DAMPING_DEFAULT)
+    if loss.w_yaw_rate == LossConfig().w_yaw_rate:
+        loss = loss._replace(w_yaw_rate=0.0)
+    bounds = dict(bounds or {})
+    for name, v in hand_set.items():
+        if name not in bounds and v > 0:
+            bounds[name] = (v / YAW_BOUND_FACTOR, v * YAW_BOUND_FACTOR)
+    return loss, constraints, bounds
 
 _TOP_SCALARS = {
     # key: (kind, check, need)
@@ -123,6 +161,7 @@ _TOP_SCALARS = {
     "sensors": ("choice", ("prototype", "ideal")),
     "grad_mode": ("choice", GRAD_MODES),
     "bound_mode": ("choice", ("sigmoid", "clip")),
+    "yaw": ("choice", ("auto", "constraint", "rate-term")),
     "pid_baseline": ("bool",),
     "eval_duration": ("float", lambda v: 1.0 < v <= 600, "a number of seconds in (1, 600]"),
     "out": ("str",),

@@ -63,12 +63,25 @@ def plot_before_after(trajs: dict, t_start: float = 1.0):
 
 
 def _problem(cfg: TuneConfig, name: str, free, bounds, init):
+    from ups3s_jax.control import get_controller
+
+    from .config import yaw_settings
+    from .params import GainSpace
+
+    ctrl = get_controller(name)
+    loss, constraints = cfg.loss, cfg.constraints
+    if cfg.yaw != "rate-term":
+        start = GainSpace(ctrl.default_gains(), free or None, None, init or None, None,
+                          cfg.bound_mode, ctrl.name)
+        d = start.describe(start.theta0)
+        hand = {e.name: d[e.name] for e in start.entries if e.kind == "log"}
+        loss, constraints, bounds = yaw_settings(cfg, name, loss, constraints, bounds, hand)
     return make_problem(name, horizon=cfg.horizon, free=free or None, bounds=bounds or None,
                         init=init or None, bound_mode=cfg.bound_mode, sensors=cfg.sensors,
-                        loss=cfg.loss, sampler=cfg.robust.sampler,
+                        loss=loss, sampler=cfg.robust.sampler,
                         n_plant_samples=cfg.robust.samples, risk=cfg.robust.risk,
                         cvar_alpha=cfg.robust.cvar_alpha, grad_mode=cfg.grad_mode,
-                        constraints=cfg.constraints)
+                        constraints=constraints)
 
 
 def method_from_config(cfg: TuneConfig, problem):

@@ -297,7 +297,8 @@ def cmd_tune(args) -> int:
     cfg = load_config(args.config) if args.config else TuneConfig()
     flags = {key: getattr(args, key) for key in
              ("controller", "horizon", "steps", "starts", "seed", "sensors", "grad_mode",
-              "eval_duration", "out", "checkpoint_every", "method", "max_time_s", "max_evals")
+              "yaw", "eval_duration", "out", "checkpoint_every", "method", "max_time_s",
+              "max_evals")
              if getattr(args, key) is not None}
     limits = {k: getattr(args, k) for k in ("force_max", "p_min", "saturation_max",
                                             "yaw_damping_min", "gain_margin_min")
@@ -456,6 +457,9 @@ def _add_tune_arguments(tun, controllers) -> None:
                      help="default forward")
     tun.add_argument("--eval-duration", dest="eval_duration", type=float,
                      help="s of the before/after evaluation runs (10)")
+    tun.add_argument("--yaw", choices=("auto", "constraint", "rate-term"),
+                     help="keep the yaw mode from ringing by the yaw-damping constraint or the "
+                          "loss's yaw-rate term (auto: constraint for compound, compound_ff)")
     tun.add_argument("--pid-baseline", dest="pid_baseline", action="store_true",
                      help="also tune the PID the same way, for the table (doubles the compile "
                           "time)")
