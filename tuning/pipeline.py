@@ -128,7 +128,9 @@ def run_tune(cfg: TuneConfig, log=print, progress: bool = True) -> dict:
         log(f"tuning {problem.controller.name}: {method.name}, free {problem.space.names}, "
             f"{cfg.horizon:g} s horizon, budget {spent or f'{cfg.steps} steps'} (compile "
             f"excluded), {cfg.sensors} sensors, {plant}"
-            + (f", constraints {list(cfg.constraints.active)}" if cfg.constraints.size else "")
+            + (", constraints " + ", ".join(f"{n} {getattr(problem.constraints, n):g}"
+                                            for n in problem.constraints.active)
+               if problem.constraints.size else "")
             + " (compiling first: ~20-60 s)")
         bar = ProgressBar(f"  {problem.controller.name:>8s}") if progress else None
         res = tune(problem, method, progress=bar, seed=cfg.seed, checkpoint=ckpt,
