@@ -128,3 +128,15 @@ def test_the_command_line_refuses_bad_simulate_inputs_before_announcing_a_run(tm
         assert rc == 1 and "compiling" not in err and "ETA" not in err, err
         assert err.startswith("ups3s simulate: ") and text in err
         assert len(err.strip().splitlines()) == 1, err
+
+
+def test_a_batch_of_plants_in_simulate_and_empty_or_nan_grid_axes_are_refused():
+    # found by the hardening probe: a (2,) bulk modulus broadcast into a TypeError inside the
+    # rollout, and an empty or NaN grid axis was accepted
+    batched = P.replace(bulk_modulus=jnp.array([1e9, 2e9]))
+    with pytest.raises(ValueError, match=r"Params.bulk_modulus has shape \(2,\): simulate runs "
+                                         r"one plant, whose bulk_modulus has shape \(\)"):
+        ups.simulate(batched, "pid", duration=0.01)
+    for axis, text in (([], "non-empty"), ([float("nan")], "must be finite")):
+        with pytest.raises(ValueError, match=rf"grid of 'bulk_modulus': grid values .*{text}"):
+            sw.SweepSpec(grid={"bulk_modulus": axis})

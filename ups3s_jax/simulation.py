@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .control import Controller, get_controller, validate_gains
+from .fields import field_infos
 from .params import Params, validate_params
 from .plant import check_equilibrium, initial_state
 from .references import Reference, check_reference, paper_motion
@@ -210,6 +211,12 @@ def check_inputs(p: Params, controller: str | Controller = "pid", gains=None,
     caller can refuse bad inputs before announcing a long run. Returns (controller, gains,
     reference, sensors) as ``simulate`` uses them (a name resolved, defaults filled in)."""
     validate_params(p)
+    for name, info in field_infos(Params).items():
+        shape = np.shape(getattr(p, name))
+        if shape != tuple(info.shape):
+            raise ValueError(f"Params.{name} has shape {shape}: simulate runs one plant, whose "
+                             f"{name} has shape {tuple(info.shape)} (a batch of plants: "
+                             "ups3s_jax.sweeps.run_sweep, or jax.vmap over run_from_rest)")
     config.plant.check()
     if isinstance(controller, str):
         controller = get_controller(controller, config.dt)

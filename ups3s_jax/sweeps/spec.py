@@ -334,8 +334,10 @@ class GridAxis:
 def values(vals, relative=False) -> GridAxis:
     """A grid axis with explicit values."""
     a = _floats(vals)
-    if a is None or a.ndim < 1:
-        raise ValueError(f"grid values {vals!r}: expected a list of numbers")
+    if a is None or a.ndim < 1 or a.shape[0] == 0:
+        raise ValueError(f"grid values {vals!r}: expected a non-empty list of numbers")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"grid values {a.tolist()}: must be finite")
     return GridAxis(tuple(a.tolist()), bool(relative))
 
 
@@ -460,7 +462,11 @@ def _items(x, make, what):
     out = []
     for k, v in pairs:
         parse_target(k)  # names the field if it is not a leaf
-        out.append((k, make(v, k)))
+        try:
+            out.append((k, make(v, k)))
+        except ValueError as err:
+            text = str(err)
+            raise ValueError(text if repr(k) in text else f"{what} of {k!r}: {text}") from None
     return tuple(out)
 
 
