@@ -133,7 +133,7 @@ class GainSpace:
         hand = {f: _floats(getattr(default_gains, f)) for f in fields}
         info = getattr(type(default_gains), "fields_info", None) or {}
         signed = {f for f in fields
-                  if f in SIGNED_GAINS or (f in info and info[f].low is None)}
+                  if f in SIGNED_GAINS or (f in info and info[f].allowed.low == -math.inf)}
         free = tuple(default_free(controller_name) if free is None else free)
         bounds = dict(bounds or {})
         init = dict(init or {})

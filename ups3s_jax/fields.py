@@ -107,6 +107,9 @@ class FieldInfo:
     plausible: (lo, hi) closed, element-wise; outside gives a warning (None: no check)
     symbol:    the paper's symbol, if it has one
     source:    where the default comes from (the paper, docs/model.md, a choice)
+    shapes:    None for a Params / SensorConfig leaf (``shape`` is its trailing shape); for a
+               gain (``ups3s_jax.control.gain_info``) the exact shapes it may take, e.g.
+               ((), (3,)): a scalar or one value per actuator / axis
     """
 
     unit: str
@@ -117,6 +120,7 @@ class FieldInfo:
     plausible: tuple | None = None
     symbol: str = ""
     source: str = ""
+    shapes: tuple | None = None
 
     @property
     def plausible_text(self) -> str:

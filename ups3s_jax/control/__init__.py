@@ -6,7 +6,7 @@ builds one, as does ``get_controller("pid")``. A new family subclasses :class:`C
 describes its gains type's fields (``fields_info``) and registers here.
 """
 
-from .base import (GAINS_FORMAT, Controller, FilledGainsWarning, FrozenTree, GainInfo,
+from .base import (GAINS_FORMAT, Controller, FilledGainsWarning, FrozenTree, gain_info,
                    Measurement, ReferenceSample, gains_from_dict, gains_table, gains_to_dict,
                    load_gains, read_gains_file, save_gains, strict_json, validate_gains)
 from .pid import PID, PIDGains, PIDState
@@ -18,7 +18,7 @@ CONTROLLERS: dict[str, type[Controller]] = {"pid": PID, "joint": JointImpedance,
                                             "compound": CompoundImpedance,
                                             "compound_ff": FeedforwardCompound}
 
-__all__ = ["Controller", "Measurement", "ReferenceSample", "GainInfo", "FrozenTree", "PID",
+__all__ = ["Controller", "Measurement", "ReferenceSample", "gain_info", "FrozenTree", "PID",
            "PIDGains", "PIDState", "JointImpedance", "JointImpedanceGains", "CompoundImpedance",
            "CompoundImpedanceGains", "FeedforwardCompound", "FeedforwardCompoundGains",
            "CONTROLLERS", "get_controller", "gains_to_dict",

@@ -17,7 +17,7 @@ pressures, areas, ...) is fixed in its configuration.
 
 Gains
   Each controller family has one gains type (a NamedTuple pytree) whose fields are described
-  once, in its ``fields_info`` ({field: :class:`GainInfo`}: unit, allowed shapes, allowed range,
+  once, in its ``fields_info`` ({field: :func:`gain_info`}: unit, allowed shapes, allowed range,
   description). :func:`validate_gains`, :func:`gains_from_dict`, the gains files
   (:func:`save_gains`, :func:`load_gains`) and :func:`gains_table` all derive from it.
 
@@ -44,7 +44,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["Measurement", "ReferenceSample", "Controller", "GainInfo", "FrozenTree",
+from ..fields import FieldInfo, Range
+
+__all__ = ["Measurement", "ReferenceSample", "Controller", "gain_info", "gain_allowed",
+           "check_gain", "FrozenTree",
            "FilledGainsWarning", "GAINS_FORMAT", "validate_gains", "gains_to_dict",
            "gains_from_dict", "save_gains", "load_gains", "read_gains_file", "gains_table",
            "strict_json"]
@@ -79,54 +82,50 @@ class ReferenceSample(NamedTuple):
 # description of gains
 
 
-@dataclasses.dataclass(frozen=True)
-class GainInfo:
-    """What one field of a gains type may hold.
+def gain_info(unit: str, shapes: tuple = ((), (3,)), low: float | None = None,
+              high: float | None = None, low_open: bool = False,
+              description: str = "") -> FieldInfo:
+    """The description of one gain: a :class:`~ups3s_jax.fields.FieldInfo` (the one field
+    description of the project, as for every ``Params`` leaf) of group "gains".
 
     unit: SI unit (text); shapes: the allowed array shapes (``()`` a scalar, ``(3,)`` one value
     per actuator or per roll/pitch/yaw axis); low / high: bounds (None: unbounded);
     low_open: the lower bound is excluded (``> low`` rather than ``>= low``); description.
     """
+    return FieldInfo(unit, "gains", description, shape=tuple(shapes)[0], shapes=tuple(shapes),
+                     allowed=Range(-math.inf if low is None else float(low),
+                                   math.inf if high is None else float(high),
+                                   low_open=low_open))
 
-    unit: str
-    shapes: tuple = ((), (3,))
-    low: float | None = None
-    high: float | None = None
-    low_open: bool = False
-    description: str = ""
 
-    def allowed(self) -> str:
-        """The allowed range as text, e.g. "finite and > 0 1/m, shape () or (3,)"."""
-        parts = []
-        if self.low is not None:
-            parts.append(f"{'>' if self.low_open else '>='} {self.low:g}")
-        if self.high is not None:
-            parts.append(f"<= {self.high:g}")
-        rng = " and ".join(parts) if parts else "any sign"
-        shapes = " or ".join(str(s) for s in self.shapes)
-        return f"finite, {rng} ({self.unit}), shape {shapes}"
+def gain_allowed(info: FieldInfo) -> str:
+    """A gain's allowed values as text, e.g. "finite, > 0 (1/m), shape () or (3,)"."""
+    r = info.allowed
+    parts = []
+    if r.low != -math.inf:
+        parts.append(f"{'>' if r.low_open else '>='} {r.low:g}")
+    if r.high != math.inf:
+        parts.append(f"<= {r.high:g}")
+    rng = " and ".join(parts) if parts else "any sign"
+    shapes = " or ".join(str(s) for s in info.shapes)
+    return f"finite, {rng} ({info.unit}), shape {shapes}"
 
-    def check(self, name: str, value, where: str = "gains") -> None:
-        """Raise ``ValueError`` naming ``where``, ``name``, the value and the allowed range unless
-        ``value`` (a concrete array-like) is a real, finite array of an allowed shape in range."""
-        try:
-            a = np.asarray(jax.device_get(value))
-        except Exception as err:  # noqa: BLE001 - any unreadable value is a bad gain
-            raise ValueError(f"{where}: gain {name} = {value!r} is not allowed: must be "
-                             f"{self.allowed()} ({err})") from None
-        bad = (f"{where}: gain {name} = {_show(a)} is not allowed: must be {self.allowed()}")
-        if a.dtype == object or a.dtype.kind not in "iuf" or a.dtype == bool:
-            raise ValueError(bad + f" (got {a.dtype} values)")
-        if a.shape not in self.shapes:
-            raise ValueError(bad + f" (got shape {a.shape})")
-        a = a.astype(float)
-        if not np.all(np.isfinite(a)):
-            raise ValueError(bad)
-        if self.low is not None and (np.any(a <= self.low) if self.low_open
-                                     else np.any(a < self.low)):
-            raise ValueError(bad)
-        if self.high is not None and np.any(a > self.high):
-            raise ValueError(bad)
+
+def check_gain(info: FieldInfo, name: str, value, where: str = "gains") -> None:
+    """Raise ``ValueError`` naming ``where``, ``name``, the value and the allowed range unless
+    ``value`` (a concrete array-like) is a real, finite array of an allowed shape in range."""
+    try:
+        a = np.asarray(jax.device_get(value))
+    except Exception as err:  # noqa: BLE001 - any unreadable value is a bad gain
+        raise ValueError(f"{where}: gain {name} = {value!r} is not allowed: must be "
+                         f"{gain_allowed(info)} ({err})") from None
+    bad = (f"{where}: gain {name} = {_show(a)} is not allowed: must be {gain_allowed(info)}")
+    if a.dtype == object or a.dtype.kind not in "iuf" or a.dtype == bool:
+        raise ValueError(bad + f" (got {a.dtype} values)")
+    if a.shape not in info.shapes:
+        raise ValueError(bad + f" (got shape {a.shape})")
+    if not np.all(info.allowed.contains(a.astype(float))):
+        raise ValueError(bad)
 
 
 def _show(a: np.ndarray) -> str:
@@ -158,7 +157,7 @@ def validate_gains(gains, where: str = "gains", controller=None):
         value = getattr(gains, name)
         if isinstance(value, jax.core.Tracer):
             continue
-        info[name].check(name, value, where)
+        check_gain(info[name], name, value, where)
     return gains
 
 
@@ -169,7 +168,7 @@ def gains_table(gains_type, values=None) -> str:
     for name in gains_type._fields:
         i = info[name]
         v = "" if values is None else _show(np.asarray(getattr(values, name)))
-        rows.append((name, i.unit, i.allowed(), v, i.description))
+        rows.append((name, i.unit, gain_allowed(i), v, i.doc))
     w = [max(len(r[j]) for r in rows + [("field", "unit", "allowed", "value", "")])
          for j in range(4)]
     head = ("field", "unit", "allowed", "value")[:4 if values is not None else 3]
@@ -280,8 +279,8 @@ def gains_from_dict(controller: Controller, values: dict, where: str = "gains"):
             v = values[k]
             if v is None or isinstance(v, (str, bool)):
                 raise ValueError(f"{where}: gain {k} = {v!r} is not allowed: must be "
-                                 f"{info[k].allowed()}")
-            info[k].check(k, v, where)
+                                 f"{gain_allowed(info[k])}")
+            check_gain(info[k], k, v, where)
             out[k] = jnp.asarray(np.asarray(v, dtype=float))
     missing = [k for k in fields if k not in values]
     if missing:

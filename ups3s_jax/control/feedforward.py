@@ -41,7 +41,7 @@ import numpy as np
 
 from ..dynamics import inverse_dynamics
 from ..kinematics import angular_velocity_map
-from .base import GainInfo, Measurement, ReferenceSample, validate_gains
+from .base import gain_info, Measurement, ReferenceSample, validate_gains
 from .impedance import (_INNER_INFO, _OUTER_INFO, CompoundImpedance, _cast_params, _smax,
                         _soft_clip, default_compound_gains)
 
@@ -53,15 +53,15 @@ N_INPUTS = 9
 _INPUT_SCALE = (0.1, 0.1, 1.0)         # m, m/s, m/s^2 (r, rdot, rddot)
 
 _FF_INFO = {
-    "ff_gain": GainInfo("1", shapes=((), (3,)), low=0.0,
-                        description="scale of the inverse-dynamics valve feedforward per leg"),
-    "W1": GainInfo("1", shapes=((HIDDEN, N_INPUTS),), description="residual network, input "
-                   "weights (normalised r, rdot, rddot of the 3 legs)"),
-    "b1": GainInfo("1", shapes=((HIDDEN,),), description="residual network, hidden biases"),
-    "W2": GainInfo("1", shapes=((3, HIDDEN),), description="residual network, output weights "
-                   "(x out_scale valve input)"),
-    "b2": GainInfo("1", shapes=((3,),), description="residual network, output biases "
-                   "(x out_scale valve input)"),
+    "ff_gain": gain_info("1", shapes=((), (3,)), low=0.0,
+                         description="scale of the inverse-dynamics valve feedforward per leg"),
+    "W1": gain_info("1", shapes=((HIDDEN, N_INPUTS),), description="residual network, input "
+                    "weights (normalised r, rdot, rddot of the 3 legs)"),
+    "b1": gain_info("1", shapes=((HIDDEN,),), description="residual network, hidden biases"),
+    "W2": gain_info("1", shapes=((3, HIDDEN),), description="residual network, output weights "
+                    "(x out_scale valve input)"),
+    "b2": gain_info("1", shapes=((3,),), description="residual network, output biases "
+                    "(x out_scale valve input)"),
 }
 
 

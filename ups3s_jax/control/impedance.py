@@ -94,7 +94,7 @@ from .. import sensors
 from ..kinematics import forward_kinematics, leg_jacobian, min_leg_length
 from ..linalg import solve3
 from ..params import Params, default_params, home_attitude, piston_areas
-from .base import Controller, FrozenTree, GainInfo, Measurement, ReferenceSample, validate_gains
+from .base import Controller, FrozenTree, gain_info, Measurement, ReferenceSample, validate_gains
 
 __all__ = [
     "JointImpedanceGains",
@@ -122,25 +122,25 @@ SPRINGS = ("linear", "tanh")
 # gains
 
 _INNER_INFO = {
-    "K1": GainInfo("N/m", low=0.0, low_open=True,
-                   description="spring stiffness, F_s = K1 e (spring='linear', Eq. 36)"),
-    "F_m": GainInfo("N", low=0.0, low_open=True,
-                    description="spring force scale, F_s = F_m tanh(k e) (spring='tanh', Eq. 41)"),
-    "K2": GainInfo("N s/m", low=0.0, low_open=True, description="damping (Eq. 36 / 41)"),
-    "k": GainInfo("1/m", low=0.0, low_open=True, description="tanh steepness of the blend "
-                  "(Eq. 50)"),
-    "h_v": GainInfo("m", description="blend offset (Eq. 50; balanced_blend_offset)"),
-    "F_Lmax": GainInfo("N", low=0.0, description="assumed maximum load (Eq. 51)"),
-    "v_min": GainInfo("m/s", low=0.0, low_open=True, description="lower bound of the command "
-                      "speed v"),
-    "v_max": GainInfo("m/s", low=0.0, low_open=True, description="upper bound of the command "
-                      "speed v"),
+    "K1": gain_info("N/m", low=0.0, low_open=True,
+                    description="spring stiffness, F_s = K1 e (spring='linear', Eq. 36)"),
+    "F_m": gain_info("N", low=0.0, low_open=True,
+                     description="spring force scale, F_s = F_m tanh(k e) (spring='tanh', Eq. 41)"),
+    "K2": gain_info("N s/m", low=0.0, low_open=True, description="damping (Eq. 36 / 41)"),
+    "k": gain_info("1/m", low=0.0, low_open=True, description="tanh steepness of the blend "
+                   "(Eq. 50)"),
+    "h_v": gain_info("m", description="blend offset (Eq. 50; balanced_blend_offset)"),
+    "F_Lmax": gain_info("N", low=0.0, description="assumed maximum load (Eq. 51)"),
+    "v_min": gain_info("m/s", low=0.0, low_open=True, description="lower bound of the command "
+                       "speed v"),
+    "v_max": gain_info("m/s", low=0.0, low_open=True, description="upper bound of the command "
+                       "speed v"),
 }
 _OUTER_INFO = {
-    "K": GainInfo("N m/rad", shapes=((3,),), low=0.0,
-                  description="task-space stiffness per (roll, pitch, yaw) (Eq. 49)"),
-    "C": GainInfo("N m s/rad", shapes=((3,),), low=0.0,
-                  description="task-space damping per (roll, pitch, yaw) (Eq. 49)"),
+    "K": gain_info("N m/rad", shapes=((3,),), low=0.0,
+                   description="task-space stiffness per (roll, pitch, yaw) (Eq. 49)"),
+    "C": gain_info("N m s/rad", shapes=((3,),), low=0.0,
+                   description="task-space damping per (roll, pitch, yaw) (Eq. 49)"),
 }
 
 

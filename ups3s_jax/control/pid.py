@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from .. import sensors
-from .base import Controller, GainInfo, Measurement, ReferenceSample
+from .base import Controller, gain_info, Measurement, ReferenceSample
 
 __all__ = ["PIDGains", "PIDState", "PID", "HAND_SET_GAINS"]
 
@@ -33,9 +33,9 @@ class PIDGains(NamedTuple):
     kd: jax.Array
 
     fields_info = {
-        "kp": GainInfo("1/m", low=0.0, description="proportional gain (valve input per m)"),
-        "ki": GainInfo("1/(m s)", low=0.0, description="integral gain"),
-        "kd": GainInfo("s/m", low=0.0, description="derivative gain (filtered x1 rate)"),
+        "kp": gain_info("1/m", low=0.0, description="proportional gain (valve input per m)"),
+        "ki": gain_info("1/(m s)", low=0.0, description="integral gain"),
+        "kd": gain_info("s/m", low=0.0, description="derivative gain (filtered x1 rate)"),
     }
 
 
