@@ -542,6 +542,8 @@ def replace_method_runs(study: dict, other: dict, problem: str, method: str,
     e = study["problems"][problem]
     new_runs = [r for r in other["problems"][problem]["runs"] if r["method"] == method]
     order = [r["method"] for r in e["rows"]]
+    if method not in order:
+        order.append(method)
     e["runs"] = [r for r in e["runs"] if r["method"] != method] + new_runs
     new_row = [r for r in other["problems"][problem]["rows"] if r["method"] == method]
     e["rows"] = _rows_from_runs(e, order)
