@@ -46,11 +46,17 @@ DISTRIBUTIONS = ("standard", "wider")
 
 
 def configs():
+    from ups3s_jax.integrate import ETDRK4, RK4, RK4Embedded
     from ups3s_jax.rollout import RolloutConfig
     return {"plain": RolloutConfig(),                       # the default: flag, no refinement
             "refined": RolloutConfig(refine_substeps=16),  # refine flagged ticks in the scan
-            "fine": RolloutConfig(substeps=32, refine_substeps=0),
-            "tight": RolloutConfig(refine_substeps=16, error_tolerance=1e-4)}
+            # the reference: RK4 (with its estimate) at 32 substeps, whatever the default solver
+            "fine": RolloutConfig(substeps=32, solver=RK4Embedded(), refine_substeps=0),
+            "tight": RolloutConfig(refine_substeps=16, error_tolerance=1e-4),
+            "rk4": RolloutConfig(solver=RK4()),             # the former path, no estimate
+            # exponential RK4 with the per-chamber pressure diagonal, one step per tick
+            "etd": RolloutConfig(solver=ETDRK4(), substeps=1),
+            }
 
 
 def spec_for(dist: str, n: int, seed: int = 0):
@@ -70,49 +76,93 @@ def controller_and_gains(name: str):
     return name.split()[0], None
 
 
-def run_sweeps(out_dir: pathlib.Path, n: int, duration: float, which=("fine", "plain", "refined")):
+def sweep_order(text: str | None):
+    """[(gains, distribution)] from "compound_tuned:wider,pid_hand-set:standard,..." (None: all,
+    distribution-major)."""
+    if not text:
+        return [(g, d) for d in DISTRIBUTIONS for g in GAINS]
+    out = []
+    for item in text.split(","):
+        g, d = item.split(":")
+        g = g.replace("_", " ")
+        if g not in GAINS or d not in DISTRIBUTIONS:
+            raise ValueError(f"--sweeps item {item!r}: gains must be one of {GAINS} (spaces as "
+                             f"_), distribution one of {DISTRIBUTIONS}")
+        out.append((g, d))
+    return out
+
+
+def run_sweeps(out_dir: pathlib.Path, n: int, duration: float, which=("fine", "plain", "refined"),
+               order=None):
     from ups3s_jax.sweeps import run_sweep
     cfgs = configs()
     for label in which:
-        for dist in DISTRIBUTIONS:
-            for gname in GAINS:
-                folder = out_dir / f"{gname.replace(' ', '_')}_{dist}_{label}"
-                if (folder / "results.npz").exists():
-                    continue
-                controller, gains = controller_and_gains(gname)
-                t0 = time.perf_counter()
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    run_sweep(spec_for(dist, n), controller, gains, duration=duration,
-                              config=cfgs[label], out_dir=folder, refine_substeps=0)
-                print(f"{folder.name}: {time.perf_counter() - t0:.0f} s", flush=True)
+        for gname, dist in (order or sweep_order(None)):
+            folder = out_dir / f"{gname.replace(' ', '_')}_{dist}_{label}"
+            if (folder / "results.npz").exists():
+                continue
+            controller, gains = controller_and_gains(gname)
+            t0 = time.perf_counter()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                run_sweep(spec_for(dist, n), controller, gains, duration=duration,
+                          config=cfgs[label], out_dir=folder, refine_substeps=0)
+            print(f"{folder.name}: {time.perf_counter() - t0:.0f} s", flush=True)
+
+
+def load_samples(folder: pathlib.Path):
+    """The samples a sweep folder holds so far (a finished or a partial sweep: its chunk files),
+    as {field: array} sorted by sample index; None if there are none."""
+    files = sorted((folder / "chunks").glob("chunk_*.npz")) if (folder / "chunks").exists() else []
+    if not files:
+        return None
+    parts = [np.load(f) for f in files]
+    keys = ["sample_index"] + [k for k in parts[0].files if k.startswith("metric/")]
+    data = {k: np.concatenate([p[k] for p in parts]) for k in keys}
+    order = np.argsort(data["sample_index"])
+    return {k: v[order] for k, v in data.items()}
+
+
+def _common(a, b):
+    """a, b restricted to the sample indices both hold."""
+    idx = np.intersect1d(a["sample_index"], b["sample_index"])
+    pick = lambda d: {k: v[np.searchsorted(d["sample_index"], idx)] for k, v in d.items()}  # noqa
+    return pick(a), pick(b)
 
 
 def sweep_table(out_dir: pathlib.Path, n: int, duration: float) -> str:
-    rows = [f"# Default step against 16x finer, {n}-sample Monte-Carlo sweeps, paper motion "
-            f"{duration:g} s (benchmarks/accuracy_study.py)", "",
+    labels = [lb for lb in ("plain", "etd", "refined", "tight")
+              if any(load_samples(out_dir / f"{g.replace(' ', '_')}_{d}_{lb}") is not None
+                     for g in GAINS for d in DISTRIBUTIONS)]
+    cols = []
+    for lb in labels:
+        cols += [f"{lb} @1e-3", f"{lb} @1e-4"] if lb in ("plain", "etd") else [lb, f"{lb}: refined"]
+    rows = [f"# The rollout against a 16x finer fixed step, {n}-sample Monte-Carlo sweeps, paper "
+            f"motion {duration:g} s (benchmarks/accuracy_study.py)", "",
             "Per run: flagged (resolved False) / wrong = unflagged and off by > 1 % in mean z_c "
-            "from the fine run / largest relative error among the unflagged; refined: samples "
-            "(ticks) refined inside the scan. plain: the default RolloutConfig() (no refinement), "
-            "judged at 1e-3 and (re-thresholding its local_error metric) at 1e-4; refined: "
-            "tolerance 1e-3 with refinement at 16 substeps; tight: tolerance 1e-4 with "
-            "refinement; fine: 32 substeps.", "",
-            "| gains | distribution | refined: flagged / wrong / max err | refined | "
-            "tight: flagged / wrong / max err | refined | plain @1e-3 | plain @1e-4 | "
-            "fine: flagged |", "|---|---|---|---:|---|---:|---|---|---:|"]
+            "from the fine run / largest relative error among the unflagged. plain: the default "
+            "RolloutConfig() (RK4 + estimate, 2 substeps, no refinement); etd: "
+            "RolloutConfig(solver=ETDRK4(), substeps=1); each judged at its tolerance 1e-3 and, "
+            "re-thresholding its local_error metric, at 1e-4; refined / tight: in-scan "
+            "refinement at 16 substeps, tolerance 1e-3 / 1e-4 (refined: samples (ticks)); fine: "
+            "32 RK4 substeps (the reference). Samples: those of the sweep's spec that both the "
+            "config's run and the reference hold (a partial sweep counts the chunks done).", "",
+            "| gains | distribution | samples | " + " | ".join(cols) + " | fine: flagged |",
+            "|---|---|---:|" + "---|" * len(cols) + "---:|"]
     for dist in DISTRIBUTIONS:
         for gname in GAINS:
             base = out_dir / f"{gname.replace(' ', '_')}_{dist}"
             res = {}
-            for label in ("refined", "tight", "plain", "fine"):
-                f = pathlib.Path(f"{base}_{label}") / "results.npz"
-                if f.exists():
-                    res[label] = np.load(f)
+            for label in labels + ["fine"]:
+                got = load_samples(pathlib.Path(f"{base}_{label}"))
+                if got is not None:
+                    res[label] = got
             if "fine" not in res:
                 continue
-            ref = res["fine"]["metric/zc_mean"]
 
             def stats(a, tol=None):
+                a, r = _common(a, res["fine"])
+                ref = r["metric/zc_mean"]
                 zc = a["metric/zc_mean"]
                 if tol is None:
                     flagged = ~a["metric/resolved"].astype(bool)
@@ -124,29 +174,53 @@ def sweep_table(out_dir: pathlib.Path, n: int, duration: float) -> str:
                 unfl = ~flagged
                 wrong = int(np.sum(unfl & (rel > 0.01)))
                 worst = float(np.max(rel[unfl])) if unfl.any() else float("nan")
-                return f"{int(flagged.sum())} / {wrong} / {worst:.1e}"
+                return f"{int(flagged.sum())} / {wrong} / {worst:.1e}" + (
+                    "" if len(zc) == n_common else f" ({len(zc)} samples)")
 
             def refined(a):
                 rt = a["metric/refined_ticks"]
                 return f"{int(np.sum(rt > 0))} ({int(np.sum(rt))})"
 
-            cells = [gname, dist]
-            for label in ("refined", "tight"):
-                cells += ([stats(res[label]), refined(res[label])] if label in res
-                          else ["-", "-"])
-            cells += ([stats(res["plain"]), stats(res["plain"], 1e-4)] if "plain" in res
-                      else ["-", "-"])
+            n_common = min(len(_common(res[lb], res["fine"])[0]["sample_index"])
+                           for lb in res if lb != "fine") if len(res) > 1 else 0
+            cells = [gname, dist, str(n_common)]
+            for label in labels:
+                if label not in res:
+                    cells += ["-", "-"]
+                elif label in ("plain", "etd"):
+                    cells += [stats(res[label]), stats(res[label], 1e-4)]
+                else:
+                    cells += [stats(res[label]), refined(res[label])]
             cells.append(str(int(np.sum(~res["fine"]["metric/resolved"].astype(bool)))))
             rows.append("| " + " | ".join(cells) + " |")
     return "\n".join(rows) + "\n"
 
 
-def radau_table(duration: float, moduli=(1e8, 2e8, 7e8, 1.4e9)) -> str:
+def _radau_cached(path: pathlib.Path, compute, cached_only: bool = False):
+    """Radau result cached in ``path`` (npz of the PlantState fields, wall time): the fixed-step
+    configs can be compared again without rerunning the stiff solver. ``cached_only``: None
+    where there is no cache."""
+    from ups3s_jax.plant import PlantState
+    if path.exists():
+        d = np.load(path)
+        return PlantState(*(d[k] for k in PlantState._fields)), float(d["wall_s"])
+    if cached_only:
+        return None, None
+    t0 = time.perf_counter()
+    states = compute()
+    wall = time.perf_counter() - t0
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, wall_s=wall, **{k: np.asarray(getattr(states, k)) for k in PlantState._fields})
+    return PlantState(*(np.asarray(getattr(states, k)) for k in PlantState._fields)), wall
+
+
+def radau_table(duration: float, out_dir: pathlib.Path, labels=("plain", "rk4"),
+                moduli=(1e8, 2e8, 7e8, 1.4e9), cached_only: bool = False) -> str:
     import ups3s_jax as ups
     from ups3s_jax.control import get_controller
     from ups3s_jax.plant import initial_state
     from ups3s_jax.references import paper_motion
-    from ups3s_jax.rollout import RolloutConfig, reference_samples, run_closed_loop
+    from ups3s_jax.rollout import reference_samples, run_closed_loop
     from ups3s_jax.sensors import SensorConfig
     from ups3s_jax.simulation import control_times
     from ups3s_jax.validation import (closed_loop_radau, open_loop_fixed_step, open_loop_radau,
@@ -155,44 +229,56 @@ def radau_table(duration: float, moduli=(1e8, 2e8, 7e8, 1.4e9)) -> str:
     n = int(round(duration / 1e-3))
     cfgs = configs()
     lines = [f"# Against scipy Radau (rtol 1e-9), {duration:g} s (benchmarks/accuracy_study.py)",
-             "", "| loop | E' (Pa) | config | max attitude dev (rad) | max pressure dev (Pa) | "
-             "resolved | refined ticks | Radau wall (s) |", "|---|---|---|---:|---:|---|---:|---:|"]
+             "", "Open loop: the zero-mean valve sine of `validation.open_loop_test_input` "
+             "(amplitude 0.2); closed loop: hand-set PID, paper motion, ideal sensors. Max over "
+             "the run of |fixed step - Radau|; resolved: the rollout's own diagnostic (largest "
+             "scaled tick estimate).", "",
+             "| loop | E' (Pa) | config | max attitude dev (rad) | max pressure dev (Pa) | "
+             "resolved (estimate) | Radau wall (s) |", "|---|---|---|---:|---:|---|---:|"]
     pid = get_controller("pid")
     for modulus in moduli:
         p = ups.default_params().replace(bulk_modulus=jnp.asarray(modulus))
         # open loop
         state0 = initial_state(ups.home_attitude(p), p)
         u = open_loop_test_input(jnp.arange(n) * 1e-3, state0.spool_position, amplitude=0.2)
-        t0 = time.perf_counter()
-        stiff = open_loop_radau(p, state0, u)
-        t_radau = time.perf_counter() - t0
-        for label in ("plain", "refined"):
+        stiff, t_radau = _radau_cached(out_dir / f"radau_open_{modulus:.1e}_{duration:g}s.npz",
+                                       lambda: open_loop_radau(p, state0, u), cached_only)
+        for label in (labels if stiff is not None else ()):
             fixed, err = jax.jit(open_loop_fixed_step, static_argnames=("rollout",))(
                 p, state0, u, rollout=cfgs[label])
-            dq = float(jnp.max(jnp.abs(fixed.q - stiff.q)))
-            dp = float(max(jnp.max(jnp.abs(fixed.pressure_a - stiff.pressure_a)),
-                           jnp.max(jnp.abs(fixed.pressure_b - stiff.pressure_b))))
+            dq = float(np.max(np.abs(np.asarray(fixed.q) - stiff.q)))
+            dp = float(max(np.max(np.abs(np.asarray(fixed.pressure_a) - stiff.pressure_a)),
+                           np.max(np.abs(np.asarray(fixed.pressure_b) - stiff.pressure_b))))
             emax = float(jnp.max(err))
+            res = "-" if not np.isfinite(emax) else f"{emax <= cfgs[label].error_tolerance} ({emax:.1e})"
             lines.append(f"| open | {modulus:.1e} | {label} | {dq:.2e} | {dp:.2e} | "
-                         f"{emax <= 1e-3} ({emax:.1e}) | - | {t_radau:.0f} |")
+                         f"{res} | {t_radau:.0f} |")
         # closed loop, PID, ideal sensors
         ref = paper_motion(control_times(duration, 1e-3))
         refs = reference_samples(ref, p)
         state0 = initial_state(ref.q[0], p)
-        t0 = time.perf_counter()
-        states, _ = closed_loop_radau(p, pid, pid.default_gains(), refs, state0)
-        t_radau = time.perf_counter() - t0
-        for label in ("plain", "refined"):
+        states, t_radau = _radau_cached(
+            out_dir / f"radau_closed_{modulus:.1e}_{duration:g}s.npz",
+            lambda: closed_loop_radau(p, pid, pid.default_gains(), refs, state0)[0], cached_only)
+        for loop, got in (("open", stiff), ("closed (PID)", states)):
+            if got is None:
+                lines.append(f"| {loop} | {modulus:.1e} | - | not run | | | |")
+        for label in (labels if states is not None else ()):
             tr = jax.jit(run_closed_loop, static_argnames=("controller", "config"))(
                 p, pid, pid.default_gains(), refs, state0, jax.random.PRNGKey(0),
                 SensorConfig.ideal(), cfgs[label])
             dq = float(np.max(np.abs(np.asarray(tr.q) - states.q)))
             dp = float(max(np.max(np.abs(np.asarray(tr.pressure_a) - states.pressure_a)),
                            np.max(np.abs(np.asarray(tr.pressure_b) - states.pressure_b))))
+            emax = float(jnp.nanmax(tr.local_error)) if bool(jnp.any(jnp.isfinite(
+                tr.local_error))) else float("nan")
+            res = "-" if not np.isfinite(emax) else f"{bool(tr.resolved)} ({emax:.1e})"
             lines.append(f"| closed (PID) | {modulus:.1e} | {label} | {dq:.2e} | {dp:.2e} | "
-                         f"{bool(tr.resolved)} ({float(jnp.nanmax(tr.local_error)):.1e}) | "
-                         f"{int(tr.refined_ticks)} | {t_radau:.0f} |")
-        print("\n".join(lines[-4:]), flush=True)
+                         f"{res} | {t_radau:.0f} |")
+        print("\n".join(lines[-2 * len(labels):]), flush=True)
+    if cached_only:
+        lines.append("")
+        lines.append("Rows marked 'not run': the Radau run did not finish in the session.")
     return "\n".join(lines) + "\n"
 
 
@@ -204,18 +290,23 @@ def main(argv=None):
     ap.add_argument("--radau-duration", type=float, default=2.0)
     ap.add_argument("--parts", default="sweeps,radau")
     ap.add_argument("--configs", default="fine,plain,refined")
+    ap.add_argument("--radau-configs", default="plain,rk4,etd,fine")
+    ap.add_argument("--sweeps", default=None, help="order of the sweeps, e.g. "
+                    "compound_tuned:standard,pid_hand-set:wider (default: all)")
     ap.add_argument("--table-only", action="store_true")
     a = ap.parse_args(argv)
     out = pathlib.Path(a.out_dir)
     parts = a.parts.split(",")
     if "sweeps" in parts:
         if not a.table_only:
-            run_sweeps(out, a.n_samples, a.duration, tuple(a.configs.split(",")))
+            run_sweeps(out, a.n_samples, a.duration, tuple(a.configs.split(",")),
+                       sweep_order(a.sweeps))
         text = sweep_table(out, a.n_samples, a.duration)
         (HERE / "results" / "accuracy_sweeps.md").write_text(text)
         print(text, flush=True)
-    if "radau" in parts and not a.table_only:
-        text = radau_table(a.radau_duration)
+    if "radau" in parts:
+        text = radau_table(a.radau_duration, out, tuple(a.radau_configs.split(",")),
+                           cached_only=a.table_only)
         (HERE / "results" / "accuracy_radau.md").write_text(text)
         print(text, flush=True)
 

@@ -232,10 +232,12 @@ class Bench:
         return out
 
     def section_solvers(self, duration, batch_duration, size, repeats):
-        from ups3s_jax.integrate import RK4
+        from ups3s_jax.integrate import ETDRK4, RK4
         jax, jnp, ups = self.jax, self.jnp, self.ups
         configs = {"before (RK4, no estimate)": ups.RolloutConfig(solver=RK4()),
                    "after (default)": ups.RolloutConfig()}
+        if ups.RolloutConfig().solver != ETDRK4():
+            configs["ETDRK4, 1 step per tick"] = ups.RolloutConfig(solver=ETDRK4(), substeps=1)
         out = {"duration_s": duration, "batch_duration_s": batch_duration, "batch": size,
                "controller": self.controller_name, "rows": {}}
         devices = jax.local_devices()
@@ -258,9 +260,15 @@ class Bench:
                 "batch_runs_s": btimes, "devices": len(devices),
                 "batch_ms_per_sim_s_per_sample": _median(btimes) / batch_duration / size * 1e3,
                 "batch_diverged": int(jnp.sum(div))}
-        b, a = (out["rows"][k] for k in configs)
+        labels = list(configs)
+        b, a = (out["rows"][k] for k in labels[:2])
         out["single_ratio_after_over_before"] = a["single_median_s"] / b["single_median_s"]
         out["batch_ratio_after_over_before"] = a["batch_median_s"] / b["batch_median_s"]
+        for k in labels[1:]:
+            r = out["rows"][k]
+            r["single_over_before"] = r["single_median_s"] / b["single_median_s"]
+            r["batch_over_before"] = r["batch_median_s"] / b["batch_median_s"]
+        out["load_average_end"] = os.getloadavg()
         return out
 
     def batch_fn(self, duration, name=None, devices=None, sensors=None, config=None):
@@ -646,11 +654,14 @@ def markdown(res) -> str:
         lines += [f"## Solvers, before / after (same run; {sv['controller']}, single "
                   f"{sv['duration_s']:g} s rollout, batch of {sv['batch']} "
                   f"{sv['batch_duration_s']:g} s rollouts sharded over the host devices)", "",
-                  "| config | single: ms per simulated s | compile | batch: ms per simulated s "
-                  "per sample | devices |", "|---|---:|---:|---:|---:|"]
+                  "| config | single: ms per simulated s | / before | compile | batch: ms per "
+                  "simulated s per sample | / before | devices |",
+                  "|---|---:|---:|---:|---:|---:|---:|"]
         for label, r in sv["rows"].items():
-            lines.append(f"| {label} | {r['single_ms_per_sim_s']:.2f} | {_fmt(r['compile_s'])} "
-                         f"| {r['batch_ms_per_sim_s_per_sample']:.2f} | {r['devices']} |")
+            lines.append(f"| {label} | {r['single_ms_per_sim_s']:.2f} | "
+                         f"{r.get('single_over_before', 1.0):.2f} | {_fmt(r['compile_s'])} "
+                         f"| {r['batch_ms_per_sim_s_per_sample']:.2f} | "
+                         f"{r.get('batch_over_before', 1.0):.2f} | {r['devices']} |")
         lines += ["", f"after / before: single {sv['single_ratio_after_over_before']:.2f}x, "
                   f"batch {sv['batch_ratio_after_over_before']:.2f}x", ""]
     return "\n".join(lines) + "\n"

@@ -12,7 +12,7 @@ import pytest
 
 import ups3s_jax as ups
 from ups3s_jax import hydraulics as hyd
-from ups3s_jax.integrate import RK4, RK4Embedded, SOLVERS, integrate_fixed
+from ups3s_jax.integrate import ETDRK4, RK4, RK4Embedded, SOLVERS, etd_weights, integrate_fixed
 from ups3s_jax.metrics import error_report
 from ups3s_jax.rollout import RESOLVED_ERROR, RolloutConfig, accuracy_summary
 from ups3s_jax.simulation import UnresolvedStepWarning
@@ -95,7 +95,7 @@ def test_solvers_are_hashable_values():
     assert RK4Embedded() == RK4Embedded() and hash(RK4Embedded()) == hash(RK4Embedded())
     assert RK4() != RK4Embedded()
     assert RolloutConfig() == RolloutConfig() and hash(RolloutConfig()) == hash(RolloutConfig())
-    assert set(SOLVERS) == {"rk4", "rk4_embedded"}
+    assert set(SOLVERS) == {"rk4", "rk4_embedded", "etdrk4"}
     with pytest.raises(ValueError, match="substeps"):
         RK4().integrate(lambda s: s, jnp.ones(2), 1e-3, 0)
 
@@ -152,3 +152,37 @@ def test_rollout_diagnostic_pid_kp3000_warns_and_refinement_resolves_it():
     nominal = ups.simulate(P, pid, duration=0.3)
     assert bool(nominal.resolved) and int(nominal.refined_ticks) == 0
     assert float(jnp.max(nominal.local_error)) < 1e-2 * RESOLVED_ERROR
+
+
+def test_etdrk4_weights_and_stiff_scalar_mode():
+    # the Cox-Matthews weights: RK4's at d = 0, continuous across the series / closed-form switch
+    h = 1e-3
+    assert etd_weights(0.0, h) == (1.0, 1.0, h / 2, h / 6, h / 3, h / 6)
+    for d in (-1e3 * (1 - 1e-9), -1e3 * (1 + 1e-9), -1e-6, 2e3):
+        near = [np.asarray(w) for w in etd_weights(jnp.asarray(d), h)]
+        far = [np.asarray(w) for w in etd_weights(jnp.asarray(d * (1 + 1e-7)), h)]
+        np.testing.assert_allclose(near, far, rtol=1e-6)
+    small = [float(w) for w in etd_weights(jnp.asarray(-1e-9), h)]
+    np.testing.assert_allclose(small, [1.0, 1.0, h / 2, h / 6, h / 3, h / 6], rtol=1e-9)
+    # y' = lam (y - cos t) with lam h = -24: one ETDRK4 step is exact for the linear part (RK4 is
+    # unstable beyond lam h = -2.79); against 512 RK4 steps
+    lam = -3000.0
+    f = lambda y: jnp.stack([lam * (y[0] - jnp.cos(y[1])), jnp.ones_like(y[1])])  # noqa: E731
+    linear = lambda y: (f(y), jnp.asarray([lam, 0.0]))  # noqa: E731
+    y0 = jnp.asarray([1.0, 0.0])
+    one, err = ETDRK4().integrate(f, y0, 8e-3, 1, linear=linear)
+    ref, _ = RK4Embedded().integrate(f, y0, 8e-3, 512)
+    assert abs(float(one[0] - ref[0])) < 1e-9 and float(jnp.max(err)) < 1e-6
+    # without a linear part it is classical RK4 with the FSAL estimate
+    g = lambda y: jnp.stack([y[1], -jnp.sin(y[0])])  # noqa: E731
+    a, ea = ETDRK4().integrate(g, y0, 0.1, 3)
+    b, eb = RK4Embedded().integrate(g, y0, 0.1, 3)
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(ea), np.asarray(eb), rtol=1e-12, atol=1e-18)
+    # differentiable through the weights (the gradient of the step in lam against FD)
+    def step(lam_):
+        fl = lambda y: jnp.stack([lam_ * (y[0] - jnp.cos(y[1])), jnp.ones_like(y[1])])  # noqa
+        return ETDRK4().integrate(fl, y0, 1e-3, 1, linear=lambda y: (fl(y), jnp.stack(
+            [lam_, 0.0 * lam_])))[0][0]
+    fd = (step(lam + 1.0) - step(lam - 1.0)) / 2.0
+    np.testing.assert_allclose(float(jax.grad(step)(lam)), float(fd), rtol=1e-5)

@@ -59,6 +59,37 @@ def test_fixed_step_agrees_with_stiff_radau_reference():
     assert float(jnp.max(jnp.abs(fixed.q[-1] - fixed.q[0]))) > 1e-4   # it did move
 
 
+# measured 2026-12-18 (max |attitude| rad, max |pressure| Pa deviation from Radau over the 60 ms)
+DEV_DEFAULT = (3.4e-11, 0.051)
+DEV_ETD = (5.6e-10, 0.94)
+
+
+def test_closed_loop_default_and_etdrk4_agree_with_radau_at_soft_oil():
+    # issue 14's stiff-reference check, short: PID, paper motion, ideal sensors, E' = 1e8 Pa (the
+    # softest modulus of the wider sweeps), 60 ms; the controller of the Radau run sees the Radau
+    # state (validation.closed_loop_radau). Bounds: 3x the deviations measured here (default and
+    # ETDRK4 at one step per tick); the 2 s runs are in docs/model.md section 6.
+    from ups3s_jax.integrate import ETDRK4
+    from ups3s_jax.rollout import reference_samples, run_closed_loop
+    from ups3s_jax.validation import closed_loop_radau
+    p = P.replace(bulk_modulus=jnp.asarray(1e8))
+    pid = ups.control.get_controller("pid")
+    ref = paper_motion(control_times(0.06, 1e-3))
+    refs = reference_samples(ref, p)
+    state0 = initial_state(ref.q[0], p)
+    stiff, _ = closed_loop_radau(p, pid, pid.default_gains(), refs, state0)
+    run = jax.jit(run_closed_loop, static_argnames=("controller", "config"))
+    for config, tol_q, tol_p in ((RolloutConfig(), 3 * DEV_DEFAULT[0], 3 * DEV_DEFAULT[1]),
+                                 (RolloutConfig(solver=ETDRK4(), substeps=1), 3 * DEV_ETD[0],
+                                  3 * DEV_ETD[1])):
+        tr = run(p, pid, pid.default_gains(), refs, state0, jax.random.PRNGKey(0), IDEAL, config)
+        dq = float(np.max(np.abs(np.asarray(tr.q) - stiff.q)))
+        dp = max(float(np.max(np.abs(np.asarray(tr.pressure_a) - stiff.pressure_a))),
+                 float(np.max(np.abs(np.asarray(tr.pressure_b) - stiff.pressure_b))))
+        assert bool(tr.resolved)
+        assert dq < tol_q and dp < tol_p, (config.solver, dq, dp)
+
+
 def _short_pid(p, duration=0.3, config=RolloutConfig(), gains=None):
     return simulate(p, "pid", gains=gains, duration=duration, sensors=IDEAL, config=config)
 

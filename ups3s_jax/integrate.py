@@ -25,8 +25,11 @@ no estimate); :class:`RK4Embedded` is the same RK4 (identical states, bit for bi
 third-order embedded estimate of the FSAL pair ``b_hat = (1/6, 1/3, 1/3, 0, 1/6)`` (the fifth
 stage is the rate at the step's end, the next step's first stage): ``err = (h/6) (k4 - k5)``,
 the local error of the third-order solution, an upper estimate of RK4's. It costs one extra
-right-hand side per call of ``integrate`` (the rate at the end of the interval). The choice of
-scheme is measured in docs/model.md section 6.
+right-hand side per call of ``integrate`` (the rate at the end of the interval). :class:`ETDRK4`
+(an option) is exponential time-differencing RK4 with a diagonal linear part supplied by the
+caller (the rollout: each chamber's pressure Jacobian), classical RK4 where that part is zero,
+with the same estimate in exponential form. The choice of scheme is measured in docs/model.md
+section 6.
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ import jax
 import jax.numpy as jnp
 
 __all__ = ["rk4_step", "rk4_step_looped", "integrate_fixed", "Solver", "RK4", "RK4Embedded",
-           "SOLVERS", "batch_any"]
+           "ETDRK4", "etd_weights", "SOLVERS", "batch_any"]
 
 
 def _axpy(state, rate, h):
@@ -162,7 +165,7 @@ class Solver:
 
     def integrate_checked(self, rhs, state, interval, substeps: int, error_norm,
                           refine_substeps: int = 0, tolerance=jnp.inf, unroll: int = 1,
-                          stage_loop: bool = True):
+                          stage_loop: bool = True, linear=None):
         """One control period with the accuracy check: (state, error, refined). ``error`` is
         ``error_norm`` (a function of an error pytree -> scalar, (B,) under vmap) of the largest
         local error estimate, NaN for a scheme without one; where it exceeds ``tolerance`` and
@@ -225,7 +228,7 @@ class RK4Embedded(Solver):
 
     def integrate_checked(self, rhs, state, interval, substeps: int, error_norm,
                           refine_substeps: int = 0, tolerance=jnp.inf, unroll: int = 1,
-                          stage_loop: bool = True):
+                          stage_loop: bool = True, linear=None):
         if substeps < 1:
             raise ValueError(f"substeps = {substeps} is not allowed: must be an integer >= 1")
         new, err, k1 = _fsal_rk4_pass(rhs, state, interval / substeps, substeps, error_norm)
@@ -286,7 +289,176 @@ def _fsal_rk4_pass(rhs, y0, h, substeps: int, error_norm, k1=None):
     return y_end, err, k1
 
 
-SOLVERS = {"rk4": RK4, "rk4_embedded": RK4Embedded}
+# ---------------------------------------------------------------------------------------------
+# exponential time differencing with a diagonal linear part
+
+
+def _series(poly, exp_poly, power, degree):
+    """Taylor coefficients (ascending, ``degree + 1`` of them) of
+    ``(poly(z) + e^z exp_poly(z)) / z^power`` (exact rationals -> floats); the numerator's first
+    ``power`` coefficients vanish."""
+    import math
+    from fractions import Fraction
+
+    n = degree + power + 1
+    num = [Fraction(0)] * n
+    for i, c in enumerate(poly):
+        num[i] += c
+    for i, c in enumerate(exp_poly):
+        for k in range(n - i):
+            num[i + k] += Fraction(c, math.factorial(k))
+    assert all(x == 0 for x in num[:power])
+    return [float(x) for x in num[power:]]
+
+
+# the Cox-Matthews ETDRK4 weights (Cox & Matthews, J. Comput. Phys. 176, 430-455, 2002, Eq. 26),
+# z = h lambda: phi(z) = (e^z - 1) / z and, times h, the weights of N(y), N(a) + N(b), N(c)
+_PHI = ((-1,), (1,), 1)
+_W1 = ((-4, -1), (4, -3, 1), 3)
+_W2 = ((4, 2), (-4, 2), 3)       # 2 (2 + z + e^z (z - 2)) / z^3: the factor 2 included
+_W3 = ((-4, -3, -1), (4, -1), 3)
+_SERIES_DEGREE = 12
+_SERIES = {k: _series(*k, _SERIES_DEGREE) for k in (_PHI, _W1, _W2, _W3)}
+# |z| below which the series is used (the closed forms cancel there: relative error ~ 10 eps /
+# |z|^3, 1e-14 at |z| = 0.5 in float64); the truncation error of degree 12 at |z| = 0.5 is
+# ~1e-14 of the weight (measured against long-double closed forms: 1.5e-10 at |z| = 1)
+_SERIES_RADIUS = 0.5
+
+
+def _exp_weight(z, ez, which):
+    """``(poly(z) + e^z exp_poly(z)) / z^power`` for ``which`` = (poly, exp_poly, power), given
+    ez = e^z: the closed form away from 0, the Taylor series near it (both finite everywhere, so
+    the unused branch of the ``where`` gives no NaN gradient)."""
+    poly, exp_poly, power = which
+    small = jnp.abs(z) < _SERIES_RADIUS
+    zs = jnp.where(small, 2.0 * _SERIES_RADIUS, z)
+    ezs = jnp.where(small, 1.0, ez)
+    num = (sum(c * zs ** i for i, c in enumerate(poly))
+           + ezs * sum(c * zs ** i for i, c in enumerate(exp_poly)))
+    closed = num / zs ** power
+    coeffs = _SERIES[which]
+    series = coeffs[-1] * jnp.ones_like(z)
+    for c in coeffs[-2::-1]:
+        series = series * z + c
+    return jnp.where(small, series, closed)
+
+
+def etd_weights(d, h):
+    """The ETDRK4 coefficients of one component with linear coefficient ``d`` (1/s; an array or
+    the Python float 0.0 for a component integrated without a linear part) and step ``h``:
+    (e^(h d), e^(h d / 2), h/2 phi(h d / 2), h w1, h w2, h w3). With d = 0 they are RK4's
+    (1, 1, h/2, h/6, h/3, h/6) exactly."""
+    if isinstance(d, float) and d == 0.0:
+        return 1.0, 1.0, 0.5 * h, h / 6.0, h / 3.0, h / 6.0
+    z = d * h
+    e2 = jnp.exp(0.5 * z)
+    e1 = e2 * e2
+    return (e1, e2, 0.5 * h * _exp_weight(0.5 * z, e2, _PHI), h * _exp_weight(z, e1, _W1),
+            h * _exp_weight(z, e1, _W2), h * _exp_weight(z, e1, _W3))
+
+
+def _nonlinear(k, d, y):
+    """N = f - d y per component (d the Python 0.0: N = f)."""
+    return k if isinstance(d, float) and d == 0.0 else k - d * y
+
+
+def _etd_rk4_step(rhs, y, k1, d, h):
+    """One Cox-Matthews ETDRK4 step of y' = d y + N(y) (d diagonal, frozen over the step; N = f -
+    d y), from k1 = f(y): returns (y_new, N(c) the last stage's, h w3 per component). With d = 0
+    this is the classical RK4 step (stage states y + h/2 k1, y + h/2 k2, y + h k3)."""
+    tmap = jax.tree.map
+    leaves, treedef = jax.tree.flatten(d)
+    w = [etd_weights(dd, h) for dd in leaves]
+    e1, e2, hphi, hw1, hw2, hw3 = (jax.tree.unflatten(treedef, [ww[i] for ww in w])
+                                   for i in range(6))
+    n1 = tmap(_nonlinear, k1, d, y)
+    a = tmap(lambda e, yy, c, n: e * yy + c * n, e2, y, hphi, n1)
+    na = tmap(_nonlinear, rhs(a), d, a)
+    b = tmap(lambda e, yy, c, n: e * yy + c * n, e2, y, hphi, na)
+    nb = tmap(_nonlinear, rhs(b), d, b)
+    c = tmap(lambda e, aa, ph, n_b, n_1: e * aa + ph * (2.0 * n_b - n_1), e2, a, hphi, nb, n1)
+    nc = tmap(_nonlinear, rhs(c), d, c)
+    new = tmap(lambda e, yy, c1, c2, c3, m1, ma, mb, mc: e * yy + c1 * m1 + c2 * (ma + mb)
+               + c3 * mc, e1, y, hw1, hw2, hw3, n1, na, nb, nc)
+    return new, nc, hw3
+
+
+@dataclasses.dataclass(frozen=True)
+class ETDRK4(Solver):
+    """Exponential time differencing RK4 (Cox & Matthews 2002) with a diagonal linear part, the
+    per-chamber pressure Jacobian (docs/model.md section 6): per step, y' = D y + N(y) with D
+    the diagonal that ``linear(y) -> (f(y), D)`` returns at the step's start (a pytree like the
+    state; the Python float 0.0 for components without a linear part, which are then integrated
+    by classical RK4 exactly) and N = f - D y. Stiff, nearly scalar modes (a chamber's pressure
+    relaxing through an open land in its laminar range) are integrated exactly for frozen N,
+    so the step is not limited by them.
+
+    Error estimate: the FSAL pair of :class:`RK4Embedded` in the exponential form,
+    err = h w3(hD) (N(c) - N(y_new)) with N(y_new) = f(y_new) - D y_new, which is
+    (h/6)(k4 - k5) for D = 0. A step costs four evaluations (``linear`` once, ``rhs`` three
+    times) and the estimate one more (f at the step's end, which is the next substep's first
+    stage). ``integrate_checked`` needs ``linear``; without it D = 0 (classical RK4 with the
+    estimate)."""
+
+    name = "etdrk4"
+    has_error_estimate = True
+
+    def integrate(self, rhs, state, interval, substeps: int, unroll: int = 1,
+                  stage_loop: bool = True, linear=None):
+        if substeps < 1:
+            raise ValueError(f"substeps = {substeps} is not allowed: must be an integer >= 1")
+        return self._pass(rhs, state, interval / substeps, substeps, lambda e: e, linear,
+                          unroll, tree_error=True)[:2]
+
+    def _pass(self, rhs, y0, h, substeps, error_norm, linear, unroll=1, tree_error=False):
+        tmap = jax.tree.map
+        if linear is None:
+            linear = lambda y: (rhs(y), tmap(lambda _: 0.0, y))  # noqa: E731
+        k1, d = linear(y0)
+
+        def one(y, k1, d, last):
+            new, nc, hw3 = _etd_rk4_step(rhs, y, k1, d, h)
+            k5, d5 = (rhs(new), None) if last else linear(new)
+            err = tmap(lambda w, m, k, dd, yy: jnp.abs(w * (m - _nonlinear(k, dd, yy))),
+                       hw3, nc, k5, d, new)
+            return new, k5, d5, err if tree_error else error_norm(err)
+
+        if substeps == 1:
+            new, _, _, err = one(y0, k1, d, True)
+            return new, err
+
+        def body(_, carry):
+            y, k, dd, e = carry
+            new, k5, d5, e_new = one(y, k, dd, False)
+            return new, k5, d5, tmap(jnp.maximum, e, e_new)
+
+        # all substeps in the loop (one copy of each stage in the program); the error starts at 0
+        shape = jax.eval_shape(lambda: one(y0, k1, d, False)[3])
+        zero = tmap(lambda sd: jnp.zeros(sd.shape, sd.dtype), shape)
+        new, _, _, err = jax.lax.fori_loop(0, substeps, body, (y0, k1, d, zero), unroll=unroll)
+        return new, err
+
+    def integrate_checked(self, rhs, state, interval, substeps: int, error_norm,
+                          refine_substeps: int = 0, tolerance=jnp.inf, unroll: int = 1,
+                          stage_loop: bool = True, linear=None):
+        if substeps < 1:
+            raise ValueError(f"substeps = {substeps} is not allowed: must be an integer >= 1")
+        new, err = self._pass(rhs, state, interval / substeps, substeps, error_norm, linear,
+                              unroll)
+        refined = jnp.zeros(jnp.shape(err), bool)
+        if refine_substeps <= substeps:
+            return new, err, refined
+        over = err > tolerance
+        fine, fine_err = jax.lax.cond(
+            batch_any(over),
+            lambda: self._pass(rhs, state, interval / refine_substeps, refine_substeps,
+                               error_norm, linear, unroll),
+            lambda: (new, err))
+        return (jax.tree.map(lambda f, c: jnp.where(over, f, c), fine, new),
+                jnp.where(over, fine_err, err), over)
+
+
+SOLVERS = {"rk4": RK4, "rk4_embedded": RK4Embedded, "etdrk4": ETDRK4}
 
 
 def _norm_pair(result, error_norm):

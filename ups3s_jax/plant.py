@@ -30,7 +30,8 @@ from .params import Params, piston_areas
 
 __all__ = ["PlantState", "PlantConfig", "PlantOutputs", "plant_rhs", "plant_outputs",
            "initial_state", "finalize_state", "MODELS", "state_components", "state_arrays",
-           "plant_rhs_components", "finalize_state_components", "plant_outputs_components",
+           "plant_rhs_components", "plant_rhs_and_pressure_diagonal_components",
+           "finalize_state_components", "plant_outputs_components",
            "actuator_displacement_components", "static_force_range", "check_equilibrium"]
 
 MODELS = ("full", "reduced")
@@ -139,6 +140,25 @@ def plant_rhs_components(state: PlantState, valve_input, p: Params, disturbance=
     per_sample = materialize(qdot + omegadot, state.q[0])
     dpa, dpb, dspool_rate = materialize((dpa, dpb, dspool_rate), state.q[0])
     return PlantState(per_sample[:3], per_sample[3:], dpa, dpb, dspool, dspool_rate)
+
+
+def plant_rhs_and_pressure_diagonal_components(state: PlantState, valve_input, p: Params,
+                                                disturbance=None,
+                                                config: PlantConfig = PlantConfig()):
+    """(rates, D): :func:`plant_rhs_components` and the diagonal of its Jacobian in the chamber
+    pressures, d(dP_A/dt)/dP_A and d(dP_B/dt)/dP_B per leg (1/s; plus the leakage coupling
+    d(dP_A/dt)/dP_B, which is zero by default: one forward-mode derivative in the direction of
+    all six pressures at once, and a chamber's rate depends on the other pressures only through
+    the leakage). D is a PlantState whose other fields are the Python float 0.0: the linear part
+    of ``integrate.ETDRK4`` (docs/model.md section 6)."""
+    def of_pressures(pa, pb):
+        return plant_rhs_components(state._replace(pressure_a=pa, pressure_b=pb), valve_input,
+                                    p, disturbance, config)
+
+    pa, pb = state.pressure_a, state.pressure_b
+    rates, tangent = jax.jvp(of_pressures, (pa, pb), (jnp.ones_like(pa), jnp.ones_like(pb)))
+    zero = jax.tree.map(lambda _: 0.0, state)
+    return rates, zero._replace(pressure_a=tangent.pressure_a, pressure_b=tangent.pressure_b)
 
 
 def finalize_state_components(state: PlantState, valve_input, p: Params,

@@ -25,7 +25,8 @@ from .linalg import as_vec, stack_vec
 from .params import Params
 from .plant import (PlantConfig, PlantState, actuator_displacement_components,
                     finalize_state_components, initial_state, plant_outputs,
-                    plant_rhs_components, state_arrays, state_components)
+                    plant_rhs_and_pressure_diagonal_components, plant_rhs_components,
+                    state_arrays, state_components)
 from .references import Reference, leg_reference
 
 __all__ = ["RolloutConfig", "Trajectory", "reference_samples", "run_closed_loop", "run_from_rest",
@@ -54,7 +55,9 @@ class RolloutConfig(NamedTuple):
     (identical arithmetic, about 4x smaller program and faster compile; see
     ``integrate.rk4_step_looped``); solver: the scheme, a frozen ``integrate.Solver`` value
     (default ``RK4Embedded()``: RK4 with the in-scan local error estimate that sets
-    ``Trajectory.resolved``; ``integrate.RK4()`` is the same states without the estimate).
+    ``Trajectory.resolved``; ``integrate.RK4()`` is the same states without the estimate;
+    ``integrate.ETDRK4()`` integrates each chamber's pressure mode exponentially, an option
+    measured in docs/model.md section 6, e.g. ``RolloutConfig(solver=ETDRK4(), substeps=1)``).
     error_tolerance: the largest scaled local error estimate of a resolved tick (default
     ``RESOLVED_ERROR``); refine_substeps (default 0: off, the rollout is flagged instead; see
     docs/model.md section 6 for why): a tick whose estimate exceeds the tolerance is
@@ -226,6 +229,9 @@ def integrate_tick(p: Params, state_c: PlantState, u_c, wrench_c, config: Rollou
     torque) component tuples. Returns (new state_c, (tick_error, refined)): the scaled error
     estimate of the tick (NaN for a solver without one) and whether it was refined."""
     rhs = lambda s: plant_rhs_components(s, u_c, p, wrench_c, config.plant)  # noqa: E731
+    # the rates and the per-chamber pressure diagonal (the linear part of an exponential solver)
+    linear = lambda s: plant_rhs_and_pressure_diagonal_components(  # noqa: E731
+        s, u_c, p, wrench_c, config.plant)
     # the reduced model's pressures and the ideal valve's spool are algebraic (refreshed below);
     # their rates are zero, so they add nothing to the estimate
     scale = error_scale(state_c, jax.lax.stop_gradient(p))
@@ -233,7 +239,7 @@ def integrate_tick(p: Params, state_c: PlantState, u_c, wrench_c, config: Rollou
     new, tick_error, refined = config.solver.integrate_checked(
         rhs, state_c, config.dt, config.substeps, norm, config.refine_substeps,
         config.error_tolerance,
-        config.substep_unroll, config.stage_loop)
+        config.substep_unroll, config.stage_loop, linear=linear)
     return finalize_state_components(new, u_c, p, config.plant), (tick_error, refined)
 
 
