@@ -187,14 +187,21 @@ def rollout_in_parts(p, controller, gains, reference: Reference, key, sensor_con
     refs, carry, inputs = _parts_start(p, controller, gains, reference, key, sensor_config,
                                        config, disturbance, parts)
     length = -(-n // parts)
-    records = []
+    records, pending = [], None
+
+    def report(part_carry, done):
+        jax.block_until_ready(part_carry)
+        if progress is not None:
+            progress(done, n)
+
     for i in range(parts):
         carry, rec = _parts_ticks(p, controller, gains, carry,
                                   jax.tree.map(lambda a: a[i], inputs), sensor_config, config)
-        jax.block_until_ready(carry)
         records.append(rec)
-        if progress is not None:
-            progress(min((i + 1) * length, n), n)
+        if pending is not None:      # part i is queued behind part i - 1: report that one
+            report(*pending)
+        pending = (carry, min((i + 1) * length, n))
+    report(*pending)
     return _parts_finish(p, refs, records, config)
 
 
