@@ -113,6 +113,20 @@ def test_closed_loop_matches_central_differences_of_the_sampled_loop():
     steps = np.concatenate([_H, np.full(closed.A.shape[0] - n, 1e-8)])
     a_fd = _central_jacobian(jax.jit(tick), closed.x0, steps)
     assert _close_columns(np.asarray(closed.A), a_fd, 1e-4) < 1e-4
+    # the point is the closed loop's equilibrium (the Newton passes of linearize_loop): the
+    # plant at rest under the controller's command, the controller state a fixed point, the
+    # PID's integral holding the trim spool offset
+    x_star = _unflat(closed.x0[:n])
+    rates = plant_rhs(x_star, closed.y0[6:9], p)
+    assert float(jnp.abs(rates.omega).max()) < 1e-9
+    assert float(jnp.abs(jnp.concatenate([rates.pressure_a, rates.pressure_b])).max()) < 1e-3
+    assert float(jnp.abs(rates.spool_position).max()) < 1e-9
+    assert float(jnp.abs(rates.spool_velocity).max()) < 1e-6
+    np.testing.assert_allclose(np.asarray(tick(closed.x0))[n:], np.asarray(xc0), rtol=0,
+                               atol=1e-12 * float(jnp.abs(xc0).max()))
+    np.testing.assert_allclose(np.asarray(parts.input_mismatch), 0.0, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(closed.y0[6:9]), np.asarray(state.spool_position),
+                               rtol=1e-6)
 
 
 def test_open_loop_modes_match_the_locked_valve_hand_calculation():

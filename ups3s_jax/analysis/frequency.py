@@ -25,8 +25,9 @@ stable open loop), is L(z) = -K(z) P(z) (3 x 3). Margins are given two ways:
 Differentiable quantities (for tuning constraints; all take (p, controller, gains) and return a
 scalar, work under jit / jvp / grad with respect to the gains and the plant parameters;
 ``equilibrium=False`` linearises at the plant's static trim with the settled controller instead
-of the closed loop's own equilibrium: about half the compile time and no second derivatives of
-the plant in a gradient, values within ~1e-3 relative at home, see ``linearize_loop``):
+of the closed loop's own equilibrium: one linearisation instead of the equilibrium's Newton
+passes, so a gradient takes fewer second derivatives of the plant; values within ~1e-3 relative
+at home, see ``linearize_loop``):
 
   :func:`yaw_damping_ratio`  damping ratio of the closed-loop yaw mode
   :func:`gain_margin`        simultaneous gain margin (ratio; 20 log10 for dB)

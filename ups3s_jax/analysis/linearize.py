@@ -38,7 +38,9 @@ reference (zero tracking error) and takes ``settle_ticks`` steps along it (its f
 At a static trim the pair is then moved to the closed loop's own equilibrium by Newton on
 (plant_rhs(x, u(x, xc)) = 0, xc = xc_next(x, xc)) (a PID's integral settles on the trim spool
 offset; a law without integral action settles at the small steady error that gives it; the
-derivative with respect to gains and parameters is the implicit one). At a moving trim or an
+derivative with respect to gains and parameters is the implicit one). The Newton Jacobian is
+assembled from the linearisation's own pieces (plant A, B, C; controller jacobians), so one loop
+body holds the only copy of the jacfwd programs (``_closed_loop_equilibrium``). At a moving trim or an
 explicit point the controller state is used as settled / given; ``LoopParts.input_mismatch``
 is then the controller's command minus the valve input the plant was linearised at.
 """
@@ -343,8 +345,8 @@ def linearize_loop(p: Params, controller, gains=None, q=None, qdot=None, *,
       equilibrium: at a static trim, move to the closed loop's own equilibrium (module
         docstring). False linearises at the plant's static equilibrium with the settled
         controller (zero tracking error; the command differs from the trim input by
-        ``input_mismatch``, ~1e-4 valve units at home): a smaller program (about half the
-        compile time, no second derivatives of the plant under a gradient), for tuning loops.
+        ``input_mismatch``, ~1e-4 valve units at home): one linearisation instead of the
+        equilibrium's Newton passes (each a linearisation), for tuning loops.
     Returns: LoopParts (continuous plant, ZOH plant, controller, closed loop, input mismatch).
     """
     gains = controller.default_gains() if gains is None else gains
@@ -406,23 +408,21 @@ def _linearize_loop(p, controller, gains, q, qdot, state, ctrl_state, reference,
         return ravel_pytree(new)[0], jnp.asarray(u_c)
 
     if trim:
-        # the closed loop's own equilibrium near the plant trim: plant at rest under the
-        # controller's command, controller state a fixed point of its step (a PID's integral
-        # holds the trim spool; a law without integral action settles at a small steady error)
-        z_star, u_star = _closed_loop_equilibrium(p, _flat_state(state), flat_c, r0, ctrl_map,
-                                                  config)
-        state = _unflat_state(z_star[:18])
-        flat_c = z_star[18:]
-        u_trim = u_star
-
-    plant = _linearize_plant(p, state, u_trim, None, None, config)
+        # the closed loop's own equilibrium near the plant trim (plant at rest under the
+        # controller's command, controller state a fixed point of its step: a PID's integral
+        # holds the trim spool; a law without integral action settles at a small steady error),
+        # by Newton steps whose Jacobian is assembled from the linearisation's own pieces
+        z, pieces = _closed_loop_equilibrium(p, _flat_state(state), flat_c, r0, ctrl_map,
+                                             config)
+        flat_c = z[18:]
+    else:
+        pieces = _loop_pieces(p, _flat_state(state), flat_c, r0, ctrl_map, config, u_trim)
+    plant, (ac, bcy, bcr, cc, dcy, dcr), _, u_c0 = pieces
+    u_trim = plant.u0[:3]
     plant_d = discretize(plant, dt)
     x0 = plant.x0
     y0 = plant.y0
     nc = flat_c.shape[0]
-
-    (ac, bcy, bcr), (cc, dcy, dcr) = jax.jacfwd(ctrl_map, argnums=(0, 1, 2))(flat_c, y0, r0)
-    u_c0 = ctrl_map(flat_c, y0, r0)[1]
     cnames = _state_names(ctrl_state)
     meas_names = ("x1_1", "x1_2", "x1_3", "att_roll", "att_pitch", "att_yaw")
     ctrl_inputs = meas_names + LOOP_INPUTS[:6]
@@ -446,39 +446,72 @@ def _linearize_loop(p, controller, gains, q, qdot, state, ctrl_state, reference,
     return LoopParts(plant, plant_d, controller_sys, closed, u_c0 - u_trim)
 
 
-def _closed_loop_equilibrium(p, x0, xc0, r0, ctrl_map, config, iterations: int = 8):
-    """(plant state, controller state) with plant_rhs = 0 under the controller's command and the
-    controller state a fixed point of its step, solving R = (f(x, u(x, xc)), xc - xc_next(x, xc))
-    = 0 from (x0, xc0) by chord iterations (the jacfwd Jacobian of the start), then one more
-    step from the non-differentiated root with that Jacobian held constant: its value is the root
-    and its derivative the implicit one (to the start-to-root change of the Jacobian)."""
+class _Pieces(NamedTuple):
+    plant: StateSpace          # continuous plant at (x, u)
+    controller: tuple          # jacobians (ac, bcy, bcr, cc, dcy, dcr) of the controller step
+    residual: Any              # (plant rates at (x, u), xc - xc_next)
+    u_c: Any                   # the controller's command at (x, xc)
+
+
+def _loop_pieces(p, x, xc, r0, ctrl_map, config, u=None) -> _Pieces:
+    """Everything the closed loop is assembled from, at plant state x and controller state xc:
+    the plant's jacfwd linearisation at valve input ``u`` (default the controller's command
+    there), the jacfwd of the controller step, and the residual of the closed loop's
+    equilibrium (plant rates under that input, controller state minus its next value)."""
+    y = _plant_outputs(x, p)
+
+    def with_value(*args):
+        out = ctrl_map(*args)
+        return out, out
+
+    jac, (xc_new, u_c) = jax.jacfwd(with_value, argnums=(0, 1, 2), has_aux=True)(xc, y, r0)
+    (ac, bcy, bcr), (cc, dcy, dcr) = jac
+    u_p = u_c if u is None else jnp.asarray(u, x.dtype)
+    plant = _linearize_plant(p, _unflat_state(x), u_p, None, None, config)
+    rates = _flat_state(plant_rhs(_unflat_state(x), u_p, p, None, config))
+    return _Pieces(plant, (ac, bcy, bcr, cc, dcy, dcr),
+                   jnp.concatenate([rates, xc - xc_new]), u_c)
+
+
+def _closed_loop_equilibrium(p, x0, xc0, r0, ctrl_map, config, iterations: int = 3):
+    """(z = (plant state, controller state), pieces at z) at the closed loop's equilibrium
+    plant_rhs(x, u(x, xc)) = 0, xc = xc_next(x, xc), by Newton from (x0, xc0).
+
+    The Newton Jacobian of R = (f(x, u(x, xc)), xc - g(x, xc)) is made of the linearisation's
+    own pieces, [[A + B_u D_y C, B_u C_c], [-B_y C, I - A_c]], so one loop body holds the only
+    copy of the plant's and the controller's jacfwd: ``iterations`` passes, each evaluating the
+    pieces at z_k and stepping to z_{k+1}; returned are the last pass's z and its pieces
+    (z_{K-1}; from the plant trim, ~1e-4 valve units off, two Newton steps reach round-off:
+    ``tests/test_analysis.py`` checks the residual). The former program (a separate jacfwd of
+    the residual, chord iterations, then the linearisation at the root) compiled ~3x slower than
+    the linearisation alone (docs/analysis.md section 1). Differentiable: the derivative of a
+    converged Newton iterate is the implicit one, -J^-1 dR/dtheta."""
     n = x0.shape[0]
+    z0 = jnp.concatenate([x0, xc0])
 
-    def residual(z):
-        x, xc = z[:n], z[n:]
-        xc_new, u_c = ctrl_map(xc, _plant_outputs(x, p), r0)
-        rates = plant_rhs(_unflat_state(x), u_c, p, None, config)
-        return jnp.concatenate([_flat_state(rates), xc - xc_new])
+    def evaluate(z):
+        return _loop_pieces(p, z[:n], z[n:], r0, ctrl_map, config)
 
-    sg = jax.lax.stop_gradient
-    z = sg(jnp.concatenate([x0, xc0]))
-    # chord iterations (the Jacobian of the start, factored once; the start is within ~1e-4
-    # valve units of the root), values only ...
-    jac0 = sg(jax.jacfwd(residual)(z))
-    lu = jax.scipy.linalg.lu_factor(jac0)
+    def newton(z, pc: _Pieces):
+        a, b, c = pc.plant.A, pc.plant.B[:, :3], pc.plant.C
+        ac, bcy, _, cc, dcy, _ = pc.controller
+        jac = jnp.block([[a + b @ dcy @ c, b @ cc],
+                         [-bcy @ c, jnp.eye(ac.shape[0], dtype=a.dtype) - ac]])
+        # equilibrated by powers of two (the states span rad to Pa), so the scaling is exact
+        sg = jax.lax.stop_gradient
+        col = sg(jnp.exp2(jnp.round(jnp.log2(jnp.max(jnp.abs(jac), 0) + 1e-300))))
+        js = jac / col[None, :]
+        row = sg(jnp.exp2(jnp.round(jnp.log2(jnp.max(jnp.abs(js), 1) + 1e-300))))
+        return z - jnp.linalg.solve(js / row[:, None], pc.residual / row) / col
 
-    def chord(_, z):
-        return sg(z - jax.scipy.linalg.lu_solve(lu, sg(residual(z))))
+    def body(_, carry):
+        z = carry[0]
+        pc = evaluate(z)
+        return newton(z, pc), z, pc
 
-    z = jax.lax.fori_loop(0, iterations, chord, z)
-    # ... then one step from the non-differentiated root with that Jacobian held constant: its
-    # value is the root (the step only removes round-off), its derivative the implicit one,
-    # -J^-1 dR/dtheta, with J of the start (within ~1e-3 relative of the root's: the start is
-    # the plant trim, ~1e-4 valve units away; a second Jacobian at the root would double the
-    # compile time for a correction of that order to a correction)
-    z = z - jax.scipy.linalg.lu_solve(lu, residual(z))
-    u_star = ctrl_map(z[n:], _plant_outputs(z[:n], p), r0)[1]
-    return z, u_star
+    blank = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(evaluate, z0))
+    _, z, pieces = jax.lax.fori_loop(0, iterations, body, (z0, z0, blank))
+    return z, pieces
 
 
 def linearize(p: Params, controller=None, gains=None, q=None, qdot=None, **kwargs) -> StateSpace:
