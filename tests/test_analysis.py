@@ -3,6 +3,8 @@ finite differences, the open-loop modes against the locked-valve hand calculatio
 gradients of the tuner's differentiable quantities against finite differences."""
 
 import dataclasses
+import json
+import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -92,7 +94,9 @@ def test_closed_loop_matches_central_differences_of_the_sampled_loop():
     integrated over the period by 64 RK4 steps with the command held, then the controller."""
     p = ups.default_params()
     ctrl = _pid()
-    gains = ctrl.default_gains()
+    # strongly typed float64 gains, as ``ups3s analyze`` builds them (Case.build), so that the
+    # end-to-end test below reuses this compiled linearisation
+    gains = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), ctrl.default_gains())
     parts = linearize_loop(p, ctrl, gains)
     closed = parts.closed
     n = 18
@@ -194,3 +198,38 @@ def test_differentiable_quantities_gradients_match_finite_differences():
     np.testing.assert_allclose(float(rev), float(fwd), rtol=1e-8)
     assert float(yaw_damping_ratio(p, ctrl, g0, equilibrium=False)) == pytest.approx(
         float(zeta(parts.closed.A)), rel=1e-12)
+
+
+def test_ups3s_analyze_end_to_end(tmp_path, capsys):
+    """``ups3s analyze`` in-process with short options (the hand-set PID, linear sections only):
+    exit status 0, the summary's tables on stdout, every file it lists written, and the
+    realised-impedance row of the PID (integral action: infinite static stiffness). A wrong
+    case or section is one line naming it and the allowed values, before any computation."""
+    from ups3s.cli import main
+
+    out = tmp_path / "analysis"
+    rc = main(["analyze", "--cases", "pid hand-set", "--sections", "cases", "--no-rollouts",
+               "--out", str(out)])
+    captured = capsys.readouterr()
+    assert rc == 0
+    listed = [line.strip() for line in captured.out.splitlines() if line.startswith("  ")
+              and str(out) in line]
+    names = {pathlib.Path(x).name for x in listed}
+    for name in ("tables.md", "modes_home.md", "analysis.json", "bode_open_loop.png",
+                 "bode_open_loop.csv", "bode_closed_loop_roll.png", "bode_closed_loop.csv",
+                 "dynamic_stiffness_pid_hand_set_roll.csv"):
+        assert name in names
+    for x in listed:
+        assert pathlib.Path(x).stat().st_size > 0
+    assert "| pid hand-set | roll |" in captured.out and "Margins" in captured.out
+    assert "analyze [" in captured.err and "tasks" in captured.err      # the progress bar
+    res = json.loads((out / "analysis.json").read_text())
+    imp = res["cases"]["pid hand-set"]["realised_impedance"]["roll"]
+    assert imp["static_stiffness"] == float("inf") and imp["integral_stiffness"] > 0
+    gm = res["cases"]["pid hand-set"]["simultaneous_gain_margin"]
+    assert 1.5 < gm < 20
+    assert main(["analyze", "--cases", "nonsense", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "'nonsense' is not allowed" in err and "pid hand-set" in err
+    assert main(["analyze", "--sections", "cases,bode", "--out", str(out)]) == 1
+    assert "'bode' is not allowed" in capsys.readouterr().err

@@ -1,10 +1,13 @@
 """Step metrics on known first- and second-order responses, and the H1 FRF estimator on a
 linear test plant against its exact transfer function (docs/analysis.md sections 4-5)."""
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ups3s_jax.analysis.response import fit_impedance, frf_h1, multisine, step_metrics
+from ups3s_jax.analysis.response import (dynamic_stiffness_model, fit_impedance, frf_h1,
+                                         identify_dynamic_stiffness, multisine, step_metrics)
 
 
 def test_step_metrics_first_order():
@@ -45,11 +48,19 @@ def test_frf_h1_recovers_a_linear_plant():
     a1, a2 = -2 * r * np.cos(th), r * r
     b0, b1 = 0.3, 0.2
 
+    @jax.jit
+    def simulate(u):
+        """The plant in JAX (lax.scan over the difference equation, float64)."""
+        def tick(c, uk):
+            y1, y2, u1, u2 = c
+            y = -a1 * y1 - a2 * y2 + b0 * u1 + b1 * u2
+            return (y, y1, uk, u1), y
+
+        z = jnp.zeros((), u.dtype)
+        return jax.lax.scan(tick, (z, z, z, z), u)[1]
+
     def plant(u):
-        y = np.zeros_like(u)
-        for k in range(2, len(u)):
-            y[k] = -a1 * y[k - 1] - a2 * y[k - 2] + b0 * u[k - 1] + b1 * u[k - 2]
-        return y
+        return np.asarray(simulate(jnp.asarray(u)))
 
     def exact(f):
         z = np.exp(1j * 2 * np.pi * f / fs)
@@ -85,3 +96,37 @@ def test_fit_impedance_recovers_a_spring_damper():
     assert fit.stiffness == pytest.approx(k, rel=0.02)
     assert fit.damping == pytest.approx(c, rel=0.05)
     assert fit.r2 > 0.99
+
+
+def test_identify_dynamic_stiffness_recovers_the_servo_impedance():
+    """Synthetic dynamic stiffnesses of the servo model (dynamic_stiffness_model): a leaky
+    integral stiffness (k_i 2e7 N m/(rad s), leak 0.11 1/s: static 1.8e8 N m/rad) on the oil's
+    1e6 N m/rad, friction 1.6e4 N m s/rad and inertia 15 kg m^2, as the impedance laws realise
+    it; and with a double integral (a PID). The fit recovers every parameter; the K-and-C
+    reading gets the static value right but its C (negative: the stiffness falls with
+    frequency) describes K(jw) only far below the leak's corner."""
+    f = np.concatenate([[0.0], np.logspace(-3, np.log10(400.0), 400)])
+    h = 15.0
+    true = (0.11, 0.0, 2e7, 1e6, 1.6e4)
+    k = dynamic_stiffness_model(f, *true, h)
+    ds = identify_dynamic_stiffness(f, k, h)
+    assert ds.static_stiffness == pytest.approx(1e6 + 2e7 / 0.11, rel=1e-12)
+    assert ds.integral_stiffness == 0.0
+    assert ds.low_frequency_damping < 0            # Im K ~ -(k_i / a^2) w at w << a
+    assert 1e-3 < ds.kc_band_hz < 0.11 / (2 * np.pi)
+    got = ds.model
+    np.testing.assert_allclose([got.leak, got.k_i, got.k_inf, got.c], [0.11, 2e7, 1e6, 1.6e4],
+                               rtol=1e-5)
+    assert abs(got.k_ii) < 1e-3 * 2e7 and got.err_fit < 1e-6 and got.err_20hz < 1e-6
+    assert got.static == pytest.approx(ds.static_stiffness, rel=1e-4)
+    pid = (0.11, 1.7e8, 1.2e7, 1e6, 1.6e4)
+    ds2 = identify_dynamic_stiffness(f[1:], dynamic_stiffness_model(f[1:], *pid, h), h)
+    assert ds2.static_stiffness == np.inf and ds2.model.static == np.inf
+    assert ds2.integral_stiffness == pytest.approx(1.7e8 / 0.11, rel=1e-2)
+    np.testing.assert_allclose(ds2.model[:5], pid, rtol=1e-5)
+    # a plain spring-damper is described by the K-and-C reading at every frequency
+    jw = 1j * 2 * np.pi * f
+    ds3 = identify_dynamic_stiffness(f, 5e5 + 300.0 * jw + h * jw**2, h)
+    assert ds3.static_stiffness == pytest.approx(5e5)
+    assert ds3.low_frequency_damping == pytest.approx(300.0, rel=1e-9)
+    assert ds3.kc_band_hz == pytest.approx(f[-1])

@@ -530,28 +530,54 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict]:
                                           "plots, step and torque-step metrics, realised "
                                           "impedance, measured FRFs (docs/analysis.md)")
     ana.add_argument("--quick", action="store_true",
-                     help="hand-set compound and PID only, shorter experiments")
-    ana.add_argument("--quiet", action="store_true", help="no progress lines")
+                     help="hand-set compound and PID only (of the cases chosen), shorter "
+                          "experiments")
+    ana.add_argument("--cases", default=None,
+                     help="comma-separated case labels (default all: compound, joint and pid "
+                          "hand-set, the tuned compound and pid gains of benchmarks/results)")
+    ana.add_argument("--sections", default="cases,along,frf,open_loop_frf",
+                     help="comma-separated, any of cases (linearisation, margins, realised "
+                          "impedance, steps), along (modes along the paper motion), frf "
+                          "(measured frequency responses of the closed loops), open_loop_frf "
+                          "(valve -> leg displacement on the nonlinear plant)")
+    ana.add_argument("--no-rollouts", action="store_true",
+                     help="skip the step and torque-step rollouts of the cases section")
+    ana.add_argument("--quiet", action="store_true", help="no progress bar")
     ana.add_argument("--out", default="out/analysis", help="output folder")
     return parser, subs
 
 
 def cmd_analyze(args) -> int:
-    import time
-
     _enable_x64()
-    from experiments.analysis.run import run_study
+    from experiments.analysis.run import CASES, SECTIONS, run_study
+    from ups3s_jax.progress import ProgressBar
 
+    labels = [c.label for c in CASES]
+    cases = None
+    if args.cases is not None:
+        cases = [c.strip() for c in args.cases.split(",") if c.strip()]
+        for c in cases:
+            if c not in labels:
+                raise CommandError(f"--cases: {c!r} is not allowed: must be one of {labels}")
+    sections = tuple(s.strip() for s in args.sections.split(",") if s.strip())
+    for s in sections:
+        if s not in SECTIONS:
+            raise CommandError(f"--sections: {s!r} is not allowed: must be one of "
+                               f"{list(SECTIONS)}")
+    if not sections:
+        raise CommandError(f"--sections is empty: give one or more of {list(SECTIONS)}")
     _writable(args.out)
-    t0 = time.perf_counter()
-    print("ups3s analyze: linearised sampled-data loops of the hand-set and tuned controllers at "
-          "home, with nonlinear rollouts for comparison")
+    print("ups3s analyze: linearised sampled-data loops at home and along the paper motion, "
+          "with nonlinear rollouts for comparison")
     _compiling_notice("the linearisations and rollouts")
+    bar = ProgressBar("analyze", enabled=not args.quiet)
 
-    def progress(msg):
-        print(f"  [{time.perf_counter() - t0:5.0f} s] {msg}", file=sys.stderr, flush=True)
+    def progress(msg, done, total):
+        bar.update(done, total, "tasks", extra=msg[:70].ljust(70))
 
-    result = run_study(args.out, quick=args.quick, progress=None if args.quiet else progress)
+    result = run_study(args.out, quick=args.quick, progress=progress, cases=cases,
+                       sections=sections, rollouts=not args.no_rollouts)
+    bar.finish()
     print(result["summary"])
     print(f"files in {args.out}/:")
     for path in result["files"]:

@@ -1,6 +1,6 @@
 """The linear-analysis study of docs/analysis.md: hand-set and tuned compound impedance,
 joint-only impedance and PID (``ups3s analyze`` runs it; or ``python -m experiments.analysis.run
-[out_dir] [--quick] [--cases=LABEL,LABEL] [--sections=cases,along,frf] [--equilibrium=0]
+[out_dir] [--quick] [--cases=LABEL,LABEL] [--sections=cases,along,frf,open_loop_frf] [--equilibrium=0]
 [--rollouts=0]``).
 
 The tuned gains are those of the robust-tuning comparison (benchmarks/results/
@@ -13,7 +13,7 @@ from __future__ import annotations
 import pathlib
 import sys
 
-from ups3s_jax.analysis.report import Case, run_analysis
+from ups3s_jax.analysis.report import SECTIONS, Case, run_analysis
 
 RESULTS = pathlib.Path(__file__).resolve().parents[2] / "benchmarks" / "results"
 
@@ -35,8 +35,13 @@ CASES = (
 
 
 def run_study(out_dir="out/analysis", quick: bool = False, progress=print, cases=None,
-              sections=("cases", "along", "frf"), **options) -> dict:
+              sections=SECTIONS, **options) -> dict:
     """``run_analysis`` over :data:`CASES` (or the cases whose labels are in ``cases``)."""
+    if cases is not None:
+        unknown = [c for c in cases if c not in [k.label for k in CASES]]
+        if unknown:
+            raise ValueError(f"cases {unknown} are not allowed: must be among "
+                             f"{[k.label for k in CASES]}")
     chosen = CASES if cases is None else tuple(c for c in CASES if c.label in cases)
     return run_analysis(out_dir, chosen, quick=quick, progress=progress, sections=sections,
                         **options)
@@ -46,11 +51,22 @@ if __name__ == "__main__":
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    from ups3s_jax.runtime import enable_compilation_cache
+
+    enable_compilation_cache()      # as the ups3s command: a rerun loads the compiled programs
     args = [a for a in sys.argv[1:] if not a.startswith("--")]
     opts = dict(a[2:].split("=", 1) for a in sys.argv[1:] if a.startswith("--") and "=" in a)
+    import time
+
+    t0 = time.perf_counter()
+
+    def progress(msg, done, total):
+        print(f"[{done}/{total}] {time.perf_counter() - t0:6.0f} s  {msg}", flush=True)
+
     result = run_study(args[0] if args else "out/analysis", quick="--quick" in sys.argv,
+                       progress=progress,
                        cases=opts["cases"].split(",") if "cases" in opts else None,
-                       sections=tuple(opts.get("sections", "cases,along,frf").split(",")),
+                       sections=tuple(opts.get("sections", ",".join(SECTIONS)).split(",")),
                        equilibrium=opts.get("equilibrium", "1") != "0",
                        rollouts=opts.get("rollouts", "1") != "0")
     print(result["summary"])

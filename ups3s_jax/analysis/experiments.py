@@ -30,8 +30,8 @@ from .frequency import frequency_response, reference_response
 from .linearize import LoopParts, linearize_loop, linearize_plant
 from .response import fit_impedance, frf_h1, multisine, step_metrics
 
-__all__ = ["ValveExcitation", "reference_frf", "valve_frf", "attitude_step", "torque_step",
-           "linear_step", "points_along", "TorqueStepResult"]
+__all__ = ["ValveExcitation", "reference_frf", "valve_frf", "torque_frf", "attitude_step",
+           "torque_step", "linear_step", "points_along", "TorqueStepResult", "RECORD_TICKS"]
 
 _AXES = ("roll", "pitch", "yaw")
 
@@ -74,9 +74,36 @@ class ValveExcitation(Controller):
         return (base, k + 1), u
 
 
+RECORD_TICKS = 10_000
+"""Every experiment's rollout is padded to this many ticks (the reference held at its last
+sample, the disturbance zero) and cut back to its own length: one compiled rollout per
+controller family then serves the steps, the torque steps, the frequency responses and the
+paper motion (a 10 s rollout runs in ~0.1 s; each compile of a new length took 30-100 s on the
+shared 2-core machine). ``diverged`` of a padded run covers the padded tail too."""
+
+
 def _rollout(p, controller, gains, reference, disturbance=None, config=RolloutConfig()):
-    return compiled_rollout(p, controller, gains, reference, jax.random.PRNGKey(0),
-                            SensorConfig.ideal(), config, disturbance)
+    n = reference.t.shape[0]
+    m = max(n, RECORD_TICKS)
+    dt = float(reference.t[1] - reference.t[0]) if n > 1 else config.dt
+    pad = m - n
+    dtype = reference.q.dtype
+    if disturbance is None:
+        disturbance = (jnp.zeros((n, 3), dtype), jnp.zeros((n, 3), dtype))
+    if pad:
+        def hold(a):
+            return jnp.concatenate([a, jnp.broadcast_to(a[-1], (pad,) + a.shape[1:])])
+
+        reference = Reference(jnp.concatenate([reference.t, reference.t[-1] + dt * jnp.arange(
+            1, pad + 1, dtype=reference.t.dtype)]), hold(reference.q),
+            jnp.concatenate([reference.qdot, jnp.zeros((pad, 3), reference.qdot.dtype)]))
+        disturbance = tuple(jnp.concatenate([jnp.asarray(d, dtype), jnp.zeros((pad, 3), dtype)])
+                            for d in disturbance)
+    traj = compiled_rollout(p, controller, gains, reference, jax.random.PRNGKey(0),
+                            SensorConfig.ideal(), config,
+                            tuple(jnp.asarray(d, dtype) for d in disturbance))
+    return jax.tree.map(lambda a: a[:n] if getattr(a, "ndim", 0) and a.shape[0] == m else a,
+                        traj)
 
 
 def _home_reference(p: Params, n: int, dt: float) -> Reference:
@@ -122,6 +149,34 @@ def reference_frf(p: Params, controller, gains, axis: int = 0, amplitude: float 
                 diverged=bool(traj.diverged))
 
 
+def torque_frf(p: Params, controller, gains, axis: int = 0, amplitude: float = 100.0,
+               f_min: float = 0.5, f_max: float = 40.0, period_s: float = 2.0,
+               periods: int = 4, seed: int = 0, parts: LoopParts | None = None) -> dict:
+    """The realised dynamic compliance of the nonlinear loop: a periodic multisine external
+    torque of peak ``amplitude`` N m about {N} axis ``axis`` on the platform held at home (the
+    reference constant), one period discarded, H1 from torque to that axis's attitude with
+    one-period boxcar segments; and the linear prediction (tau -> attitude of the sampled-data
+    linearisation). Returns dict: f (K,) Hz, H (K,) complex compliance rad/(N m), coherence,
+    linear (K,), peak deflection (rad); 1 / H is the dynamic stiffness."""
+    dt = float(getattr(controller, "dt", 1e-3))
+    n_p = int(round(period_s / dt))
+    x, _, fk = multisine(n_p, 1.0 / dt, f_min, f_max, amplitude, periods + 1, seed)
+    n = x.shape[0]
+    tau = np.zeros((n, 3))
+    tau[:, axis] = x
+    traj = _rollout(p, controller, gains, _home_reference(p, n, dt),
+                    (jnp.zeros((n, 3)), jnp.asarray(tau)))
+    y = np.asarray(traj.q)[n_p:, axis] - float(np.asarray(home_attitude(p))[axis])
+    f, h, coh = frf_h1(x[n_p:], y, 1.0 / dt, n_p, overlap=0.0, window="boxcar")
+    idx = np.searchsorted(f, fk)
+    parts = linearize_loop(p, controller, gains) if parts is None else parts
+    name = ("tau_x", "tau_y", "tau_z")[axis]
+    lin = np.asarray(frequency_response(parts.closed.select(inputs=(name,), outputs=(
+        _AXES[axis],)), jnp.asarray(fk)))[:, 0, 0]
+    return dict(f=fk, H=h[idx], coherence=coh[idx], linear=lin,
+                peak_deflection=float(np.abs(y).max()), diverged=bool(traj.diverged))
+
+
 def valve_frf(p: Params, amplitude: float = 0.02, valve: int = 0, f_min: float = 0.5,
               f_max: float = 100.0, period_s: float = 2.0, periods: int = 4, seed: int = 0,
               dt: float = 1e-3) -> dict:
@@ -142,7 +197,9 @@ def valve_frf(p: Params, amplitude: float = 0.02, valve: int = 0, f_min: float =
     traj = _rollout(p, ctrl, ExcitationGains(None, u0, jnp.asarray(table)),
                     _home_reference(p, n, dt))
     x1 = np.asarray(traj.displacement)
-    f, h, coh = frf_h1(x[n_p:], x1[n_p:], 1.0 / dt, n_p, overlap=0.0, window="boxcar")
+    # the open-loop plant integrates: the legs drift, so each period's line is removed
+    f, h, coh = frf_h1(x[n_p:], x1[n_p:], 1.0 / dt, n_p, overlap=0.0, window="boxcar",
+                       detrend="linear")
     idx = np.searchsorted(f, fk)
     from .linearize import discretize  # noqa: PLC0415
 

@@ -40,9 +40,10 @@ At a static trim the pair is then moved to the closed loop's own equilibrium by 
 offset; a law without integral action settles at the small steady error that gives it; the
 derivative with respect to gains and parameters is the implicit one). The Newton Jacobian is
 assembled from the linearisation's own pieces (plant A, B, C; controller jacobians), so one loop
-body holds the only copy of the jacfwd programs (``_closed_loop_equilibrium``). At a moving trim or an
-explicit point the controller state is used as settled / given; ``LoopParts.input_mismatch``
-is then the controller's command minus the valve input the plant was linearised at.
+body holds the only copy of the jacfwd programs (``_closed_loop_equilibrium``). At a moving trim
+or an explicit point the controller state is used as settled / given;
+``LoopParts.input_mismatch`` is then the controller's command minus the valve input the plant
+was linearised at.
 """
 
 from __future__ import annotations
