@@ -185,7 +185,8 @@ def valve_frf(p: Params, amplitude: float = 0.02, valve: int = 0, f_min: float =
     at the trim (open loop: :class:`ValveExcitation` with no base controller), every leg's x1
     recorded; H1 against the linear prediction of the ZOH plant (``plant_d``) at the same
     frequencies. Returns dict: f, H (K, 3) complex (legs), coherence (K, 3), linear (K, 3),
-    drift (m, the largest net leg displacement over the run)."""
+    linear_same_experiment (K, 3): the linear model's response to the same input run through the
+    same estimator, drift (m, the largest net leg displacement over the run)."""
     n_p = int(round(period_s / dt))
     x, _, fk = multisine(n_p, 1.0 / dt, f_min, f_max, amplitude, periods + 1, seed)
     n = x.shape[0]
@@ -203,9 +204,22 @@ def valve_frf(p: Params, amplitude: float = 0.02, valve: int = 0, f_min: float =
     idx = np.searchsorted(f, fk)
     from .linearize import discretize  # noqa: PLC0415
 
-    lin = np.asarray(frequency_response(discretize(plant, dt).select(
-        inputs=(f"u{valve + 1}",), outputs=("x1_1", "x1_2", "x1_3")), jnp.asarray(fk)))[:, :, 0]
-    return dict(f=fk, H=h[idx], coherence=coh[idx], linear=lin,
+    plant_d = discretize(plant, dt).select(inputs=(f"u{valve + 1}",),
+                                           outputs=("x1_1", "x1_2", "x1_3"))
+    lin = np.asarray(frequency_response(plant_d, jnp.asarray(fk)))[:, :, 0]
+    # the linear model through the same experiment: its response to the same input from rest,
+    # through the same estimator (the open loop's slow modes, a ~0.12 1/s pressure leak and the
+    # integrating legs, do not settle in one discarded period: their transient leaks into every
+    # bin, for the linear model as for the rollout, so that is the like-for-like comparison)
+    a, b, c = (np.asarray(m) for m in (plant_d.A, plant_d.B, plant_d.C))
+    state = np.zeros(a.shape[0])
+    y_lin = np.zeros((n, 3))
+    for k in range(n):
+        y_lin[k] = c @ state
+        state = a @ state + b[:, 0] * x[k]
+    _, h_lin, _ = frf_h1(x[n_p:], y_lin[n_p:], 1.0 / dt, n_p, overlap=0.0, window="boxcar",
+                         detrend="linear")
+    return dict(f=fk, H=h[idx], coherence=coh[idx], linear=lin, linear_same_experiment=h_lin[idx],
                 drift=float(np.abs(x1 - x1[0]).max()), diverged=bool(traj.diverged))
 
 

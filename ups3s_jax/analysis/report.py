@@ -444,13 +444,17 @@ def run_analysis(out_dir="out/analysis", cases=HAND_SET_CASES, p: Params | None 
     if "open_loop_frf" in sections:
         say("open loop: valve 1 -> leg displacements (multisine rollouts)")
         meas = {}
-        for amp in (0.005, 0.05):
+        for amp in (0.0005, 0.005, 0.05):
             d = ex.valve_frf(p, amp, 0, 0.5, 100.0, 2.0, periods)
             keep(f"open loop valve 1 {amp:g}", d)
             d1 = dict(f=d["f"], H=d["H"][:, 0], coherence=d["coherence"][:, 0],
                       linear=d["linear"][:, 0])
             meas[f"u1 -> x1_1, {amp:g} peak"] = d1
             frf_rows.append(("open loop", "valve 1 -> leg 1", f"{amp:g}", _frf_agreement(d1)))
+            # against the linear model run through the same experiment (experiments.valve_frf)
+            d2 = dict(d1, linear=d["linear_same_experiment"][:, 0])
+            frf_rows.append(("open loop", "valve 1 -> leg 1, vs linear through the same "
+                             "experiment", f"{amp:g}", _frf_agreement(d2)))
             frf_csv(f"frf_open_loop_{amp:g}.csv", d1)
         save(frf_figure(meas, "open loop: valve 1 -> leg 1, nonlinear vs linear"),
              "frf_open_loop.png")
