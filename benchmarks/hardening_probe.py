@@ -1650,8 +1650,10 @@ def _(ctx):
 @case("c6.07", 6, "info", "SIGINT during start-up (a real `python -m ups3s info`)")
 def _(ctx):
     r = ctx.cli(["info"], exec_=True, signals=[(0.8, signal.SIGINT)])
-    if r.rc == 0:
+    if r.rc == 0 and not tb_found(r):
         return [NOTRUN, "finished before the signal"]
+    if r.rc == 0:               # the interrupt was printed as "Exception ignored" and dropped
+        return [TRACE, f"exit 0 after a dropped interrupt: {tb_found(r)}"]
     return expect_error(r, "interrupted", rc=130)
 
 

@@ -158,3 +158,31 @@ def test_analysis_record_carries_provenance_of_each_case():
         entry = rec["cases"][case.label]
         assert entry["controller"]["name"] == ctrl.name and entry["gains_file"] == case.gains
         assert entry["gains"] == gains_to_dict(gains)
+
+
+def test_ctrl_c_where_python_cannot_raise_it_is_sent_again(monkeypatch):
+    # a KeyboardInterrupt in a gc callback (JAX has one), destructor or weakref callback is
+    # dropped by Python (found by the hardening probe: `ups3s info` printed a traceback and went
+    # on, exit 0); the command line's hook sends the signal again instead
+    import signal
+    import threading
+    import types
+
+    from ups3s import cli
+
+    sent, shown = [], []
+
+    class Timer:
+        def __init__(self, delay, fn, args):
+            self.call = (fn, args)
+
+        def start(self):
+            sent.append(self.call)
+
+    monkeypatch.setattr(threading, "Timer", Timer)
+    ctrl_c = types.SimpleNamespace(exc_type=KeyboardInterrupt, exc_value=KeyboardInterrupt())
+    cli._unraisable_hook(ctrl_c, _previous=shown.append)
+    assert len(sent) == 1 and sent[0][1][1] == signal.SIGINT and not shown
+    other = types.SimpleNamespace(exc_type=ValueError, exc_value=ValueError("x"))
+    cli._unraisable_hook(other, _previous=shown.append)
+    assert shown == [other] and len(sent) == 1

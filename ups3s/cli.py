@@ -615,7 +615,26 @@ def describe_error(err: BaseException) -> str:
         "(--debug shows the traceback)"
 
 
+def _unraisable_hook(unraisable, _previous=sys.unraisablehook):
+    """Ctrl-C that lands where Python cannot raise it - a garbage-collector callback (JAX
+    registers one), a destructor, a weakref callback - is "ignored": Python printed a
+    traceback there and the command went on as if nothing happened. Here the signal is sent
+    again a moment later, where it interrupts the command; other such errors are shown as
+    Python shows them."""
+    if isinstance(unraisable.exc_value, KeyboardInterrupt) or \
+            unraisable.exc_type is KeyboardInterrupt:
+        import os
+        import signal
+        import threading
+
+        threading.Timer(0.02, os.kill, (os.getpid(), signal.SIGINT)).start()
+        return
+    _previous(unraisable)
+
+
 def main(argv=None) -> int:
+    if sys.unraisablehook is sys.__unraisablehook__:      # not a caller's own hook
+        sys.unraisablehook = _unraisable_hook
     try:
         return _main(argv)
     except KeyboardInterrupt:        # Ctrl-C before a subcommand started (imports, parsing)
