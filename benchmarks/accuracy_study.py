@@ -3,23 +3,28 @@
 Part 1, sweeps: Monte-Carlo sweeps (hand-set compound, hand-set PID, and the nominal-tuned
 compound gains of ``benchmarks/results/tuning_nominal_vs_robust_compound_gains.json``) on the
 standard distributions (``sweeps.standard``) and on wider ones (bulk modulus log-uniform down to
-1e8 Pa, payload log-uniform up to 3x), each run three times on the same plants and noise:
+1e8 Pa, payload log-uniform up to 3x), each run in several configs on the same plants and noise
+(``configs()``; ``--configs``):
   * plain     the default RolloutConfig (RK4Embedded, 2 substeps, the diagnostic flags),
-  * refined   the same with the in-scan refinement of flagged ticks at 16 substeps,
-  * fine      16x finer fixed step (32 substeps, no refinement): the reference.
+  * etd       ETDRK4 at one step per tick,
+  * refined / tight   in-scan refinement of flagged ticks at 16 substeps, tolerance 1e-3 / 1e-4,
+  * fine      16x finer fixed step (32 RK4 substeps, no refinement): the reference.
 The sweeps' own rerun pass is off (refine_substeps=0 in run_sweep). Per run it counts the
 samples flagged (``resolved`` False), the unflagged ones off by more than 1 % in mean z_c against
-the fine step ("wrong"), and the largest relative error among unflagged samples.
+the fine step ("wrong"), and the largest relative error among unflagged samples, over the
+samples both runs hold (a partial sweep's finished chunks count).
 
 Part 2, stiff reference: open loop (the zero-mean valve sine of ``validation``) and closed loop
 (PID, paper motion, ideal sensors) against scipy Radau at rtol 1e-9, at E' = 1e8, 2e8, 7e8 and
-1.4e9 Pa: max attitude and pressure deviation of the default rollout and of the plain RK4 path.
+1.4e9 Pa: max attitude and pressure deviation of the configs ``--radau-configs``. The Radau
+runs are cached in OUT_DIR; ``--table-only`` tabulates the cached ones.
 
     python benchmarks/accuracy_study.py [--n-samples 256] [--duration 10] [--radau-duration 2]
-        [--out-dir /tmp/accuracy_study] [--parts sweeps,radau] [--table-only]
+        [--out-dir /tmp/accuracy_study] [--parts sweeps,radau] [--configs fine,plain,etd]
+        [--sweeps compound_tuned:standard,...] [--radau-configs plain,etd,fine] [--table-only]
 
-Sweep folders under OUT_DIR resume (a rerun recomputes nothing finished). Tables go to
-benchmarks/results/accuracy_sweeps.md and accuracy_radau.md.
+Sweep folders under OUT_DIR resume (a rerun recomputes nothing finished, chunk by chunk). Tables
+go to benchmarks/results/accuracy_sweeps.md and accuracy_radau.md.
 """
 
 from __future__ import annotations
@@ -276,9 +281,9 @@ def radau_table(duration: float, out_dir: pathlib.Path, labels=("plain", "rk4"),
             lines.append(f"| closed (PID) | {modulus:.1e} | {label} | {dq:.2e} | {dp:.2e} | "
                          f"{res} | {t_radau:.0f} |")
         print("\n".join(lines[-2 * len(labels):]), flush=True)
-    if cached_only:
+    if any("not run" in line for line in lines):
         lines.append("")
-        lines.append("Rows marked 'not run': the Radau run did not finish in the session.")
+        lines.append("Rows marked 'not run': no cached Radau run (--table-only).")
     return "\n".join(lines) + "\n"
 
 
