@@ -1891,8 +1891,8 @@ def report(results, wall, out_md, out_json, argv, runs=None, commit=None):
                     for o in OUTCOMES} for c in CLASSES}
     lines = ["# Hardening probe (issue 17)", "",
              f"`python benchmarks/hardening_probe.py {' '.join(argv)}`: {len(results)} cases, "
-             f"{wall / 60:.0f} min wall{' summed over the runs' if runs else ''} (niced, shared "
-             "machine, load 10-25 on 2 cores). Outcomes are classified by the "
+             f"{wall / 60:.0f} min wall{' summed over the runs' if runs else ''} (niced, on a "
+             "2-core machine shared with other jobs). Outcomes are classified by the "
              "script itself (see its docstring); 'detail' is what the user sees (the message, "
              "warning or check)."]
     if runs:
