@@ -228,6 +228,11 @@ def test_ups3s_analyze_end_to_end(tmp_path, capsys):
     assert imp["static_stiffness"] == float("inf") and imp["integral_stiffness"] > 0
     gm = res["cases"]["pid hand-set"]["simultaneous_gain_margin"]
     assert 1.5 < gm < 20
+    # provenance: the record in analysis.json, and a line in every markdown table naming it
+    prov = res["provenance"]
+    assert prov["cases"]["pid hand-set"]["gains"] and prov["code_version"]["ups3s"]
+    for name in ("tables.md", "modes_home.md"):
+        assert "analysis.json's provenance" in (out / name).read_text()
     assert main(["analyze", "--cases", "nonsense", "--out", str(out)]) == 1
     err = capsys.readouterr().err
     assert "'nonsense' is not allowed" in err and "pid hand-set" in err

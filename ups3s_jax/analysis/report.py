@@ -25,6 +25,7 @@ from ..dynamics import mass_matrix
 from ..io import atomic_write_text
 from ..params import Params, default_params, home_attitude
 from ..plotting import save_figure
+from ..provenance import code_version
 from ..references import paper_motion
 from ..simulation import control_times
 from . import experiments as ex
@@ -163,7 +164,16 @@ def run_analysis(out_dir="out/analysis", cases=HAND_SET_CASES, p: Params | None 
             files.append(path)
         return path
 
+    version = code_version()
+    stamp = (f"\n_Written by ups3s {version['ups3s']} (commit {version['git_commit'] or 'unknown'}, "
+             f"jax {version['jax']}); the plant, gains and settings of this run are in "
+             f"analysis.json's provenance._\n")
+
     def write(name, text):
+        # markdown tables carry a provenance line; CSVs stay plain tables (analysis.json
+        # beside them holds the full record)
+        if name.endswith(".md"):
+            text = text.rstrip("\n") + "\n" + stamp
         return remember(atomic_write_text(out / name, text))
 
     def save(fig, name):
