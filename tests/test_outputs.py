@@ -186,3 +186,24 @@ def test_ctrl_c_where_python_cannot_raise_it_is_sent_again(monkeypatch):
     other = types.SimpleNamespace(exc_type=ValueError, exc_value=ValueError("x"))
     cli._unraisable_hook(other, _previous=shown.append)
     assert shown == [other] and len(sent) == 1
+
+
+def test_ctrl_c_while_python_imports_the_command_line_is_one_line():
+    """A Ctrl-C in the first moments of ``python -m ups3s`` (while NumPy, JAX and the command
+    line are imported) used to end in a traceback from the import machinery; SIGINT is now held
+    back during the imports and lands in main's reach: one line, exit 130 (ups3s.run)."""
+    import pathlib
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    env = dict(os.environ, PYTHONPATH=str(pathlib.Path(__file__).resolve().parents[1]))
+    for delay in (0.05, 0.3):
+        proc = subprocess.Popen([sys.executable, "-m", "ups3s", "info"], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, env=env)
+        time.sleep(delay)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=300)
+        assert proc.returncode == 130, (delay, err[-500:])
+        assert "Traceback" not in err and err.strip() == "ups3s: interrupted", (delay, err)

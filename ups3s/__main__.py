@@ -2,10 +2,6 @@
 
 import sys
 
-try:
-    from .cli import main
-except KeyboardInterrupt:            # Ctrl-C while Python imports the command line
-    sys.stderr.write("\nups3s: interrupted\n")
-    sys.exit(130)
+from . import run
 
-sys.exit(main())
+sys.exit(run())

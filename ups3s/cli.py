@@ -640,8 +640,13 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:        # Ctrl-C before a subcommand started (imports, parsing)
         if "--debug" in (sys.argv[1:] if argv is None else argv):
             raise
-        sys.stderr.write("\nups3s: interrupted\n")
+        sys.stderr.write(interrupted_message())
         return EXIT_INTERRUPTED
+
+
+def interrupted_message() -> str:
+    """What a Ctrl-C before any subcommand started prints (nothing was computed or written)."""
+    return "\nups3s: interrupted\n"
 
 
 def _main(argv=None) -> int:
