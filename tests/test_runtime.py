@@ -64,7 +64,10 @@ def test_command_stores_its_compiled_rollout_and_says_so(tmp_path):
                     "--duration", "1", "--out", str(tmp_path / "out")], env=env,
                    capture_output=True, text=True, timeout=600, check=True)
     entries = [p.name for p in cache.iterdir()]
-    assert any(name.startswith("jit_compiled_rollout") for name in entries), entries
+    # with its progress bar, simulate runs the rollout in parts (simulation.rollout_in_parts):
+    # the compiled tick loop is `_parts_ticks`; without progress it is `compiled_rollout`
+    assert any(name.startswith(("jit__parts_ticks", "jit_compiled_rollout"))
+               for name in entries), entries
     info = subprocess.run([sys.executable, "-m", "ups3s", "info"], env=env,
                           capture_output=True, text=True, timeout=300, check=True).stdout
     assert f"compilation cache            on ({cache})" in info
