@@ -189,21 +189,30 @@ def test_ctrl_c_where_python_cannot_raise_it_is_sent_again(monkeypatch):
 
 
 def test_ctrl_c_while_python_imports_the_command_line_is_one_line():
-    """A Ctrl-C in the first moments of ``python -m ups3s`` (while NumPy, JAX and the command
-    line are imported) used to end in a traceback from the import machinery; SIGINT is now held
-    back during the imports and lands in main's reach: one line, exit 130 (ups3s.run)."""
+    """A Ctrl-C while ``ups3s`` imports NumPy, JAX and the command line used to end in a
+    traceback from the import machinery; SIGINT is now held back during those imports and lands
+    in main's reach: one line, exit 130 (ups3s.run). The child sends itself SIGINT at the moment
+    it starts importing JAX, so the check does not depend on timing. (A Ctrl-C during Python's
+    own start-up, before any ups3s code runs, is beyond the program's reach.)"""
     import pathlib
-    import signal
     import subprocess
     import sys
-    import time
 
+    child = (
+        "import builtins, os, signal, sys\n"
+        "import ups3s\n"
+        "real = builtins.__import__\n"
+        "def hook(name, *args, **kwargs):\n"
+        "    if name == 'jax' and not getattr(hook, 'sent', False):\n"
+        "        hook.sent = True\n"
+        "        os.kill(os.getpid(), signal.SIGINT)\n"
+        "    return real(name, *args, **kwargs)\n"
+        "builtins.__import__ = hook\n"
+        "sys.argv = ['ups3s', 'info']\n"
+        "sys.exit(ups3s.run())\n")
     env = dict(os.environ, PYTHONPATH=str(pathlib.Path(__file__).resolve().parents[1]))
-    for delay in (0.05, 0.3):
-        proc = subprocess.Popen([sys.executable, "-m", "ups3s", "info"], stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True, env=env)
-        time.sleep(delay)
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=300)
-        assert proc.returncode == 130, (delay, err[-500:])
-        assert "Traceback" not in err and err.strip() == "ups3s: interrupted", (delay, err)
+    proc = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True,
+                          env=env, timeout=300)
+    assert proc.returncode == 130, proc.stderr[-800:]
+    assert "Traceback" not in proc.stderr and proc.stderr.strip() == "ups3s: interrupted", \
+        proc.stderr
