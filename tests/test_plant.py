@@ -1,6 +1,7 @@
 """The full plant and the rollout engine (issue: plant and rollout)."""
 
 import dataclasses
+import os
 
 import jax
 import jax.numpy as jnp
@@ -119,10 +120,11 @@ def _open_loop_loss(p, inputs, state0):
     return jnp.sum(roll_pitch**2) * 1e4 + jnp.mean(traj.pressure_a) * 1e-7
 
 
-def test_rollout_gradients_finite_for_every_leaf_and_match_finite_differences():
+def _check_every_leaf_gradient():
     # 30 ms open loop with the valve input crossing zero (and the pressure drops near zero in the
     # lap region). Every leaf's gradient must be finite; jax.grad must agree with central finite
     # differences (relative step 1e-5: truncation ~1e-10, round-off ~1e-16/1e-5 relative).
+    assert P.bulk_modulus.dtype == jnp.float64
     n = 30
     state0 = initial_state(ups.home_attitude(P), P)
     u = open_loop_test_input(jnp.arange(n) * 1e-3, state0.spool_position, amplitude=0.3)
@@ -142,6 +144,34 @@ def test_rollout_gradients_finite_for_every_leaf_and_match_finite_differences():
         e = jnp.zeros_like(u).at[k, i].set(1e-6)
         fd = (loss(P, u + e, state0) - loss(P, u - e, state0)) / 2e-6
         np.testing.assert_allclose(grad_u[k, i], fd, rtol=1e-5)
+
+
+def test_rollout_gradients_finite_for_every_leaf_and_match_finite_differences():
+    # Run in a child process with UPS3S_XLA_DEFAULTS=0 (ups3s_jax/runtime.py): the
+    # small-while-loop option compiles each loop as one function, which for the reverse pass of
+    # this all-leaves gradient made XLA's compile 2.3x longer (measured side by side, same load:
+    # 188 s against 81 s), the largest single cost of the suite. The option changes how loops
+    # are compiled, not the arithmetic, so the check is the same one.
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from ups3s_jax.runtime import SMALL_WHILE_LOOP_OPTION
+
+    root = Path(__file__).resolve().parents[1]
+    # this process's import of ups3s_jax appended the option to XLA_FLAGS: take it out again
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
+                     if SMALL_WHILE_LOOP_OPTION not in f)
+    env = {**os.environ, "UPS3S_XLA_DEFAULTS": "0", "XLA_FLAGS": flags, "PYTHONPATH": str(root)}
+    code = ("import sys, jax; jax.config.update('jax_enable_x64', True); "
+            "sys.path.insert(0, 'tests'); import test_plant; "
+            "from ups3s_jax.runtime import xla_status; print(xla_status()); "
+            "test_plant._check_every_leaf_gradient(); print('every-leaf gradient ok')")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd=root, env=env, timeout=900)
+    assert proc.returncode == 0 and "every-leaf gradient ok" in proc.stdout \
+        and "opted out" in proc.stdout and SMALL_WHILE_LOOP_OPTION not in proc.stdout, \
+        proc.stdout[-3000:] + proc.stderr[-3000:]
 
 
 def test_simulate_pid_paper_motion_returns_full_trajectory():
