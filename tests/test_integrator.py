@@ -14,7 +14,8 @@ import ups3s_jax as ups
 from ups3s_jax import hydraulics as hyd
 from ups3s_jax.integrate import ETDRK4, RK4, RK4Embedded, SOLVERS, etd_weights, integrate_fixed
 from ups3s_jax.metrics import error_report
-from ups3s_jax.rollout import RESOLVED_ERROR, RolloutConfig, accuracy_summary
+from ups3s_jax.rollout import (RESOLVED_ERROR, RolloutConfig, accuracy_line,
+                              accuracy_summary, reference_samples, run_closed_loop)
 from ups3s_jax.simulation import UnresolvedStepWarning
 
 P = ups.default_params()
@@ -119,7 +120,7 @@ def test_embedded_error_estimate_is_third_order_and_rk4_states_unchanged():
     assert float(e2) >= float(e_first)
 
 
-def test_rollout_diagnostic_pid_kp3000_warns_and_refinement_resolves_it():
+def test_rollout_diagnostic_pid_kp3000_warns_and_refinement_improves_it():
     # issue 17.7: PID with kp = 3000 saturates the valves and pulls chambers to the vapour
     # pressure; at the default step (2 substeps) the estimate exceeds the tolerance early on
     pid = ups.control.get_controller("pid")
@@ -130,15 +131,18 @@ def test_rollout_diagnostic_pid_kp3000_warns_and_refinement_resolves_it():
     assert s["resolved"] is False and s["max_local_error"] > RESOLVED_ERROR
     assert 0.0 <= s["worst_error_time"] < 0.3 and s["unresolved_ticks"] >= 1
     assert plain.local_error.shape == (300,) and int(plain.refined_ticks) == 0
-    # the optional in-scan refinement of those ticks (16 substeps): resolved, no warning, and
-    # nearer the 16x finer fixed step
+    # the optional in-scan refinement of those ticks (16 substeps): nearer the 16x finer fixed
+    # step, every tick within the tolerance after it, but still flagged (refinement improves a
+    # rollout, it does not certify it: docs/model.md section 6) and warned about
+    with pytest.warns(UnresolvedStepWarning, match="refined"):
+        traj = ups.simulate(P, pid, hot, duration=0.3, config=RolloutConfig(refine_substeps=16))
     with warnings.catch_warnings():
         warnings.simplefilter("error", UnresolvedStepWarning)
-        traj = ups.simulate(P, pid, hot, duration=0.3, config=RolloutConfig(refine_substeps=16))
         fine = ups.simulate(P, pid, hot, duration=0.3,
                             config=RolloutConfig(substeps=32, refine_substeps=0))
-    assert bool(traj.resolved) and 0 < int(traj.refined_ticks) < 300
+    assert not bool(traj.resolved) and 0 < int(traj.refined_ticks) < 300
     assert float(jnp.max(traj.local_error)) <= RESOLVED_ERROR
+    assert "refined" in accuracy_line(traj) and "NOT RESOLVED" in accuracy_line(traj)
     dev = lambda tr: float(jnp.max(jnp.abs(tr.q - fine.q)))  # noqa: E731
     assert dev(traj) < 0.5 * dev(plain), (dev(traj), dev(plain))
     # the old RK4 path: the states of the unrefined run, no estimate, no warning
@@ -152,6 +156,34 @@ def test_rollout_diagnostic_pid_kp3000_warns_and_refinement_resolves_it():
     nominal = ups.simulate(P, pid, duration=0.3)
     assert bool(nominal.resolved) and int(nominal.refined_ticks) == 0
     assert float(jnp.max(nominal.local_error)) < 1e-2 * RESOLVED_ERROR
+
+
+def test_quantised_loop_amplifies_a_perturbation_the_smooth_loop_keeps():
+    # The short version of the sweep verification's finding (docs/model.md section 6): the x1
+    # quantiser (9e-5 m) makes the closed loop a discontinuous map of its state, so a start
+    # perturbation far below any physical resolution flips readings by a quantisation step and
+    # grows; without the quantiser (same noise) it stays at its size. The sweep samples the
+    # default step "gets wrong" in mean z_c are of this kind: their 32-substep reference moves
+    # by more than 1 % under such a perturbation. Hand-set PID, nominal plant, 0.5 s.
+    from ups3s_jax.plant import initial_state
+    from ups3s_jax.references import paper_motion
+    from ups3s_jax.sensors import SensorConfig
+    from ups3s_jax.simulation import control_times
+    pid = ups.control.get_controller("pid")
+    refs = reference_samples(paper_motion(control_times(0.5, 1e-3)), P)
+    start = initial_state(refs.q[0], P)
+
+    def attitude(resolution, yaw_offset):
+        s0 = start._replace(q=start.q + jnp.asarray([0.0, 0.0, 1.0]) * yaw_offset)
+        return run_closed_loop(P, pid, pid.default_gains(), refs, s0, jax.random.PRNGKey(0),
+                               SensorConfig(displacement_resolution=resolution)).q
+
+    q = np.asarray(jax.jit(jax.vmap(attitude))(jnp.asarray([9e-5, 9e-5, 0.0, 0.0]),
+                                                jnp.asarray([0.0, 1e-6, 0.0, 1e-6])))
+    quantised = float(np.max(np.abs(q[1] - q[0])))
+    smooth = float(np.max(np.abs(q[3] - q[2])))
+    assert smooth < 1.5e-6, smooth          # measured 1.0e-6: the loop damps it
+    assert quantised > 5e-6, quantised      # measured 1.4e-5: a reading flipped, then more
 
 
 def test_etdrk4_weights_and_stiff_scalar_mode():

@@ -62,9 +62,10 @@ class RolloutConfig(NamedTuple):
     ``RESOLVED_ERROR``); refine_substeps (default 0: off, the rollout is flagged instead; see
     docs/model.md section 6 for why): a tick whose estimate exceeds the tolerance is
     integrated again with this many substeps (inside the scan; 0: off; only with a solver that
-    estimates its error). Under vmap the whole batch takes the refined branch at such a tick and
-    each sample keeps its own result. A fixed finer step for checks:
-    ``RolloutConfig(substeps=N, refine_substeps=0)``.
+    estimates its error); the rollout stays flagged (``Trajectory.resolved`` False): the
+    refinement makes it more accurate, it does not certify it. Under vmap the whole batch takes
+    the refined branch at such a tick and each sample keeps its own result. A fixed finer step
+    for checks: ``RolloutConfig(substeps=N, refine_substeps=0)``.
     """
 
     dt: float = 1e-3
@@ -93,8 +94,10 @@ class Trajectory(NamedTuple):
     Accuracy diagnostic (computed inside the scan from the solver's local error estimate; NaN /
     True when the solver has none): local_error (N,) the largest scaled local error estimate of
     the tick's substeps (:func:`scaled_error`, dimensionless); resolved () bool, every tick's
-    estimate <= ``RESOLVED_ERROR`` (and not diverged); worst_error_time () s, the tick with the
-    largest estimate; refined_ticks () int, the ticks integrated again with
+    estimate at the rollout's own step <= ``RolloutConfig.error_tolerance`` (and not
+    diverged): a rollout with refined ticks is not resolved (the refinement makes it more
+    accurate, it does not certify it); worst_error_time () s, the tick with the largest
+    estimate; refined_ticks () int, the ticks integrated again with
     ``RolloutConfig.refine_substeps`` because their first estimate exceeded the tolerance (their
     local_error is the refined one).
     """
@@ -162,13 +165,16 @@ def accuracy_line(traj: Trajectory, tolerance: float = RESOLVED_ERROR) -> str:
     s = accuracy_summary(traj, tolerance)
     if s["resolved"] is None:
         return "step: no accuracy estimate (solver without one)"
-    refined = "" if not s["refined_ticks"] else f"; {s['refined_ticks']} tick(s) refined"
     if s["resolved"]:
         return (f"step: resolved (largest local error estimate {s['max_local_error']:.1e} <= "
-                f"{s['tolerance']:.0e}{refined})")
+                f"{s['tolerance']:.0e})")
+    if s["refined_ticks"] and not s["unresolved_ticks"]:
+        return (f"step: NOT RESOLVED - {s['refined_ticks']} tick(s) had a local error estimate "
+                f"over {s['tolerance']:.0e} and were refined (refinement does not certify a "
+                f"rollout); rerun with more --substeps")
     return (f"step: NOT RESOLVED - local error estimate {s['max_local_error']:.1e} > "
             f"{s['tolerance']:.0e} at t = {s['worst_error_time']:.3f} s "
-            f"({s['unresolved_ticks']} tick(s) over{refined}); rerun with more --substeps")
+            f"({s['unresolved_ticks']} tick(s) over); rerun with more --substeps")
 
 
 def reference_samples(reference: Reference, p: Params) -> ReferenceSample:
@@ -336,7 +342,11 @@ def loop_trajectory(p: Params, refs: ReferenceSample, records,
     diverged, first_bad = divergence(refs.t, states.q, out.pressure_a, out.pressure_b, p)
     estimate = jnp.where(jnp.isnan(local_error), -jnp.inf, local_error)
     worst = jnp.argmax(estimate)
-    resolved = ~diverged & jnp.all(~(local_error > config.error_tolerance))
+    # a refined tick's first estimate exceeded the tolerance: the refinement improves the states
+    # but does not certify the rollout (docs/model.md section 6: rollouts within the tolerance
+    # after refinement were measured off by up to 8 % in mean z_c)
+    resolved = (~diverged & jnp.all(~(local_error > config.error_tolerance))
+                & ~jnp.any(refined))
     return Trajectory(refs.t, states.q, states.omega, refs.q, refs.qdot, out.leg_lengths,
                       out.displacement, refs.displacement, out.velocity, out.pressure_a,
                       out.pressure_b, states.spool_position, u, out.actuator_force, diverged,

@@ -105,11 +105,15 @@ def unresolved_message(traj: Trajectory, config: RolloutConfig) -> str | None:
     s = accuracy_summary(traj, config.error_tolerance)
     if s["resolved"] is not False or bool(traj.diverged):
         return None
+    rerun = (f"rerun with more substeps (RolloutConfig(substeps={4 * config.substeps}), CLI "
+             f"--substeps {4 * config.substeps}) to check the result")
+    if s["refined_ticks"] and not s["unresolved_ticks"]:
+        return (f"the step may not resolve this rollout: {s['refined_ticks']} tick(s) had a "
+                f"local error estimate over {s['tolerance']:.0e} and were refined (refinement "
+                f"does not certify a rollout); {rerun}")
     return (f"the step may not resolve this rollout: local error estimate "
             f"{s['max_local_error']:.2e} > {s['tolerance']:.0e} (worst at t = "
-            f"{s['worst_error_time']:.3f} s, {s['unresolved_ticks']} tick(s) over); rerun with "
-            f"more substeps (RolloutConfig(substeps={4 * config.substeps}), CLI --substeps "
-            f"{4 * config.substeps}) to check the result")
+            f"{s['worst_error_time']:.3f} s, {s['unresolved_ticks']} tick(s) over); {rerun}")
 
 
 def control_times(duration: float, dt: float = 1e-3, dtype=None):

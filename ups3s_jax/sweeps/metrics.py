@@ -18,7 +18,8 @@ For a trajectory of N samples at the control period dt (s):
   local_error                -, the rollout's largest scaled local error estimate (its step's
                              accuracy diagnostic, ``rollout.scaled_error``; NaN if the solver
                              gives none)
-  resolved                   bool, local_error <= ``rollout.RESOLVED_ERROR`` and not diverged
+  resolved                   bool, ``Trajectory.resolved``: local_error <= the tolerance, no
+                             refined tick, and not diverged
                              (True when the solver gives no estimate)
   worst_error_time           s, the tick with the largest estimate
   refined_ticks              -, ticks integrated again with RolloutConfig.refine_substeps

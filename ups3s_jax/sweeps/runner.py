@@ -341,8 +341,8 @@ def summarize(result: SweepResult, list_limit: int = 1000) -> dict:
         "refine_substeps": int(np.max(m["refined_substeps"])) if refined.any() else 0,
         "unresolved_samples": np.flatnonzero(unresolved)[:list_limit].tolist(),
         "unresolved_definition": "the rollout's local error estimate above "
-                                 "rollout.RESOLVED_ERROR after its in-scan refinement "
-                                 "(docs/model.md section 6)",
+                                 "rollout.RESOLVED_ERROR at some tick (refined or not; "
+                                 "docs/model.md section 6)",
         "failure_definition": "diverged or end-stop contact (displacement outside [0, S])",
         "statistics_exclude": "diverged samples (and samples not yet done)",
         "diverged_samples": np.flatnonzero(div)[:list_limit].tolist(),
