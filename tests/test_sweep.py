@@ -431,8 +431,15 @@ def test_summary_reports_samples_the_step_does_not_resolve():
     metrics["resolved"] = np.array([1, 0, 1, 0, 1], float)
     metrics["diverged"] = np.array([0, 0, 0, 1, 0], float)
     metrics["zc_mean_whole"] = np.array([1e-3, 1e-3, 1e-3, np.nan, 1e-3])
+    metrics["zc_mean"] = np.array([1e-3, 5e-2, 3e-3, np.nan, 2e-3])
     s = summary(metrics)
     assert s["n_unresolved"] == 1 and s["unresolved_samples"] == [1]
+    # the unresolved sample's number is not averaged in; metrics_all shows it for comparison
+    assert s["metrics"]["zc_mean"]["n"] == 3
+    assert s["metrics"]["zc_mean"]["mean"] == pytest.approx(2e-3)
+    assert s["metrics_all"]["zc_mean"]["n"] == 4
+    assert s["metrics_all"]["zc_mean"]["max"] == pytest.approx(5e-2)
+    assert [w["resolved"] for w in s["worst_zc_mean"]][:1] == [False]
     old = {k: v for k, v in metrics.items() if k != "resolved"}
     old["min_pressure"] = np.array([1.6e6, -2e4, -5e3, -3e4, 2e5])
     assert UNRESOLVED_PRESSURE_PA == -1e4

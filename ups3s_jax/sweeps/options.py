@@ -143,8 +143,8 @@ def print_summary(result, stream=None) -> None:
     if s.get("n_unresolved"):
         shown = s["unresolved_samples"][:10]
         p(f"  {s['n_unresolved']} sample(s) NOT RESOLVED by the step (local error estimate over "
-          f"its tolerance; rerun them with more --substeps, docs/model.md section 6): {shown}"
-          + (" ..." if s["n_unresolved"] > 10 else ""))
+          f"its tolerance; excluded from the statistics; rerun them with more --substeps, "
+          f"docs/model.md section 6): {shown}" + (" ..." if s["n_unresolved"] > 10 else ""))
     if isinstance(result.timing.get("refinement"), str):
         p(f"  refinement {result.timing['refinement']}")
     if s["diverged_samples"]:
@@ -152,7 +152,8 @@ def print_summary(result, stream=None) -> None:
         p(f"  diverged samples (excluded from the statistics): {shown}"
           + (" ..." if len(s["diverged_samples"]) > 10 else ""))
     ms = s["metrics"]
-    p(f"  over {ms['zc_mean'].get('n', 0)} non-diverged samples, window t >= {w:g} s:")
+    p(f"  over {ms['zc_mean'].get('n', 0)} trusted samples (not diverged, resolved), "
+      f"window t >= {w:g} s:")
     for key, label in (("zc_mean", "mean z_c"), ("zc_peak", "peak z_c"), ("zc_rms", "RMS z_c"),
                        ("yaw_error_peak", "peak yaw error"), ("peak_leg_force", "peak leg force"),
                        ("peak_pressure", "peak pressure"), ("saturation_time", "saturation time")):

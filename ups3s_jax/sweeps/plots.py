@@ -80,12 +80,13 @@ def _reduce_to(result, arr, x, y, reducer):
 
 def plot_heatmap(result: SweepResult, metric: str = "zc_mean", x: str | None = None,
                  y: str | None = None, title: str | None = None, vmax: float | None = None):
-    """Mean over replicates (diverged excluded) of ``metric`` on the (x, y) grid; cells with a
+    """Mean over replicates (diverged and unresolved excluded: ``SweepResult.trusted``) of
+    ``metric`` on the (x, y) grid; cells with a
     diverged replicate are marked with their diverged count."""
     import warnings
 
     x, y = _two_axes(result, x, y)
-    vals = np.where(result.ok(), result.metrics[metric], np.nan)
+    vals = np.where(result.trusted(), result.metrics[metric], np.nan)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         grid = _reduce_to(result, vals, x, y, lambda a: np.nanmean(a, -1))
@@ -136,16 +137,18 @@ def _ticks(ax, xv, yv):
 
 def plot_distribution(results: dict, metric: str = "zc_mean", bins: int = 30,
                       title: str | None = None):
-    """Histogram and empirical CDF of ``metric`` over the non-diverged samples of each sweep
-    (``results``: {label: SweepResult}); the legend gives n and the number diverged."""
+    """Histogram and empirical CDF of ``metric`` over the trusted samples of each sweep (not
+    diverged, resolved by the step: ``SweepResult.trusted``; ``results``: {label:
+    SweepResult}); the legend gives n and the numbers diverged and unresolved."""
     fig = _figure(figsize=(11, 4.2), constrained_layout=True)
     ax1, ax2 = fig.subplots(1, 2)
-    finite = [np.asarray(r.metrics[metric])[r.ok()] for r in results.values()]
+    finite = [np.asarray(r.metrics[metric])[r.trusted()] for r in results.values()]
     allv = np.concatenate([f[np.isfinite(f)] for f in finite]) if finite else np.zeros(0)
     edges = np.histogram_bin_edges(allv, bins=bins) if allv.size else bins
     for (label, r), v in zip(results.items(), finite):
         v = v[np.isfinite(v)]
-        lab = f"{label} (n={v.size}, diverged {int(r.diverged.sum())})"
+        lab = (f"{label} (n={v.size}, diverged {int(r.diverged.sum())}, unresolved "
+               f"{int((r.ok() & ~r.trusted()).sum())})")
         ax1.hist(v, bins=edges, histtype="step", lw=1.5, label=lab)
         s = np.sort(v)
         ax2.step(s, np.arange(1, s.size + 1) / max(s.size, 1), where="post", label=lab)
@@ -157,7 +160,8 @@ def plot_distribution(results: dict, metric: str = "zc_mean", bins: int = 30,
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    fig.suptitle(title or f"distribution of {_LABELS.get(metric, metric)} (diverged excluded)")
+    fig.suptitle(title or f"distribution of {_LABELS.get(metric, metric)} "
+                          "(diverged and unresolved excluded)")
     return fig
 
 
@@ -225,11 +229,12 @@ def plot_comparison(results: dict, metric: str = "zc_mean", title: str | None = 
     stats = {"mean": [], "median": [], "p95": [], "max": []}
     fails = {c: [] for c in CATEGORIES[1:]}
     for label, r in results.items():
-        v = np.asarray(r.metrics[metric])[r.ok()]
+        v = np.asarray(r.metrics[metric])[r.trusted()]
         v = v[np.isfinite(v)]
         s = np.sort(v)
         axes[0].step(s, np.arange(1, s.size + 1) / max(s.size, 1), where="post",
-                     label=f"{label} (diverged {int(r.diverged.sum())})")
+                     label=f"{label} (diverged {int(r.diverged.sum())}, unresolved "
+                           f"{int((r.ok() & ~r.trusted()).sum())})")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             stats["mean"].append(np.mean(v) if v.size else np.nan)
@@ -251,7 +256,7 @@ def plot_comparison(results: dict, metric: str = "zc_mean", title: str | None = 
     axes[1].set_xticklabels(labels, fontsize=8, rotation=25, ha="right")
     axes[1].set_ylabel(_LABELS.get(metric, metric))
     axes[1].legend(fontsize=7)
-    axes[1].set_title("over non-diverged samples")
+    axes[1].set_title("over trusted samples (diverged and unresolved excluded)")
     w = 0.8 / len(fails)
     for k, (name, vals) in enumerate(fails.items()):
         axes[2].bar(xs + (k - 1) * w, vals, w, label=name, color=_CAT_COLORS[k + 1])

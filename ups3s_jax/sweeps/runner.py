@@ -205,17 +205,22 @@ class SweepResult:
                             | self.metrics["end_stop"].astype(bool))
 
     def ok(self) -> np.ndarray:
-        """Done and not diverged: the samples the statistics average over."""
+        """Done and not diverged."""
         return self.done & ~self.metrics["diverged"].astype(bool)
+
+    def trusted(self) -> np.ndarray:
+        """Done, not diverged and resolved by the step's accuracy diagnostic: the samples the
+        statistics and the distribution plots average over."""
+        return self.ok() & ~_unresolved(self.metrics)
 
     def summary(self) -> dict:
         return summarize(self)
 
     def grid_stat(self, metric: str = "zc_mean", stat: str = "mean") -> np.ndarray:
         """``stat`` (mean, median, max, p95, std, or "diverged_fraction", "end_stop_fraction",
-        "saturated_fraction", "failed_fraction") of a metric over the replicates of each grid
-        point, diverged samples excluded from the numeric statistics; grid shape (NaN where a
-        cell has no valid sample)."""
+        "saturated_fraction", "failed_fraction", "unresolved_fraction") of a metric over the
+        replicates of each grid point, diverged and unresolved samples excluded from the numeric
+        statistics (``trusted``); grid shape (NaN where a cell has no trusted sample)."""
         shape = self.spec.grid_shape or ()
         nrep = self.spec.n_samples
         done = self.done.reshape(shape + (nrep,))
@@ -224,6 +229,7 @@ class SweepResult:
             "end_stop_fraction": self.metrics["end_stop"],
             "saturated_fraction": self.metrics["saturation_time"] > 0,
             "failed_fraction": self.failed,
+            "unresolved_fraction": self.ok() & ~self.trusted(),
         }
         if metric in flags:  # grid_stat("diverged_fraction") reads as the stat
             stat = metric
@@ -233,7 +239,7 @@ class SweepResult:
                 return np.where(done.sum(-1) > 0,
                                 np.sum(np.where(done, f, 0), -1) / np.maximum(done.sum(-1), 1),
                                 np.nan)
-        x = np.where(self.ok(), self.metrics[metric], np.nan).reshape(shape + (nrep,))
+        x = np.where(self.trusted(), self.metrics[metric], np.nan).reshape(shape + (nrep,))
         fn = {"mean": np.nanmean, "median": np.nanmedian, "max": np.nanmax, "std": np.nanstd,
               "p95": lambda a, axis: np.nanpercentile(a, 95, axis=axis)}
         if stat not in fn:
@@ -319,13 +325,17 @@ def _stats(x: np.ndarray) -> dict:
 
 
 def summarize(result: SweepResult, list_limit: int = 1000) -> dict:
-    """Statistics over the done, non-diverged samples (diverged ones are failures, counted and
-    listed, never averaged), failure counts and the worst samples."""
+    """Statistics over the trusted samples: done, not diverged and resolved by the step's
+    accuracy diagnostic. Diverged samples are failures, unresolved ones are numbers the step
+    cannot vouch for: both are counted and listed, never averaged in (``metrics_all`` gives the
+    statistics with the unresolved samples included, for comparison). Also failure counts and
+    the worst samples."""
     m, done, ok = result.metrics, result.done, result.ok()
     div = result.diverged
     end = done & m["end_stop"].astype(bool)
     sat = done & (m["saturation_time"] > 0)
     unresolved = ok & _unresolved(m)
+    trusted = result.trusted()
     refined = done & (np.asarray(m.get("refined_substeps", np.zeros(result.n))) > 0)
     out = {
         "n_samples": result.n,
@@ -344,18 +354,22 @@ def summarize(result: SweepResult, list_limit: int = 1000) -> dict:
                                  "rollout.RESOLVED_ERROR at some tick (refined or not; "
                                  "docs/model.md section 6)",
         "failure_definition": "diverged or end-stop contact (displacement outside [0, S])",
-        "statistics_exclude": "diverged samples (and samples not yet done)",
+        "statistics_exclude": "diverged and unresolved samples (and samples not yet done)",
         "diverged_samples": np.flatnonzero(div)[:list_limit].tolist(),
         "end_stop_samples": np.flatnonzero(end)[:list_limit].tolist(),
-        "metrics": {k: _stats(np.where(ok, np.asarray(m[k], float), np.nan))
+        "metrics": {k: _stats(np.where(trusted, np.asarray(m[k], float), np.nan))
                     for k in METRICS if k not in BOOL_METRICS + ("first_bad_time",)},
     }
+    if unresolved.any():
+        out["metrics_all"] = {k: _stats(np.where(ok, np.asarray(m[k], float), np.nan))
+                              for k in METRICS if k not in BOOL_METRICS + ("first_bad_time",)}
     if div.any():
         out["first_bad_time_of_diverged"] = _stats(np.where(div, m["first_bad_time"], np.nan))
         out["diverged_values"] = {k: v[div][:20].tolist() for k, v in result.values.items()}
     zc = np.where(ok, m["zc_mean"], -np.inf)
     worst = np.argsort(-zc)[:5]
     out["worst_zc_mean"] = [{"sample": int(i), "zc_mean": float(m["zc_mean"][i]),
+                             "resolved": bool(not unresolved[i]),
                              **{k: np.asarray(v[i]).tolist() for k, v in result.values.items()}}
                             for i in worst if np.isfinite(zc[i])]
     return out
