@@ -25,7 +25,9 @@ from tuning.methods import (CMAES, LBFGS, Adam, AugmentedLagrangian, GaussNewton
                             NelderMead, Tolerance, tune)
 from tuning.problem import make_problem  # noqa: E402
 
-METHODS = [Adam(), LBFGS(), GaussNewton(), NelderMead(), CMAES()]
+# Gauss-Newton with Broyden updates (GaussNewton() makes them from 16 parameters on; plain
+# Levenberg-Marquardt is covered by the constraint test)
+METHODS = [Adam(), LBFGS(), GaussNewton(broyden=3), NelderMead(), CMAES()]
 
 
 @pytest.fixture(scope="module")
@@ -98,14 +100,19 @@ def test_time_budget_excludes_compile_and_stops(problem, programs):
 
 
 def test_resume_is_bit_identical(problem, programs, tmp_path):
-    for method in (LBFGS(), CMAES()):
+    # Gauss-Newton-Broyden cut after 3 calls: inside a Broyden phase, so the resumed run
+    # rebuilds the phase's Jacobian and residual vectors (the log keeps inner products only)
+    for method, cut in ((LBFGS(), 6), (CMAES(), 6), (GaussNewton(broyden=3), 3)):
         full = tune(problem, method, max_evals=12, seed=3, programs=programs)
         ckpt = tmp_path / f"{method.name}.npz"
-        part = tune(problem, method, max_evals=6, seed=3, programs=programs, checkpoint=ckpt)
-        assert part.n_evals <= 6 and ckpt.exists()
+        part = tune(problem, method, max_evals=cut, seed=3, programs=programs,
+                    checkpoint=ckpt)
+        assert part.n_evals <= cut and ckpt.exists()
         resumed = tune(problem, method, max_evals=12, seed=3, programs=programs,
                        checkpoint=ckpt, resume=True)
         assert resumed.n_replayed > 0
+        if isinstance(method, GaussNewton):
+            assert "r" in set(full.history["kind"]) and resumed.compile_s["rebuild on resume"] > 0
         np.testing.assert_array_equal(resumed.history["loss"], full.history["loss"])
         np.testing.assert_array_equal(resumed.best_theta, full.best_theta)
         # a checkpoint of another run is refused, naming what differs
@@ -154,14 +161,15 @@ class ToyProblem:
         (v, aux), g = jax.value_and_grad(self.al_objective, has_aux=True)(theta, key, lam, mu)
         return v, g, aux
 
-    def gauss_newton(self, theta, key, lam, mu):
-        def res(th):
-            r, terms, g, gt = self._parts(th)
-            rc = jnp.maximum(0.0, lam + mu * g) / jnp.sqrt(2 * mu)
-            return jnp.concatenate([r, rc]), (terms, g, gt)
-        jac, aux = jax.jacfwd(res, has_aux=True)(theta)
-        r, _ = res(theta)
-        return jnp.sum(r**2) - jnp.sum(lam**2) / (2 * mu), jac.T @ jac, jac.T @ r, aux
+    def al_residuals(self, theta, key, lam, mu):
+        r, terms, g, gt = self._parts(theta)
+        rc = jnp.maximum(0.0, lam + mu * g) / jnp.sqrt(2 * mu)
+        return jnp.concatenate([r, rc]), (terms, g, gt)
+
+    def residual_jacobian(self, theta, key, lam, mu):
+        jac, aux = jax.jacfwd(self.al_residuals, has_aux=True)(theta, key, lam, mu)
+        r, _ = self.al_residuals(theta, key, lam, mu)
+        return jnp.sum(r**2) - jnp.sum(lam**2) / (2 * mu), jac, r, aux
 
 
 @pytest.mark.parametrize("inner", [LBFGS(), GaussNewton()], ids=lambda m: m.name)

@@ -271,6 +271,8 @@ def _method_values():
     from .methods import CMAES, LBFGS, Adam, GaussNewton, NelderMead
 
     return {"adam": Adam(), "lbfgs": LBFGS(), "gauss-newton": GaussNewton(),
+            # without the Broyden updates that GaussNewton() makes from 16 parameters on
+            "gauss-newton-plain": GaussNewton(broyden=0),
             "nelder-mead": NelderMead(), "cma-es": CMAES(),
             # stochastic problems: a fresh batch of plant samples per Jacobian
             "gauss-newton-resample": GaussNewton(resample=True),
@@ -480,15 +482,19 @@ def merge_studies(paths, out="benchmarks/results", eval_duration: float = 10.0,
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     study = None
+    stale = False           # a later study replaced the compound or rich runs
     for path in paths:
         s = json.loads(pathlib.Path(path).read_text())
         if study is None:
             study = s
         else:
             study["problems"].update(s["problems"])
+            stale |= bool({"compound", "rich"} & set(s["problems"]))
     for problem, method, path in replace:
         replace_method_runs(study, json.loads(pathlib.Path(path).read_text()), problem, method)
-    if {"compound", "rich"} <= set(study["problems"]) and not study.get("rich_vs_compound"):
+        stale |= problem in ("compound", "rich")
+    if {"compound", "rich"} <= set(study["problems"]) and (stale
+                                                          or not study.get("rich_vs_compound")):
         study["rich_vs_compound"] = rich_vs_compound(study, eval_duration,
                                                      study.get("horizon_s", 2.0))
     write_json(out / "tuning_methods.json", study)
@@ -556,7 +562,8 @@ def replace_method_runs(study: dict, other: dict, problem: str, method: str,
 
 def _program_of(method: str, program: str) -> bool:
     return {"adam": program.startswith("adam"), "lbfgs": program in ("fg", "gn"),
-            "gauss-newton": program in ("gn", "f"),
+            "gauss-newton": program in ("gn", "f", "r"),
+            "gauss-newton-plain": program in ("gn", "f"),
             "gauss-newton-resample": program in ("gn", "f"),
             "gauss-newton-4": program in ("gn", "f", "f_batch4"), "nelder-mead": program == "f",
             "cma-es": program.startswith("f_batch") or program == "f"}[method]

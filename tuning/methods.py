@@ -74,6 +74,10 @@ FAILED_VALUE = 1e12        # what a gradient-free method is told about a failed 
 # constraints' scaled units (tuning/constraints.py: 1e-3 = 0.1 % of F_max, 100 Pa, ...): an
 # augmented Lagrangian approaches the boundary from outside
 FEASIBILITY_TOL = 1e-3
+# Gauss-Newton's Broyden updates (GaussNewton.broyden None): on from this many free parameters,
+# where a forward-mode Jacobian costs ~n + 5 forward rollouts (docs/tuning.md)
+BROYDEN_MIN_PARAMS = 16
+BROYDEN_STEPS = 10
 
 
 @dataclasses.dataclass(frozen=True)
@@ -165,6 +169,8 @@ class Evaluator:
         # compiled programs by name; a dict shared between tune() calls on the same problem
         # reuses them (the compile time is then counted by the first call only)
         self._programs: dict[str, Any] = {} if programs is None else programs
+        self._trees: dict = {}
+        self.last_raw = None                 # the unreduced outputs of the last computed call
         self._log: list[tuple] = []
         self._replay = list(replay or [])
         self.n_replayed = 0
@@ -212,8 +218,31 @@ class Evaluator:
             dt = time.perf_counter() - t0
             self._compile_since_mark += self.clock() - c0
             self.compile_s[name] = self.compile_s.get(name, 0.0) + dt
-            self._programs[name] = (compiled, lowered.out_tree, dt)
+            self._programs[name] = (compiled, lowered.out_tree, dt, lowered.out_info)
         return self._programs[name][:2]
+
+    def _reduced_tree(self, kind, fn, inputs, reduce):
+        """The pytree structure of ``reduce``'s result for program ``kind`` (from the
+        program's output shapes: no computation)."""
+        key = ("reduced-tree", kind, reduce.__qualname__)
+        if key not in self._trees:
+            shapes = self._programs[kind][3]
+            example = jax.tree.map(lambda a: np.zeros(a.shape, a.dtype), shapes)
+            self._trees[key] = jax.tree.structure(reduce(example, structure_only=True))
+        return self._trees[key]
+
+    def raw(self, kind: str, fn, inputs: tuple):
+        """Program ``kind``'s outputs (numpy leaves), computed, not logged, not counted and
+        with its time left out of ``elapsed`` (like a compile): a method that resumes from a
+        checkpoint rebuilds a large output that the log keeps only in reduced form (the
+        programs are deterministic, so the rebuilt output is bit-identical)."""
+        compiled, _ = self.program(kind, fn, *inputs)
+        t0, c0 = time.perf_counter(), self.clock()
+        out = jax.tree.map(np.asarray, jax.device_get(compiled(*inputs)))
+        self._compile_since_mark += self.clock() - c0
+        self.compile_s["rebuild on resume"] = (self.compile_s.get("rebuild on resume", 0.0)
+                                               + time.perf_counter() - t0)
+        return out
 
     def _theta(self, theta):
         return np.asarray(theta, self.dtype)
@@ -223,13 +252,22 @@ class Evaluator:
 
     # -------------------------------------------------------------- the one call
 
-    def call(self, kind: str, fn, inputs: tuple, n_evals: int, rows: Callable):
+    def call(self, kind: str, fn, inputs: tuple, n_evals: int, rows: Callable,
+             reduce: Callable | None = None, digest_extra=()):
         """Run program ``kind`` (compiled from ``fn`` on ``inputs``) or answer it from the
         replay log; record the evaluations ``rows(outputs)`` gives: a list of (theta, LossTerms,
-        objective, g, g_true) tuples. Returns the outputs pytree (numpy leaves)."""
-        leaves_in = jax.tree.leaves(inputs)
+        objective, g, g_true) tuples. Returns the outputs pytree (numpy leaves).
+
+        reduce: a function of the program's outputs (numpy leaves) giving what is logged and
+        returned instead (a large output, such as a Jacobian, reduced to what the method needs;
+        it runs only when the call is computed, never on replay, and the structure of what it
+        returns must not depend on the values); digest_extra: arrays that the answer also
+        depends on (the reduction's data), digested with the inputs."""
+        leaves_in = jax.tree.leaves(inputs) + [np.asarray(a) for a in digest_extra]
         digest = _digest(kind, leaves_in)
         compiled, out_tree = self.program(kind, fn, *inputs)
+        if reduce is not None:
+            out_tree = self._reduced_tree(kind, fn, inputs, reduce)
         outputs = None
         if self._replay:
             entry = self._replay[0]
@@ -249,6 +287,8 @@ class Evaluator:
             self._check_budget(n_evals)
             outputs = jax.device_get(compiled(*inputs))
             outputs = jax.tree.map(np.asarray, outputs)
+            if reduce is not None:
+                outputs = jax.tree.map(np.asarray, reduce(outputs))
             elapsed = self.elapsed()
             self._log.append((kind, digest, elapsed, n_evals, jax.tree.leaves(outputs)))
         else:
@@ -320,7 +360,7 @@ class Evaluator:
         def rows(out):
             val, (terms, g, g_true) = out[0], out[-1]
             # a gradient / Jacobian that is not finite makes the evaluation a failure too
-            bad = any(not np.all(np.isfinite(x)) for x in out[1:-1])
+            bad = any(not np.all(np.isfinite(x)) for x in jax.tree.leaves(out[1:-1]))
             return [(theta, terms, val, g, g_true, bad)]
         return rows
 
@@ -347,13 +387,48 @@ class Evaluator:
                         (th, self.key(key_index), lam, mu), 1, self._rows_single(th))
         return float(out[0]), np.asarray(out[1], float)
 
-    def gn(self, theta, key_index: int = 0):
-        """(objective, J^T J (n, n), J^T r (n,)) at theta (residual form)."""
+    def gn_inputs(self, theta, key_index: int = 0):
         th = self._theta(theta)
         lam, mu = self._lm()
-        out = self.call("gn", self.problem.gauss_newton, (th, self.key(key_index), lam, mu), 1,
-                        self._rows_single(th))
+        return th, self.key(key_index), lam, mu
+
+    def gn(self, theta, key_index: int = 0):
+        """(objective, J^T J (n, n), J^T r (n,)) at theta (residual form), from the Jacobian
+        program (``TuningProblem.residual_jacobian``); the log keeps the reduced pieces, and
+        ``last_raw`` the Jacobian and residuals (J (m, n), r (m,)) when the call was computed
+        (None when it was answered from a checkpoint)."""
+        inputs = self.gn_inputs(theta, key_index)
+        holder = {}
+
+        def reduce(out, structure_only=False):
+            val, jac, r, aux = out
+            if not structure_only:
+                holder["raw"] = (jac, r)
+            return val, jac.T @ jac, jac.T @ r, aux
+
+        out = self.call("gn", self.problem.residual_jacobian, inputs, 1,
+                        self._rows_single(inputs[0]), reduce=reduce)
+        self.last_raw = holder.get("raw")
         return float(out[0]), np.asarray(out[1], float), np.asarray(out[2], float)
+
+    def residuals(self, theta, key_index: int, reduce, digest_extra=()):
+        """Objective and ``reduce(r)`` of the residual vector r (M + k,) at theta (one
+        forward rollout, program "r"): the log keeps only the reduction (e.g. the inner
+        products a Broyden update needs). ``reduce(r, structure_only)`` -> tuple of arrays.
+        Returns (objective, reduction)."""
+        th = self._theta(theta)
+        lam, mu = self._lm()
+        const = float(np.sum(np.asarray(lam, float) ** 2) / (2.0 * float(mu)))
+        fn = self.problem.al_residuals
+
+        def red(out, structure_only=False):
+            r, aux = out
+            return float(np.sum(np.asarray(r, float) ** 2)) - const, \
+                reduce(r, structure_only), aux
+
+        out = self.call("r", fn, (th, self.key(key_index), lam, mu), 1,
+                        self._rows_single(th), reduce=red, digest_extra=digest_extra)
+        return float(out[0]), tuple(np.asarray(a, float) for a in out[1])
 
     def f_batch(self, thetas, key_index: int = 0) -> np.ndarray:
         """Objective of P thetas (P, n) at once (vmapped; P evaluations)."""
@@ -639,8 +714,8 @@ class LBFGS(Method):
 class GaussNewton(Method):
     """Levenberg-Marquardt on the loss's residual vector (tuning/loss.py
     ``trajectory_residuals``; the loss is their sum of squares). Per accepted step one Jacobian
-    by forward mode (``jax.jacfwd``: one tangent per free parameter, batched; only J^T J and
-    J^T r leave the program), then trial steps (forward evaluations) solving
+    by forward mode (``jax.jacfwd``: one tangent per free parameter, batched; the log keeps
+    only J^T J and J^T r), then trial steps (forward evaluations) solving
     (J^T J + lambda diag(J^T J)) d = -J^T r. A trial that lowers the loss is accepted and lambda
     shrinks by the gain ratio (Nielsen's rule, at most x ``down``); a worse or failed one is
     rejected and lambda grows x ``up``. Key index 0 (on a stochastic problem: one fixed batch of
@@ -655,7 +730,21 @@ class GaussNewton(Method):
     ``trials`` > 1: per Jacobian, the steps for ``trials`` damping values (lambda x 10^k,
     k = -1, 0, 1, ...) are evaluated as one vmapped batch and the best is taken (when a Jacobian
     costs many forward rollouts - 65 tangents - a batch of trial rollouts is cheap beside it and
-    saves the Jacobians that rejected steps would cost)."""
+    saves the Jacobians that rejected steps would cost).
+
+    ``broyden`` (steps per full Jacobian; None: ``BROYDEN_STEPS`` = 10 from
+    ``BROYDEN_MIN_PARAMS`` = 16 free parameters on, 0 below): between full Jacobians the
+    Jacobian is carried by Broyden's rank-1 secant update J <- J + (r(x + h) - r(x) - J h) h^T /
+    h^T h from each trial step h (the secant Levenberg-Marquardt of Madsen, Nielsen & Tingleff,
+    "Methods for non-linear least squares problems", 2004, section 3.4), so that a step costs one
+    forward rollout instead of a Jacobian (~n + 5 rollouts: 70 for 65 parameters). A full
+    Jacobian is taken after ``broyden`` accepted steps, or at once when a step of the updated
+    model is rejected or gains less than ``refresh_below`` of what the model predicted: the
+    model, not the damping, failed, so the damping is kept (measured on the 65-parameter
+    problem: letting such steps raise the damping by Nielsen's rule drove it from ~20 to 400
+    within 10 steps of small gains). A fresh Jacobian's steps adapt the damping as without
+    updates. The log keeps only inner products (:class:`_Secant`), so checkpoints stay small
+    and a resumed run stays bit-identical. Not with ``resample`` or ``trials`` > 1."""
 
     damping: float = 1e-3
     up: float = 4.0
@@ -663,10 +752,29 @@ class GaussNewton(Method):
     max_damping: float = 1e10
     resample: bool = False
     trials: int = 1
+    broyden: int | None = None
+    refresh_below: float = 0.25
     name: ClassVar[str] = "gauss-newton"
     gradient: ClassVar[bool] = True
 
+    def __post_init__(self):
+        if self.broyden is not None and not (isinstance(self.broyden, int)
+                                             and not isinstance(self.broyden, bool)
+                                             and self.broyden >= 0):
+            raise ValueError(f"GaussNewton.broyden = {self.broyden!r} is not allowed: must be "
+                             "an integer >= 0 (0: no Broyden updates) or None (automatic)")
+
+    def broyden_steps(self, n: int) -> int:
+        """Broyden steps per full Jacobian on ``n`` free parameters (``broyden``; None: 10
+        from BROYDEN_MIN_PARAMS parameters on, 0 below)."""
+        if self.broyden is not None:
+            return int(self.broyden)
+        return BROYDEN_STEPS if n >= BROYDEN_MIN_PARAMS else 0
+
     def run(self, ev: Evaluator, theta0, tol: Tolerance):
+        if (self.broyden_steps(np.size(theta0)) > 0 and self.trials == 1
+                and not (self.resample and _is_stochastic(ev.problem))):
+            return self._run_secant(ev, theta0, tol)
         x = np.asarray(theta0, float)
         lam = self.damping
         stall = _Stall(tol)
@@ -752,6 +860,162 @@ class GaussNewton(Method):
         if resample:
             return x, reason
         return None, reason
+
+    def _run_secant(self, ev: Evaluator, theta0, tol: Tolerance):
+        """Levenberg-Marquardt with Broyden updates of the Jacobian between full ones (class
+        docstring)."""
+        x = np.asarray(theta0, float)
+        n = x.size
+        k_max = self.broyden_steps(n)
+        lam = self.damping
+        stall = _Stall(tol)
+        reason = "budget"
+        batch = 0
+        try:
+            val, a, b = ev.gn(x, batch)
+            while _is_stochastic(ev.problem) and not (math.isfinite(val)
+                                                      and np.all(np.isfinite(a))) and batch < 9:
+                batch += 1
+                val, a, b = ev.gn(x, batch)
+            if not (math.isfinite(val) and np.all(np.isfinite(a))):
+                return None, "failed (the start's rollout failed)"
+            sec = _Secant(ev, x, batch, val, a, b)
+            fresh, since = True, 0
+            while True:
+                a, b = sec.model()
+                d_diag = np.maximum(np.diag(a), 1e-12 * max(np.max(np.diag(a)), 1e-300))
+                try:
+                    step = np.linalg.solve(a + lam * np.diag(d_diag), -b)
+                except np.linalg.LinAlgError:
+                    lam *= self.up
+                    if lam > self.max_damping:
+                        reason = "converged (damping limit: no descent left)"
+                        break
+                    continue
+                pred = -(2 * step @ b + step @ a @ step)
+                trial, idx = sec.trial(x + step)
+                if idx is not None:
+                    sec.update(step, idx)
+                if math.isfinite(trial) and trial < val:
+                    rho = (val - trial) / max(pred, 1e-300)
+                    x = x + step
+                    val = trial
+                    sec.base = idx
+                    poor = not fresh and rho < self.refresh_below
+                    if not poor:
+                        lam *= max(self.down, 1 - (2 * rho - 1) ** 3)
+                    if np.linalg.norm(step) <= tol.xtol:
+                        reason = f"converged (step < {tol.xtol:g})"
+                        break
+                    if stall(trial):
+                        reason = (f"converged (relative improvement < {tol.rtol:g} over "
+                                  f"{tol.patience} steps)")
+                        break
+                    since += 1
+                    if since >= k_max or poor:
+                        val, a, b = ev.gn(x, batch)
+                        sec = _Secant(ev, x, batch, val, a, b)
+                        fresh, since = True, 0
+                        if np.linalg.norm(2 * b) <= tol.gtol * max(1.0, abs(val)):
+                            reason = "converged (gradient norm)"
+                            break
+                    else:
+                        fresh = False
+                elif not fresh:
+                    # the updated model failed: a new Jacobian at x, same damping
+                    val, a, b = ev.gn(x, batch)
+                    sec = _Secant(ev, x, batch, val, a, b)
+                    fresh, since = True, 0
+                else:
+                    lam *= self.up
+                    if lam > self.max_damping:
+                        reason = "converged (damping limit: no descent left)"
+                        break
+        except BudgetExhausted as e:
+            reason = f"budget ({e})"
+        return None, reason
+
+
+class _Secant:
+    """The Jacobian of one Levenberg-Marquardt phase: the full one J0 at theta0 plus Broyden
+    rank-1 updates J <- J + (r_trial - r - J h) h^T / h^T h from every trial step h since
+    (accepted or not). Held in the basis B = [J0's n columns, the residual vectors seen in the
+    phase] as J = B C, so that J^T J = C^T G C and J^T r = C^T G e_r need only the Gram matrix
+    G = B^T B: the log keeps, per trial rollout, its residual's inner products with the basis
+    (n + m numbers), never a residual vector or a Jacobian. The vectors themselves (J0, the
+    residuals) are held while the run computes; after a resume from a checkpoint they are
+    rebuilt by rerunning their (deterministic) programs the first time a new trial needs them
+    (``Evaluator.raw``)."""
+
+    def __init__(self, ev: Evaluator, theta0, batch: int, val, a, b):
+        self.ev, self.batch = ev, batch
+        self.n = n = np.size(theta0)
+        self.inputs = ev.gn_inputs(theta0, batch)
+        raw = ev.last_raw                  # (J0, r0) if computed, None if replayed
+        self.J0 = None if raw is None else np.asarray(raw[0], float)
+        self.vectors = [None if raw is None else np.asarray(raw[1], float)]
+        self.thetas = [np.asarray(theta0, float)]
+        rr = val + float(np.sum(np.asarray(ev.lam, float) ** 2) / (2.0 * float(ev.mu)))
+        g = np.zeros((n + 1, n + 1))
+        g[:n, :n], g[:n, n], g[n, :n], g[n, n] = a, b, b, rr
+        self.G = g
+        self.C = np.vstack([np.eye(n), np.zeros((1, n))])
+        self.base = n
+        self.token = _digest("secant", [self.inputs[0], np.asarray(batch)])
+
+    def model(self):
+        gc = self.G @ self.C
+        return self.C.T @ gc, gc[self.base]
+
+    def _rebuild(self):
+        ev = self.ev
+        if self.J0 is None:
+            _, jac, r, _ = ev.raw("gn", ev.problem.residual_jacobian, self.inputs)
+            self.J0 = np.asarray(jac, float)
+            self.vectors[0] = np.asarray(r, float)
+        for i, v in enumerate(self.vectors):
+            if v is None:
+                th = ev._theta(self.thetas[i])
+                lam, mu = ev._lm()
+                r, _ = ev.raw("r", ev.problem.al_residuals, (th, ev.key(self.batch), lam, mu))
+                self.vectors[i] = np.asarray(r, float)
+
+    def trial(self, theta):
+        """(objective at theta, its index in the basis or None when the rollout failed)."""
+        pending = {}
+        m = len(self.vectors)
+
+        def reduce(r, structure_only=False):
+            if structure_only:
+                return np.zeros(self.n), np.zeros(m)
+            r = np.asarray(r, float)
+            self._rebuild()
+            pending["r"] = r
+            return self.J0.T @ r, np.array([v @ r for v in self.vectors])
+
+        val, (c, d) = self.ev.residuals(theta, self.batch, reduce,
+                                        digest_extra=(np.frombuffer(self.token.encode(), np.uint8),
+                                                      np.asarray(m)))
+        rr = float(val) + float(np.sum(np.asarray(self.ev.lam, float) ** 2)
+                                / (2.0 * float(self.ev.mu)))
+        if not (math.isfinite(val) and np.all(np.isfinite(c)) and np.all(np.isfinite(d))):
+            return math.nan, None
+        n, k = self.n, self.G.shape[0]
+        g = np.zeros((k + 1, k + 1))
+        g[:k, :k] = self.G
+        col = np.concatenate([c, d])
+        g[:k, k], g[k, :k], g[k, k] = col, col, rr
+        self.G = g
+        self.C = np.vstack([self.C, np.zeros((1, n))])
+        self.vectors.append(pending.get("r"))
+        self.thetas.append(np.asarray(theta, float))
+        return val, k
+
+    def update(self, h, idx: int):
+        coef = -(self.C @ h)
+        coef[idx] += 1.0
+        coef[self.base] -= 1.0
+        self.C = self.C + np.outer(coef, h) / (h @ h)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -279,15 +279,22 @@ class TuningProblem:
         r_c = jnp.maximum(0.0, lam + mu * g) / jnp.sqrt(2.0 * mu)
         return jnp.concatenate([r, r_c]), (terms, g, g_true)
 
-    def gauss_newton(self, theta, key, lam, mu):
-        """(L, J^T J (n, n), J^T r (n,), (LossTerms, g, g_true)): Gauss-Newton pieces of the
-        residual form, J = d residuals / d theta by forward mode (``jax.jacfwd``: one tangent per
-        free gain, batched). The residual vector itself (3N + ...) never leaves the program."""
+    def residual_jacobian(self, theta, key, lam, mu):
+        """(L, J (M + k, n), r (M + k,), (LossTerms, g, g_true)): the residual form of
+        :meth:`al_residuals` and its Jacobian J = d r / d theta by forward mode (``jax.jacfwd``:
+        one tangent per free gain, batched). tuning/methods.py's Evaluator reduces it to
+        J^T J and J^T r for the log, and keeps J for Gauss-Newton's Broyden updates."""
         def f(th):
             r, aux = self.al_residuals(th, key, lam, mu)
             return r, (r, aux)
         jac, (r, aux) = jax.jacfwd(f, has_aux=True)(theta)
         val = jnp.sum(r**2) - jnp.sum(lam**2) / (2.0 * mu)
+        return val, jac, r, aux
+
+    def gauss_newton(self, theta, key, lam, mu):
+        """(L, J^T J (n, n), J^T r (n,), (LossTerms, g, g_true)): Gauss-Newton pieces of
+        :meth:`residual_jacobian`, reduced in the program."""
+        val, jac, r, aux = self.residual_jacobian(theta, key, lam, mu)
         return val, jac.T @ jac, jac.T @ r, aux
 
     # ------------------------------------------------------------------ compiled entries
