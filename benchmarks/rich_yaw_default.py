@@ -5,7 +5,7 @@ ideal sensors, Gauss-Newton, ``S`` wall seconds, compile excluded) but with the 
 hand-set x 10]; the result evaluated on 10 s (tuning.report.evaluate: nominal plant, prototype
 sensors). Writes benchmarks/results/tuning_rich_yaw_default.json.
 
-    python benchmarks/rich_yaw_default.py [S=120]
+    python benchmarks/rich_yaw_default.py [S=120] [OUT=benchmarks/results/tuning_rich_yaw_default.json]
 """
 
 import json
@@ -50,4 +50,5 @@ def main(budget_s: float = 120.0, out="benchmarks/results/tuning_rich_yaw_defaul
 
 
 if __name__ == "__main__":
-    main(float(sys.argv[1]) if len(sys.argv) > 1 else 120.0)
+    main(float(sys.argv[1]) if len(sys.argv) > 1 else 120.0,
+         *(sys.argv[2:3] or ["benchmarks/results/tuning_rich_yaw_default.json"]))

@@ -472,11 +472,13 @@ def rich_vs_compound(study: dict, eval_duration: float = 10.0, horizon: float = 
 
 
 def merge_studies(paths, out="benchmarks/results", eval_duration: float = 10.0,
-                  replace=()) -> dict:
+                  replace=(), note: str = "") -> dict:
     """Merge study JSONs written by :func:`methods_study` (e.g. problems run in separate
     processes), add the rich-vs-compound evaluation when both are there, and write
     tuning_methods.md / .json / .png in ``out``. ``replace``: (problem, method, path) triples:
-    that method's runs on that problem from the study at path (:func:`replace_method_runs`)."""
+    that method's runs on that problem from the study at path (:func:`replace_method_runs`).
+    ``note``: a paragraph put above the tables (and stored as the study's "note"), e.g. which
+    problems were rerun when and at what load."""
     from .report import write_json
 
     out = pathlib.Path(out)
@@ -497,9 +499,13 @@ def merge_studies(paths, out="benchmarks/results", eval_duration: float = 10.0,
                                                           or not study.get("rich_vs_compound")):
         study["rich_vs_compound"] = rich_vs_compound(study, eval_duration,
                                                      study.get("horizon_s", 2.0))
+    if note:
+        study["note"] = note
     write_json(out / "tuning_methods.json", study)
     table = format_methods_table(study["problems"], study.get("rich_vs_compound"),
                                  eval_duration)
+    if study.get("note"):
+        table = study["note"] + "\n\n" + table
     (out / "tuning_methods.md").write_text(table + "\n")
     save_figure(plot_methods(study), out / "tuning_methods.png", 110, bbox_inches=None)
     return {"table": table, "study": study}
@@ -710,6 +716,8 @@ def main(argv=None):
     mr.add_argument("--eval-duration", dest="eval_duration", type=float, default=10.0)
     mr.add_argument("--replace", action="append", default=[], metavar="PROBLEM:METHOD=PATH",
                     help="take that method's runs on that problem from the study at PATH")
+    mr.add_argument("--note", default="", help="a paragraph above the tables (what was "
+                                               "rerun, when, at what load)")
     mr.add_argument("--out", default="benchmarks/results")
     a = ap.parse_args(argv)
     if a.what == "yaw":
@@ -723,7 +731,8 @@ def main(argv=None):
             pm, path = x.split("=", 1)
             prob, meth = pm.split(":", 1)
             repl.append((prob, meth, path))
-        print(merge_studies(a.paths, a.out, a.eval_duration, replace=repl)["table"])
+        print(merge_studies(a.paths, a.out, a.eval_duration, replace=repl,
+                            note=a.note)["table"])
         return
     if a.what == "methods":
         budgets = {k: float(v) for k, v in (x.split("=") for x in a.budgets.split(",") if x)}
