@@ -832,12 +832,8 @@ class GaussNewton(Method):
                             batch -= 1
                             val, a, b = ev.gn(x, batch)
                         continue
-                    if np.linalg.norm(step) <= tol.xtol:
-                        reason = f"converged (step < {tol.xtol:g})"
-                        break
-                    if stall(trial):
-                        reason = (f"converged (relative improvement < {tol.rtol:g} over "
-                                  f"{tol.patience} steps)")
+                    reason = _step_converged(step, trial, stall, tol)
+                    if reason:
                         break
                     val, a, b = ev.gn(x, batch)
                     if np.linalg.norm(2 * b) <= tol.gtol * max(1.0, abs(val)):
@@ -904,12 +900,8 @@ class GaussNewton(Method):
                     poor = not fresh and rho < self.refresh_below
                     if not poor:
                         lam *= max(self.down, 1 - (2 * rho - 1) ** 3)
-                    if np.linalg.norm(step) <= tol.xtol:
-                        reason = f"converged (step < {tol.xtol:g})"
-                        break
-                    if stall(trial):
-                        reason = (f"converged (relative improvement < {tol.rtol:g} over "
-                                  f"{tol.patience} steps)")
+                    reason = _step_converged(step, trial, stall, tol)
+                    if reason:
                         break
                     since += 1
                     if since >= k_max or poor:
@@ -934,6 +926,16 @@ class GaussNewton(Method):
         except BudgetExhausted as e:
             reason = f"budget ({e})"
         return None, reason
+
+
+def _step_converged(step, value, stall: "_Stall", tol: Tolerance) -> str:
+    """The reason an accepted step of a Levenberg-Marquardt loop ends the run ("" if none):
+    a step shorter than xtol, or no relative improvement over the stall window."""
+    if np.linalg.norm(step) <= tol.xtol:
+        return f"converged (step < {tol.xtol:g})"
+    if stall(value):
+        return f"converged (relative improvement < {tol.rtol:g} over {tol.patience} steps)"
+    return ""
 
 
 class _Secant:
