@@ -426,6 +426,9 @@ class Evaluator:
             return float(np.sum(np.asarray(r, float) ** 2)) - const, \
                 reduce(r, structure_only), aux
 
+        # the logged structure is cached by the reduction's name: one per caller's reduction
+        red.__qualname__ = f"{red.__qualname__}/{reduce.__qualname__}"
+
         out = self.call("r", fn, (th, self.key(key_index), lam, mu), 1,
                         self._rows_single(th), reduce=red, digest_extra=digest_extra)
         return float(out[0]), tuple(np.asarray(a, float) for a in out[1])
