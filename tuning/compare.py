@@ -273,6 +273,7 @@ def _method_values():
     return {"adam": Adam(), "lbfgs": LBFGS(), "gauss-newton": GaussNewton(),
             # without the Broyden updates that GaussNewton() makes from 16 parameters on
             "gauss-newton-plain": GaussNewton(broyden=0),
+            "gauss-newton-b10": GaussNewton(broyden=10), "gauss-newton-b20": GaussNewton(broyden=20),
             "nelder-mead": NelderMead(), "cma-es": CMAES(),
             # stochastic problems: a fresh batch of plant samples per Jacobian
             "gauss-newton-resample": GaussNewton(resample=True),
@@ -570,6 +571,8 @@ def _program_of(method: str, program: str) -> bool:
     return {"adam": program.startswith("adam"), "lbfgs": program in ("fg", "gn"),
             "gauss-newton": program in ("gn", "f", "r"),
             "gauss-newton-plain": program in ("gn", "f"),
+            "gauss-newton-b10": program in ("gn", "f", "r"),
+            "gauss-newton-b20": program in ("gn", "f", "r"),
             "gauss-newton-resample": program in ("gn", "f"),
             "gauss-newton-4": program in ("gn", "f", "f_batch4"), "nelder-mead": program == "f",
             "cma-es": program.startswith("f_batch") or program == "f"}[method]

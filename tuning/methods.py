@@ -77,7 +77,7 @@ FEASIBILITY_TOL = 1e-3
 # Gauss-Newton's Broyden updates (GaussNewton.broyden None): on from this many free parameters,
 # where a forward-mode Jacobian costs ~n + 5 forward rollouts (docs/tuning.md)
 BROYDEN_MIN_PARAMS = 16
-BROYDEN_STEPS = 10
+BROYDEN_STEPS = 30
 
 
 @dataclasses.dataclass(frozen=True)
@@ -735,7 +735,7 @@ class GaussNewton(Method):
     costs many forward rollouts - 65 tangents - a batch of trial rollouts is cheap beside it and
     saves the Jacobians that rejected steps would cost).
 
-    ``broyden`` (steps per full Jacobian; None: ``BROYDEN_STEPS`` = 10 from
+    ``broyden`` (steps per full Jacobian; None: ``BROYDEN_STEPS`` = 30 from
     ``BROYDEN_MIN_PARAMS`` = 16 free parameters on, 0 below): between full Jacobians the
     Jacobian is carried by Broyden's rank-1 secant update J <- J + (r(x + h) - r(x) - J h) h^T /
     h^T h from each trial step h (the secant Levenberg-Marquardt of Madsen, Nielsen & Tingleff,
@@ -768,8 +768,8 @@ class GaussNewton(Method):
                              "an integer >= 0 (0: no Broyden updates) or None (automatic)")
 
     def broyden_steps(self, n: int) -> int:
-        """Broyden steps per full Jacobian on ``n`` free parameters (``broyden``; None: 10
-        from BROYDEN_MIN_PARAMS parameters on, 0 below)."""
+        """Broyden steps per full Jacobian on ``n`` free parameters (``broyden``; None:
+        BROYDEN_STEPS from BROYDEN_MIN_PARAMS parameters on, 0 below)."""
         if self.broyden is not None:
             return int(self.broyden)
         return BROYDEN_STEPS if n >= BROYDEN_MIN_PARAMS else 0
