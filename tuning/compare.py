@@ -444,7 +444,15 @@ def _theta_from_described(space, described: dict):
     """theta (n,) from ``GainSpace.describe`` values (gain units) as stored in the study JSON."""
     import numpy as np
 
-    return np.asarray([space._inverse(e, float(described[e.name])) for e in space.entries])
+    def inv(e, v):
+        # a log-space gain stored as 0.0 underflowed exp(theta) (theta < -745, unbounded
+        # tuning drove it there): map it to exp(-700) ~ 1e-304, the same gain for the loop,
+        # which the gains check (> 0) accepts and XLA does not flush to zero
+        if e.kind == "log" and v == 0.0:
+            return -700.0
+        return space._inverse(e, v)
+
+    return np.asarray([inv(e, float(described[e.name])) for e in space.entries])
 
 
 def rich_vs_compound(study: dict, eval_duration: float = 10.0, horizon: float = 2.0) -> dict:
