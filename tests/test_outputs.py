@@ -198,8 +198,12 @@ def test_ctrl_c_while_python_imports_the_command_line_is_one_line():
     import subprocess
     import sys
 
+    # the child starts with Python's own SIGINT handler, as under a terminal: a process started
+    # in the background by a non-interactive shell inherits SIGINT ignored, and Python keeps it
+    # ignored (then no Ctrl-C reaches the program at all, which is not what is checked here)
     child = (
         "import builtins, os, signal, sys\n"
+        "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
         "import ups3s\n"
         "real = builtins.__import__\n"
         "def hook(name, *args, **kwargs):\n"
