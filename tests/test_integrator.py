@@ -118,6 +118,16 @@ def test_embedded_error_estimate_is_third_order_and_rk4_states_unchanged():
     _, e2 = RK4Embedded().integrate(rhs, y0, 0.1, 2)
     _, e_first = RK4Embedded().integrate(rhs, y0, 0.05, 1)
     assert float(e2) >= float(e_first)
+    # the rollout's one-loop pass (stage tables) and its written-out forms (stage_loop=False:
+    # a substep loop, or no loop) give the same states and estimate
+    norm = lambda e: jnp.abs(e)  # noqa: E731
+    looped = RK4Embedded().integrate_checked(rhs, y0, 0.2, 3, norm)
+    for unroll in (1, 3):
+        out = RK4Embedded().integrate_checked(rhs, y0, 0.2, 3, norm, unroll=unroll,
+                                              stage_loop=False)
+        np.testing.assert_allclose([float(out[0]), float(out[1])],
+                                   [float(looped[0]), float(looped[1])], rtol=1e-14)
+    assert float(looped[0]) == float(integrate_fixed(rhs, y0, 0.2, 3))   # RK4's states
 
 
 def test_rollout_diagnostic_pid_kp3000_warns_and_refinement_improves_it():

@@ -211,8 +211,12 @@ class RK4Embedded(Solver):
     ``error`` holds |h/6 (k4 - k5)| per component.
 
     :meth:`integrate_checked` (what the rollout calls) runs the control period as one loop over
-    right-hand-side evaluations (``_fsal_rk4_pass``; ``stage_loop`` is ignored), and its
-    refinement as a second such loop behind a ``cond``."""
+    right-hand-side evaluations (``_fsal_rk4_pass``, one copy of the right-hand side), and its
+    refinement as a second such loop behind a ``cond``. With ``stage_loop=False`` the stages are
+    written out instead (``_fsal_rk4_unrolled``: a loop over the substeps, or no loop with
+    ``unroll >= substeps``); the same arithmetic, states equal to round-off (1 ulp: XLA fuses
+    the two programs differently), a faster forward and reverse pass for a longer compile
+    (measured in docs/performance.md)."""
 
     name = "rk4_embedded"
     has_error_estimate = True
@@ -231,7 +235,12 @@ class RK4Embedded(Solver):
                           stage_loop: bool = True, linear=None):
         if substeps < 1:
             raise ValueError(f"substeps = {substeps} is not allowed: must be an integer >= 1")
-        new, err, k1 = _fsal_rk4_pass(rhs, state, interval / substeps, substeps, error_norm)
+        if stage_loop:
+            fsal = _fsal_rk4_pass
+        else:
+            def fsal(rhs, y0, h, n, norm, k1=None):
+                return _fsal_rk4_unrolled(rhs, y0, h, n, norm, k1, unroll)
+        new, err, k1 = fsal(rhs, state, interval / substeps, substeps, error_norm)
         refined = jnp.zeros(jnp.shape(err), bool)
         if refine_substeps <= substeps:
             return new, err, refined
@@ -241,8 +250,8 @@ class RK4Embedded(Solver):
         # costs nothing, unlike skipped iterations of one long loop (each copies the carry)
         fine, fine_err, _ = jax.lax.cond(
             batch_any(over),
-            lambda: _fsal_rk4_pass(rhs, state, interval / refine_substeps, refine_substeps,
-                                   error_norm, k1),
+            lambda: fsal(rhs, state, interval / refine_substeps, refine_substeps, error_norm,
+                         k1),
             lambda: (new, err, k1))
         return (jax.tree.map(lambda f, c: jnp.where(over, f, c), fine, new),
                 jnp.where(over, fine_err, err), over)
@@ -288,6 +297,38 @@ def _fsal_rk4_pass(rhs, y0, h, substeps: int, error_norm, k1=None):
                                                 (y0, start, start, start, err0, start))
     return y_end, err, k1
 
+
+
+def _fsal_rk4_unrolled(rhs, y0, h, substeps: int, error_norm, k1=None, unroll: int = 1):
+    """:func:`_fsal_rk4_pass` with each substep's stages written out (no stage selection): a
+    loop over the substeps (``unroll`` as ``fori_loop``'s), or, with ``unroll >= substeps``,
+    no loop at all. The same stage states and weighted sums; same returns."""
+    tmap = jax.tree.map
+    leaves = jax.tree.leaves(y0)
+    dtype = jnp.result_type(*leaves) if leaves else jnp.float32
+    h = jnp.asarray(h, dtype)
+    k_first = rhs(y0) if k1 is None else k1
+
+    def one(y, k):
+        y, k4 = _rk4_stages_from(rhs, y, k, h, False)
+        k = rhs(y)
+        return y, k, error_norm(tmap(lambda u, v: jnp.abs((h / 6.0) * (u - v)), k4, k))
+
+    if unroll >= substeps:
+        y, k, err = one(y0, k_first)
+        for _ in range(substeps - 1):
+            y, k, step_err = one(y, k)
+            err = jnp.maximum(err, step_err)
+        return y, err, k_first
+
+    def body(_, c):
+        y, k, err = c
+        y, k, step_err = one(y, k)
+        return y, k, jnp.maximum(err, step_err)
+
+    err0 = jnp.zeros(jnp.shape(error_norm(tmap(jnp.zeros_like, y0))), dtype)
+    y, _, err = jax.lax.fori_loop(0, substeps, body, (y0, k_first, err0), unroll=unroll)
+    return y, err, k_first
 
 # ---------------------------------------------------------------------------------------------
 # exponential time differencing with a diagonal linear part

@@ -53,7 +53,10 @@ class RolloutConfig(NamedTuple):
     of the substep loop (1: a loop over the RK4 steps; ``substeps``: fully inlined);
     stage_loop: the four RK4 stages as a loop over one copy of the plant right-hand side
     (identical arithmetic, about 4x smaller program and faster compile; see
-    ``integrate.rk4_step_looped``); solver: the scheme, a frozen ``integrate.Solver`` value
+    ``integrate.rk4_step_looped``; for the default solver one loop over all evaluations of the
+    tick); False writes the stages out (with ``substep_unroll=substeps`` no loop at all): equal
+    states to round-off, a faster forward and reverse-mode run for a 3-5x longer compile
+    (measured in docs/performance.md); solver: the scheme, a frozen ``integrate.Solver`` value
     (default ``RK4Embedded()``: RK4 with the in-scan local error estimate that sets
     ``Trajectory.resolved``; ``integrate.RK4()`` is the same states without the estimate;
     ``integrate.ETDRK4()`` integrates each chamber's pressure mode exponentially, an option
