@@ -130,6 +130,33 @@ def test_embedded_error_estimate_is_third_order_and_rk4_states_unchanged():
     assert float(looped[0]) == float(integrate_fixed(rhs, y0, 0.2, 3))   # RK4's states
 
 
+def test_reverse_mode_through_the_rematerialised_tick_matches_finite_differences():
+    # the rollout's tick in reverse mode (checkpointed tick, each right-hand side of the stage
+    # loop rematerialised: rollout.integrate_tick) against central differences, 20 ticks with
+    # the valves moving; measured agreement 4e-10 relative
+    from ups3s_jax.plant import initial_state, state_components
+    from ups3s_jax.rollout import integrate_tick
+
+    s0 = state_components(initial_state(ups.home_attitude(P), P))
+    u = s0.spool_position + 0.3 * jnp.sin(jnp.arange(20)[:, None] * 0.3 + jnp.arange(3))
+    config = RolloutConfig()
+
+    def loss(u, modulus):
+        p = P.replace(bulk_modulus=modulus)
+        tick = jax.checkpoint(lambda s, uu: (integrate_tick(p, s, uu, None, config)[0], None))
+        s, _ = jax.lax.scan(tick, s0, u)
+        return s.q[0] * 1e3 + s.q[1] ** 2 * 1e4 + s.pressure_a[0] * 1e-7
+
+    g_u, g_m = jax.jit(jax.grad(loss, argnums=(0, 1)))(u, P.bulk_modulus)
+    f = jax.jit(loss)
+    m, h = P.bulk_modulus, 1e-5 * P.bulk_modulus
+    np.testing.assert_allclose(float(g_m), float((f(u, m + h) - f(u, m - h)) / (2 * h)),
+                               rtol=1e-5)
+    e = jnp.zeros_like(u).at[7, 1].set(1e-6)
+    np.testing.assert_allclose(float(g_u[7, 1]), float((f(u + e, m) - f(u - e, m)) / 2e-6),
+                               rtol=1e-5)
+
+
 def test_rollout_diagnostic_pid_kp3000_warns_and_refinement_improves_it():
     # issue 17.7: PID with kp = 3000 saturates the valves and pulls chambers to the vapour
     # pressure; at the default step (2 substeps) the estimate exceeds the tolerance early on

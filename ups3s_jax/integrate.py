@@ -132,6 +132,10 @@ class Solver:
 
     name = "abstract"
     has_error_estimate = False
+    # with ``stage_loop``, every right-hand-side evaluation of ``integrate_checked`` runs inside
+    # a loop (the rollout then rematerialises each evaluation in reverse mode, see
+    # ``rollout.integrate_tick``)
+    evaluations_in_loop = True
 
     def init(self, rhs, state):
         return None
@@ -443,6 +447,7 @@ class ETDRK4(Solver):
 
     name = "etdrk4"
     has_error_estimate = True
+    evaluations_in_loop = False      # its stages are written out (a loop over substeps only)
 
     def integrate(self, rhs, state, interval, substeps: int, unroll: int = 1,
                   stage_loop: bool = True, linear=None):

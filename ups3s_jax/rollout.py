@@ -8,7 +8,8 @@ Per control tick k (t_k = k dt):
   3. the plant is integrated over [t_k, t_k + dt] with u_k held, in ``substeps`` RK4 steps.
 The trajectory records the state at t_k and the input u_k applied from t_k on.
 Step 3 is wrapped in ``jax.checkpoint``, so a reverse-mode gradient stores only the per-tick
-carry and recomputes the substeps: memory grows with the horizon by the carry alone.
+carry and recomputes the substeps: memory grows with the horizon by the carry alone. Inside it,
+each right-hand-side evaluation of the stage loop is rematerialised too (``integrate_tick``).
 """
 
 from __future__ import annotations
@@ -229,6 +230,11 @@ def _measure(t, q, x1, noise_displacement, noise_attitude, sensor_config) -> Mea
                        sens.measure_attitude(q + noise_attitude, None, sensor_config))
 
 
+# the plant right-hand side rematerialised in reverse mode (see integrate_tick); prevent_cse
+# off: inside a loop there is nothing for XLA to merge, and the barrier it adds costs fusion
+_plant_rhs_remat = jax.checkpoint(plant_rhs_components, static_argnums=(4,), prevent_cse=False)
+
+
 def integrate_tick(p: Params, state_c: PlantState, u_c, wrench_c, config: RolloutConfig):
     """The plant over one control period with the input ``u_c`` (..., 3) held: the solver's
     ``config.substeps`` steps and, where its scaled error estimate exceeds ``RESOLVED_ERROR``,
@@ -238,6 +244,13 @@ def integrate_tick(p: Params, state_c: PlantState, u_c, wrench_c, config: Rollou
     torque) component tuples. Returns (new state_c, (tick_error, refined)): the scaled error
     estimate of the tick (NaN for a solver without one) and whether it was refined."""
     rhs = lambda s: plant_rhs_components(s, u_c, p, wrench_c, config.plant)  # noqa: E731
+    if config.checkpoint and config.stage_loop and config.solver.evaluations_in_loop:
+        # reverse mode: the tick's recomputation stores only each evaluation's input state, and
+        # the pullback loop recomputes that evaluation's residuals where it needs them, instead
+        # of stacking every intermediate of every evaluation of the loop (~5x the forward's
+        # kernels): the gradient 11 % faster, its compile 40 % shorter, the same memory
+        # (docs/performance.md). No effect on forward mode or on a rollout without derivatives.
+        rhs = lambda s: _plant_rhs_remat(s, u_c, p, wrench_c, config.plant)  # noqa: E731
     # the rates and the per-chamber pressure diagonal (the linear part of an exponential solver)
     linear = lambda s: plant_rhs_and_pressure_diagonal_components(  # noqa: E731
         s, u_c, p, wrench_c, config.plant)
