@@ -21,6 +21,8 @@ runs. Sections (default: all):
             in-scan error estimate) against the former path (``RolloutConfig(solver=RK4())``,
             the same states without the estimate): a 10 s compound rollout, and a batch of 256 2 s rollouts sharded over the
             host devices (bulk modulus 2e8 .. 1.4e9 Pa), in ms per simulated second; ratios.
+            Also rows for ETDRK4 at one step per tick and for the default with its stages
+            written out (``stage_loop=False``, no substep loop).
   gradient  gradient of a tuning loss (mean smooth z_c^2, w.r.t. the controller gains) through
             the rollout: time as a multiple of the forward loss, XLA memory analysis, and the
             process RSS from /proc (fresh subprocess; peak reset at its start, since a child
@@ -238,6 +240,11 @@ class Bench:
                    "after (default)": ups.RolloutConfig()}
         if ups.RolloutConfig().solver != ETDRK4():
             configs["ETDRK4, 1 step per tick"] = ups.RolloutConfig(solver=ETDRK4(), substeps=1)
+        # the default scheme with its stages written out (no stage loop, no substep loop): the
+        # same states to round-off, a longer compile (docs/performance.md)
+        n = ups.RolloutConfig().substeps
+        configs["default, stages written out"] = ups.RolloutConfig(stage_loop=False,
+                                                                   substep_unroll=n)
         out = {"duration_s": duration, "batch_duration_s": batch_duration, "batch": size,
                "controller": self.controller_name, "rows": {}}
         devices = jax.local_devices()
