@@ -14,6 +14,9 @@
    through them, so its cost relative to the forward rollout is about 1 + this ratio
    (docs/performance.md).
 
+``--scaling`` times the RHS alone at B = 1, 2, 4, 8, 16, 64: per evaluation, a fixed cost per
+kernel shows as a per-sample time that falls with B toward the arithmetic's (docs/performance.md).
+
 ``--bound`` replaces sin, cos, tanh and softplus by a cheap odd polynomial inside the RHS before
 timing it (wrong physics; a lower bound on what faster transcendentals could give).
 """
@@ -94,7 +97,14 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--bound", action="store_true",
                     help="time the RHS with sin/cos/tanh/softplus replaced by a polynomial")
+    ap.add_argument("--scaling", action="store_true",
+                    help="only the RHS per evaluation at B = 1 .. 64")
     a = ap.parse_args(argv)
+    if a.scaling:
+        for b in (1, 2, 4, 8, 16, 64):
+            ns = rhs_per_sample_ns(b, 20000 if b <= 16 else 4000)
+            print(f"B = {b:3d}: {ns:7.1f} ns per sample, {ns * b:8.1f} ns per evaluation")
+        return
     if a.bound:
         for name in ("sin", "cos", "tanh"):
             setattr(jnp, name, _poly)
