@@ -50,14 +50,15 @@ class RolloutConfig(NamedTuple):
 
     dt: s, control period (1 kHz); substeps: RK4 steps per control period (plant step dt/substeps,
     see docs/model.md for the measured choice); plant: PlantConfig; checkpoint: rematerialise the
-    substeps in reverse mode; unroll: scan unroll factor (ticks); substep_unroll: unroll factor
+    substeps in reverse mode (each right-hand side of the stage loop is rematerialised either
+    way, ``integrate_tick``); unroll: scan unroll factor (ticks); substep_unroll: unroll factor
     of the substep loop (1: a loop over the RK4 steps; ``substeps``: fully inlined);
     stage_loop: the four RK4 stages as a loop over one copy of the plant right-hand side
     (identical arithmetic, about 4x smaller program and faster compile; see
     ``integrate.rk4_step_looped``; for the default solver one loop over all evaluations of the
     tick); False writes the stages out (with ``substep_unroll=substeps`` no loop at all): equal
-    states to round-off, a faster forward and reverse-mode run for a 3-5x longer compile
-    (measured in docs/performance.md); solver: the scheme, a frozen ``integrate.Solver`` value
+    states to round-off, a faster forward and reverse-mode run (0.79-0.88x) for a 2.7x longer
+    rollout compile and a ~8x longer gradient compile (docs/performance.md); solver: the scheme, a frozen ``integrate.Solver`` value
     (default ``RK4Embedded()``: RK4 with the in-scan local error estimate that sets
     ``Trajectory.resolved``; ``integrate.RK4()`` is the same states without the estimate;
     ``integrate.ETDRK4()`` integrates each chamber's pressure mode exponentially, an option
@@ -244,12 +245,14 @@ def integrate_tick(p: Params, state_c: PlantState, u_c, wrench_c, config: Rollou
     torque) component tuples. Returns (new state_c, (tick_error, refined)): the scaled error
     estimate of the tick (NaN for a solver without one) and whether it was refined."""
     rhs = lambda s: plant_rhs_components(s, u_c, p, wrench_c, config.plant)  # noqa: E731
-    if config.checkpoint and config.stage_loop and config.solver.evaluations_in_loop:
+    if config.stage_loop and config.solver.evaluations_in_loop:
         # reverse mode: the tick's recomputation stores only each evaluation's input state, and
         # the pullback loop recomputes that evaluation's residuals where it needs them, instead
         # of stacking every intermediate of every evaluation of the loop (~5x the forward's
         # kernels): the gradient 11 % faster, its compile 40 % shorter, the same memory
-        # (docs/performance.md). No effect on forward mode or on a rollout without derivatives.
+        # (docs/performance.md). Also without the per-tick checkpoint (checkpoint=False then
+        # stores the stage states, not every intermediate: measured 119 instead of 190 ms and
+        # 6 instead of 108 MiB for 2 s). No effect on forward mode or without derivatives.
         rhs = lambda s: _plant_rhs_remat(s, u_c, p, wrench_c, config.plant)  # noqa: E731
     # the rates and the per-chamber pressure diagonal (the linear part of an exponential solver)
     linear = lambda s: plant_rhs_and_pressure_diagonal_components(  # noqa: E731
