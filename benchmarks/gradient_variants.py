@@ -19,6 +19,10 @@ Variants (RolloutConfig unless said):
   rk4             solver=RK4() (no estimate)
   no_checkpoint   checkpoint=False (every residual of every tick stored)
   tick            the whole tick (sensors, controller, plant) under one jax.checkpoint
+
+``--open-loop``: the integration alone, an open-loop rollout of the tick's integration
+(``integrate_tick`` under ``jax.checkpoint`` in a scan over given valve inputs from rest at
+home; no sensors, no controller), gradient of a loss of its states w.r.t. the inputs.
 """
 
 from __future__ import annotations
@@ -37,6 +41,8 @@ import ups3s_jax as ups  # noqa: E402
 from ups3s_jax import rollout as rollout_module  # noqa: E402
 from ups3s_jax.control import get_controller  # noqa: E402
 from ups3s_jax.integrate import RK4  # noqa: E402
+from ups3s_jax.plant import initial_state, state_components  # noqa: E402
+from ups3s_jax.rollout import integrate_tick  # noqa: E402
 from ups3s_jax.simulation import compiled_rollout, control_times  # noqa: E402
 
 VARIANTS = {
@@ -65,6 +71,7 @@ def main():
     ap.add_argument("--duration", type=float, default=2.0)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--variants", default="default,no_rhs_remat,unrolled")
+    ap.add_argument("--open-loop", action="store_true", help="the tick's integration alone")
     args = ap.parse_args()
     print(f"# XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}; load {os.getloadavg()}", flush=True)
     p = ups.default_params()
@@ -73,6 +80,12 @@ def main():
     sensors = ups.SensorConfig()
     key = jax.random.PRNGKey(0)
     ref = ups.paper_motion(control_times(args.duration, dtype=p.stroke.dtype))
+    rest = initial_state(ups.home_attitude(p), p)
+    s0 = state_components(rest)
+    t = jnp.arange(round(args.duration * 1e3)) * 1e-3
+    inputs = rest.spool_position + 0.3 * jnp.stack(
+        [jnp.sin(2 * jnp.pi * f * t) for f in (1.0, 1.3, 0.7)], -1)
+    arg = inputs if args.open_loop else gains
     first = None
     for name in args.variants.split(","):
         config = VARIANTS[name]
@@ -84,6 +97,15 @@ def main():
             traj = compiled_rollout(p, ctrl, g, ref, key, sensors, config)
             return jnp.mean(ups.smooth_comprehensive_error(traj) ** 2)
 
+        if args.open_loop:
+            def loss(u, config=config):
+                adv = jax.checkpoint(lambda s, uu: integrate_tick(p, s, uu, None, config)[0])
+
+                def step(s, uu):
+                    new = adv(s, uu)
+                    return new, new.q[0] ** 2 + new.q[1] ** 2 + 1e-14 * jnp.sum(new.pressure_a)
+                return jnp.sum(jax.lax.scan(step, s0, u)[1])
+
         remat, scan = rollout_module._plant_rhs_remat, jax.lax.scan
         if name == "no_rhs_remat":
             rollout_module._plant_rhs_remat = rollout_module.plant_rhs_components
@@ -93,17 +115,17 @@ def main():
             jax.lax.scan = patched
         try:
             t0 = time.perf_counter()
-            fwd = jax.jit(loss).lower(gains).compile()
+            fwd = jax.jit(loss).lower(arg).compile()
             tcf = time.perf_counter() - t0
             t0 = time.perf_counter()
-            grad = jax.jit(jax.value_and_grad(loss)).lower(gains).compile()
+            grad = jax.jit(jax.value_and_grad(loss)).lower(arg).compile()
             tcg = time.perf_counter() - t0
         finally:
             rollout_module._plant_rhs_remat, jax.lax.scan = remat, scan
         mem = grad.memory_analysis().temp_size_in_bytes / 2**20
-        tf = timed(lambda: jax.block_until_ready(fwd(gains)), args.repeats)
-        tg = timed(lambda: jax.block_until_ready(grad(gains)), args.repeats)
-        value, g = grad(gains)
+        tf = timed(lambda: jax.block_until_ready(fwd(arg)), args.repeats)
+        tg = timed(lambda: jax.block_until_ready(grad(arg)), args.repeats)
+        value, g = grad(arg)
         first = first or (tf, g)
         rel = max(float(jnp.max(jnp.abs(a - b) / (jnp.abs(b) + 1e-300)))
                   for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(first[1])))
