@@ -29,10 +29,8 @@ from tuning.report import evaluate  # noqa: E402
 
 def main(budget_s: float = 120.0, out="benchmarks/results/tuning_rich_yaw_default.json"):
     base = make_problem("compound_ff", horizon=2.0, sensors="ideal", grad_mode="forward")
-    d = base.space.describe(base.space.theta0)
-    hand = {e.name: d[e.name] for e in base.space.entries if e.kind == "log"}
     loss, cons, bounds = yaw_settings(TuneConfig(yaw="constraint"), "compound_ff", LossConfig(),
-                                      Constraints(), {}, hand)
+                                      Constraints(), {}, base.space.positive_start())
     p = make_problem("compound_ff", horizon=2.0, sensors="ideal", grad_mode="forward",
                      loss=loss, constraints=cons, bounds=bounds)
     t0 = time.perf_counter()

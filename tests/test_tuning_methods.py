@@ -317,3 +317,43 @@ def test_a_damaged_checkpoint_is_refused_by_name(tmp_path):
             load_log(path, {})
         assert str(err.value).startswith(f"checkpoint {path}: damaged or not a tuning "
                                          f"checkpoint ({what}") and "delete it" in str(err.value)
+
+
+# --------------------------------------------------------------------------- benchmark bounds
+
+
+def test_benchmark_problems_bound_positive_gains_so_every_result_is_a_gains_file(tmp_path):
+    # tuning/compare.py METHOD_PROBLEMS: (i), (iii), (iv) bound every positive free gain to
+    # hand-set /10..x10 (the rule of `ups3s tune`'s yaw default); unbounded, the tuners drove
+    # K1, K2, C to ~0, which a gains file refuses. Any theta (here +-60 in every coordinate)
+    # maps into the box, so the tuned result of every problem saves and loads as a gains file;
+    # the benchmark's own stored results (benchmarks/results/tuning_methods_*_gains.json) load.
+    import pathlib
+
+    from ups3s_jax.control import load_gains, read_gains_file, save_gains
+    from tuning.compare import METHOD_PROBLEMS, method_problem, perturbed_start
+
+    for pname in ("compound", "rich", "robust"):
+        p = method_problem(pname, horizon=0.31, n_plant_samples=2)
+        hand = p.space.positive_start()
+        assert hand and all(e.kind != "log" or (e.lo, e.hi) == pytest.approx(
+            (hand[e.name] / 10, hand[e.name] * 10)) for e in p.space.entries), pname
+        for t in (-60.0, 60.0):
+            g = p.space.to_gains(jnp.full(p.space.size, t))
+            path = save_gains(tmp_path / f"{pname}.json", p.controller, g)
+            back = load_gains(path, p.controller)
+            for f in g._fields:
+                np.testing.assert_allclose(np.asarray(getattr(back, f)),
+                                           np.asarray(getattr(g, f)), rtol=1e-12)
+        # a perturbed start lies inside the box and differs from the hand-set one
+        th1 = perturbed_start(p.space, 1)
+        assert np.all(np.isfinite(th1)) and not np.allclose(th1, p.space.theta0)
+    assert all(e.lo is None for e in method_problem("pid", horizon=0.31).space.entries)
+    results = pathlib.Path(__file__).parents[1] / "benchmarks" / "results"
+    for pname, spec in METHOD_PROBLEMS.items():
+        path = results / f"tuning_methods_{pname}_gains.json"
+        if not path.exists():
+            continue
+        ctrl = method_problem(pname, horizon=0.31, n_plant_samples=2).controller
+        for label in read_gains_file(path).data.get("candidates", {}):
+            load_gains(f"{path}#{label}", ctrl)

@@ -4,13 +4,17 @@
     python -m tuning.compare robust [--controller compound] [--horizon 2] [--steps 12]
                                     [--samples 4] [--validation 16]
     python -m tuning.compare methods [--problems compound,pid,rich,robust] [--budget 120]
-                                     [--seeds 3] [--budgets rich=90] [--out benchmarks/results]
+                                     [--seeds 3] [--budgets rich=90] [--starts 3]
+                                     [--robust-samples 16] [--out benchmarks/results]
 
 methods: every method of tuning/methods.py (adam, lbfgs, gauss-newton, nelder-mead, cma-es) at
 equal wall time per run (compile excluded and reported) on (i) the 7-gain compound problem, (ii)
-PID, (iii) the 50+-parameter controller, (iv) robust compound (4 fresh plant samples per step,
-scored on the fixed held-out plants over 10 s); stochastic runs over 3 seeds (median, spread).
-Writes tuning_methods.md / .json / .png (best loss against wall time).
+PID, (iii) the 50+-parameter controller, (iv) robust compound (a batch of ROBUST_SAMPLES = 16
+plant samples, scored on the fixed held-out plants over 10 s); positive gains bounded to
+hand-set /10..x10 on (i), (iii), (iv) (METHOD_PROBLEMS); stochastic runs over 3 seeds (median,
+spread); ``--starts K``: every method also from K - 1 perturbed starts. Writes
+tuning_methods.md / .json / .png (best loss against wall time) and each problem's tuned gains
+as a gains file (tuning_methods_<problem>_gains.json).
 
 gradient-free: for each controller, Adam (tuner, hand-set start) for ``steps`` steps against
 Nelder-Mead given the same number of forward-rollout equivalents (tuning/baselines.py explains
@@ -36,6 +40,8 @@ from ups3s_jax.control import save_gains
 from ups3s_jax.io import atomic_write_text
 from ups3s_jax.plotting import save_figure
 from ups3s_jax.rollout import RolloutConfig
+
+from .params import BOUND_FACTOR
 
 __all__ = ["gradient_free_study", "nominal_vs_robust", "methods_study", "yaw_study", "main",
            "METHOD_PROBLEMS"]
@@ -153,6 +159,7 @@ def yaw_study(zeta_min: float = -0.04, horizon: float = 2.0, max_evals: int = 15
     from .constraints import Constraints, loop_values
     from .loss import LossConfig
     from .methods import GaussNewton, tune
+    from .params import hand_set_bounds
     from .problem import make_problem
     from .report import evaluate, write_json
 
@@ -171,11 +178,8 @@ def yaw_study(zeta_min: float = -0.04, horizon: float = 2.0, max_evals: int = 15
         k for k in all_variants if any(k.startswith(v) for v in variants)]
     rows = {}
     base_problem = make_problem("compound", horizon=horizon, sensors="ideal")
-    bounds = None
-    if bound_factor:
-        hand = base_problem.space.describe(base_problem.space.theta0)
-        bounds = {e.name: (hand[e.name] / bound_factor, hand[e.name] * bound_factor)
-                  for e in base_problem.space.entries if e.kind == "log" and hand[e.name] > 0}
+    bounds = (hand_set_bounds(base_problem.space.positive_start(), bound_factor)
+              if bound_factor else None)
     ctrl = base_problem.controller
     study = {"zeta_min": zeta_min, "horizon_s": horizon, "max_evals": max_evals,
              "eval_duration_s": eval_duration, "bound_factor": bound_factor, "rows": rows}
@@ -255,16 +259,75 @@ def format_yaw_table(study: dict) -> str:
 # ------------------------------------------------------------------------- methods benchmark
 
 # The four problems of ``python -m tuning.compare methods`` (name: make_problem arguments; the
-# horizon is set by the study). "rich" is the 50+-parameter controller family.
+# horizon is set by the study). "rich" is the 50+-parameter controller family. bound_factor:
+# every positive free gain bounded to [hand-set / f, hand-set x f] (tuning.params
+# hand_set_bounds, the rule ``ups3s tune``'s yaw default uses), because unbounded the tuners
+# drove K2, C and K1 to 1e-300..1e-17 on these three problems (docs/tuning.md), a controller
+# that a gains file refuses; the signed entries (h_v, the network weights of the rich family)
+# stay unbounded: 0 or either sign is a valid value of each. PID is left unbounded like
+# ``ups3s tune``'s PID (its tuned kp, ki stay near the hand-set values).
 RICH_CONTROLLER = "compound_ff"
+ROBUST_SAMPLES = 16
 METHOD_PROBLEMS = {
-    "compound": dict(controller="compound", sensors="ideal"),
+    "compound": dict(controller="compound", sensors="ideal", bound_factor=BOUND_FACTOR),
     "pid": dict(controller="pid", sensors="ideal"),
     # forward mode: one compiled Jacobian program serves L-BFGS and Gauss-Newton; reverse mode
     # compiled > 15 min for this controller on the loaded 2-core machine
-    "rich": dict(controller=RICH_CONTROLLER, sensors="ideal", grad_mode="forward"),
-    "robust": dict(controller="compound", sensors="ideal", n_plant_samples=4),
+    "rich": dict(controller=RICH_CONTROLLER, sensors="ideal", grad_mode="forward",
+                 bound_factor=BOUND_FACTOR),
+    "robust": dict(controller="compound", sensors="ideal", n_plant_samples=ROBUST_SAMPLES,
+                   bound_factor=BOUND_FACTOR),
 }
+
+
+def method_problem(pname: str, horizon: float = 2.0, n_plant_samples: int | None = None):
+    """The TuningProblem ``pname`` of :data:`METHOD_PROBLEMS` over ``horizon`` s (the bounds
+    of its ``bound_factor``; ``n_plant_samples`` overrides the robust problem's batch)."""
+    from ups3s_jax.control import get_controller
+
+    from .params import GainSpace, hand_set_bounds
+    from .problem import make_problem
+
+    spec = dict(METHOD_PROBLEMS[pname])
+    spec.setdefault("grad_mode", "auto")
+    factor = spec.pop("bound_factor", None)
+    if n_plant_samples is not None and spec.get("n_plant_samples"):
+        spec["n_plant_samples"] = int(n_plant_samples)
+    if factor:
+        ctrl = get_controller(spec["controller"])
+        start = GainSpace(ctrl.default_gains(), controller_name=ctrl.name)
+        spec["bounds"] = hand_set_bounds(start.positive_start(), factor)
+    return make_problem(horizon=horizon, **spec)
+
+
+START_SIGMA = 0.5
+
+
+def perturbed_start(space, index: int, sigma: float = START_SIGMA):
+    """Start ``index`` of the methods benchmark (theta (n,)): 0 is the hand-set start; k > 0
+    multiplies every free entry's hand-set value by its own log-normal factor exp(sigma z), z ~
+    N(0, 1) drawn by numpy's generator seeded with k (signs kept, zeros stay zero), then moves
+    it inside its bounds (by 0.1 % of the box's log width, or of its width) if it fell out."""
+    import math
+
+    import numpy as np
+
+    if index == 0:
+        return np.asarray(space.theta0, float)
+    z = np.random.default_rng(int(index)).standard_normal(space.size)
+    d = space.describe(space.theta0)
+    out = {}
+    for e, zi in zip(space.entries, z):
+        v = d[e.name] * math.exp(sigma * zi)
+        if e.lo is not None:
+            if e.kind == "log":
+                w = 1e-3 * math.log(e.hi / e.lo)
+                v = min(max(v, e.lo * math.exp(w)), e.hi * math.exp(-w))
+            else:
+                w = 1e-3 * (e.hi - e.lo)
+                v = min(max(v, e.lo + w), e.hi - w)
+        out[e.name] = v
+    return _theta_from_described(space, out)
 
 
 def _method_values():
@@ -279,6 +342,52 @@ def _method_values():
             "gauss-newton-resample": GaussNewton(resample=True),
             # 4 damping values per Jacobian as one batch of trial rollouts
             "gauss-newton-4": GaussNewton(trials=4)}
+
+
+def _row_key(run: dict) -> str:
+    """The table row of a stored run: its method, plus " start K" for a start other than 0."""
+    return run["method"] + (f" start {run['start']}" if run.get("start") else "")
+
+
+def _row_keys(runs, order=()) -> list:
+    """Row keys of ``runs`` in ``order`` first, then in the order the runs came."""
+    keys = [k for k in order if any(_row_key(r) == k for r in runs)]
+    for r in runs:
+        if _row_key(r) not in keys:
+            keys.append(_row_key(r))
+    return keys
+
+
+def _run_label(run: dict) -> str:
+    """A stored run's label in held-out tables and gains files ("cma-es seed 1 start 2")."""
+    return (f"{run['method']} seed {run['seed']}"
+            + (f" start {run['start']}" if run.get("start") else ""))
+
+
+def _bounds_of(space) -> dict:
+    return {e.name: [e.lo, e.hi] for e in space.entries if e.lo is not None}
+
+
+def _load() -> float:
+    import os
+
+    return os.getloadavg()[0]
+
+
+def save_run_gains(path, problem, runs) -> pathlib.Path:
+    """A gains file (ups3s_jax.control.save_gains, which validates every set) holding the tuned
+    gains of every ok run of one problem of the methods benchmark as candidates (labels
+    :func:`_run_label`), the lowest-loss run recommended."""
+    import jax.numpy as jnp
+
+    ok = [r for r in runs if r["status"] == "ok" and r["best_loss"] is not None]
+    if not ok:
+        return None
+    cands = {_run_label(r): problem.space.to_gains(
+        jnp.asarray(_theta_from_described(problem.space, r["gains"]))) for r in ok}
+    best = _run_label(min(ok, key=lambda r: r["best_loss"]))
+    return save_gains(path, problem.controller, cands[best], candidates=cands,
+                      recommended=best)
 
 
 def _curve(res, points: int = 200):
@@ -309,7 +418,8 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
                   budget_s: float = 120.0, seeds: int = 3, horizon: float = 2.0,
                   validation: int = 16, eval_duration: float = 10.0,
                   out="benchmarks/results", log=print, budgets: dict | None = None,
-                  cma_sigma0: dict | None = None) -> dict:
+                  cma_sigma0: dict | None = None, starts: int = 1,
+                  start_sigma: float = START_SIGMA, robust_samples: int | None = None) -> dict:
     """Every method on every problem at equal wall time (``budget_s`` per run, compile
     excluded and reported; ``budgets`` {problem: s} overrides per problem). Stochastic runs
     (CMA-ES everywhere; every method on the robust problem, whose plant draws depend on the
@@ -319,7 +429,11 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
     (mean, 95th percentile); the rich controller against the 7-gain compound one on the
     ``eval_duration`` s paper motion (tuning.report.evaluate: nominal plant, prototype
     sensors). ``cma_sigma0`` {problem: sigma0}: CMA-ES's initial step there (its best setting
-    differs with the dimension: docs/tuning.md)."""
+    differs with the dimension: docs/tuning.md). ``starts``: every method also runs (one seed)
+    from starts 1 .. starts - 1 (:func:`perturbed_start` with ``start_sigma``), rows "METHOD
+    start K". ``robust_samples``: the robust problem's batch (default ``ROBUST_SAMPLES``).
+    Each problem's tuned gains (every run, the best one recommended) are written as a gains
+    file, ``tuning_methods_<problem>_gains.json`` (which validates them)."""
     import math
 
     import numpy as np
@@ -334,12 +448,11 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     study = {"budget_s": budget_s, "budgets": budgets or {}, "seeds": seeds,
-             "horizon_s": horizon, "problems": {}}
+             "horizon_s": horizon, "starts": starts, "start_sigma": start_sigma,
+             "problems": {}}
     best_gains = {}
     for pname in problems:
-        spec = dict(METHOD_PROBLEMS[pname])
-        spec.setdefault("grad_mode", "auto")
-        problem = make_problem(horizon=horizon, **spec)
+        problem = method_problem(pname, horizon, robust_samples)
         budget = (budgets or {}).get(pname, budget_s)
         programs: dict = {}
         runs = []
@@ -351,17 +464,21 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
             if stochastic_problem and mname in ("lbfgs", "nelder-mead"):
                 continue        # their fixed-batch (SAA) runs are left out to fit the time
             n_seeds = seeds if (method.stochastic or stochastic_problem) else 1
-            for seed in range(n_seeds):
+            for start, seed in [(0, sd) for sd in range(n_seeds)] + [
+                    (k, 0) for k in range(1, starts)]:
                 t0 = time.perf_counter()
+                label = f"{mname} seed {seed}" + (f" start {start}" if start else "")
                 try:
                     res = tune(problem, method, max_time_s=budget, seed=seed,
-                               programs=programs)
+                               programs=programs,
+                               theta0=perturbed_start(problem.space, start, start_sigma))
                 except Exception as err:       # one broken run must not lose the study
-                    log(f"{pname:9s} {mname:13s} seed {seed}: raised {err!r}; left out")
+                    log(f"{pname:9s} {label}: raised {err!r}; left out")
                     continue
                 wall = time.perf_counter() - t0
                 t, b = _curve(res)
                 run = {"method": mname, "method_value": repr(method), "seed": seed,
+                       "start": start,
                        "best_loss": res.best_loss,
                        "start_loss": res.start_loss, "n_evals": res.n_evals,
                        "n_failed": res.n_failed, "stop_reason": res.stop_reason,
@@ -372,20 +489,20 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
                        "gains": problem.space.describe(res.best_theta), "curve": [t, b],
                        "terms": res.terms}
                 runs.append((run, res))
-                log(f"{pname:9s} {mname:13s} seed {seed}: best {res.best_loss:.5g} "
+                log(f"{time.strftime('%H:%M:%S')} load {_load():.2f} {pname:9s} {label}: "
+                    f"best {res.best_loss:.5g} "
                     f"(start {res.start_loss:.4g}), {res.n_evals} evals, {res.n_failed} "
                     f"failed, {run['tuning_s']:.0f} s + compile "
                     f"{sum(res.compile_s.values()):.0f} s; {res.stop_reason}")
         finite = [r["best_loss"] for r, _ in runs if math.isfinite(r["best_loss"])]
         best_any = min(finite) if finite else math.nan
         rows = []
-        for mname in methods:
-            mine = [(r, res) for r, res in runs if r["method"] == mname]
-            if not mine:
-                continue
+        for key in _row_keys([r for r, _ in runs]):
+            mine = [(r, res) for r, res in runs if _row_key(r) == key]
+            mname = mine[0][0]["method"]
             losses = np.array([r["best_loss"] for r, _ in mine], float)
             t1 = np.array([_time_to(res, best_any * 1.01) for _, res in mine])
-            rows.append({"method": mname, "n_runs": len(mine),
+            rows.append({"method": key, "n_runs": len(mine),
                          "median": float(np.median(losses)), "min": float(np.min(losses)),
                          "max": float(np.max(losses)),
                          "evals_median": float(np.median([r["n_evals"] for r, _ in mine])),
@@ -394,7 +511,8 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
                          "compile_s": sum(v[2] for k, v in programs.items()
                                           if _program_of(mname, k))})
         entry = {"budget_s": budget, "free": problem.space.names,
-                 "n_free": problem.space.size,
+                 "n_free": problem.space.size, "bounds": _bounds_of(problem.space),
+                 "n_plant_samples": problem.n_plant_samples,
                  "grad_mode": problem.effective_grad_mode, "best_any": best_any,
                  "compile_s": {k: v[2] for k, v in programs.items()}, "rows": rows,
                  "runs": [r for r, _ in runs]}
@@ -406,13 +524,14 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
             cands = {"hand-set": problem.controller.default_gains()}
             for r, res in runs:
                 if res.ok:
-                    cands[f"{r['method']} seed {r['seed']}"] = res.best_gains
+                    cands[_run_label(r)] = res.best_gains
             stats = robust_comparison(ev, cands, plants)
             for st in stats.values():
                 st.pop("per_sample", None)
             entry["held_out"] = stats
             for row in rows:
-                mine = [v for k, v in stats.items() if k.startswith(row["method"] + " ")]
+                mine = [stats[_run_label(r)] for r, _ in runs
+                        if _row_key(r) == row["method"] and _run_label(r) in stats]
                 row["held_out_p95_median"] = float(np.median([v["p95"] for v in mine]))
                 row["held_out_mean_median"] = float(np.median([v["mean"] for v in mine]))
         else:
@@ -421,6 +540,7 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
                 r, res = min(ok, key=lambda x: x[0]["best_loss"])
                 best_gains[pname] = (problem.controller, res.best_gains, r["method"])
         study["problems"][pname] = entry
+        save_run_gains(out / f"tuning_methods_{pname}_gains.json", problem, entry["runs"])
         write_json(out / "tuning_methods.json", study)
         log(format_methods_table({pname: entry}))
     # rich vs compound on the 10 s evaluation
@@ -457,24 +577,31 @@ def _theta_from_described(space, described: dict):
 
 def rich_vs_compound(study: dict, eval_duration: float = 10.0, horizon: float = 2.0) -> dict:
     """The best-loss run of the "compound" and the "rich" problems of ``study`` (and their
-    hand-set gains) on the ``eval_duration`` s paper motion (tuning.report.evaluate: nominal
-    plant, prototype sensors): {label: row}."""
+    hand-set gains; for the rich problem also the best run from each other start) on the
+    ``eval_duration`` s paper motion (tuning.report.evaluate: nominal plant, prototype
+    sensors): {label: row}."""
     import jax.numpy as jnp
 
-    from .problem import make_problem
     from .report import evaluate
 
     rows = {}
     for pname in ("compound", "rich"):
         e = study["problems"][pname]
         ok = [r for r in e["runs"] if r["status"] == "ok" and r["best_loss"] is not None]
-        best = min(ok, key=lambda r: r["best_loss"])
-        problem = make_problem(horizon=horizon, **METHOD_PROBLEMS[pname])
-        theta = _theta_from_described(problem.space, best["gains"])
+        best = [min(ok, key=lambda r: r["best_loss"])]
+        if pname == "rich":
+            for k in sorted({r.get("start", 0) for r in ok} - {best[0].get("start", 0)}):
+                best.append(min((r for r in ok if r.get("start", 0) == k),
+                                key=lambda r: r["best_loss"]))
+        problem = method_problem(pname, horizon)
         ctrl = problem.controller
-        for label, g in (("hand-set", ctrl.default_gains()),
-                         (f"tuned ({best['method']}, seed {best['seed']})",
-                          problem.space.to_gains(jnp.asarray(theta)))):
+        cands = [("hand-set", ctrl.default_gains())]
+        for b in best:
+            theta = _theta_from_described(problem.space, b["gains"])
+            where = f", start {b['start']}" if b.get("start") else ""
+            cands.append((f"tuned ({b['method']}, seed {b['seed']}{where})",
+                          problem.space.to_gains(jnp.asarray(theta))))
+        for label, g in cands:
             _, row = evaluate(ctrl, g, eval_duration)
             rows[f"{ctrl.name} {label}"] = row
     return rows
@@ -534,10 +661,10 @@ def _rows_from_runs(entry: dict, methods) -> list:
     entry["best_any"] = best_any
     rows = []
     old = {r["method"]: r for r in entry["rows"]}
-    for mname in methods:
-        mine = [r for r in runs if r["method"] == mname]
-        if not mine:
-            continue
+    held = entry.get("held_out")
+    for key in _row_keys(runs, methods):
+        mine = [r for r in runs if _row_key(r) == key]
+        mname = mine[0]["method"]
         losses = np.array([math.inf if r["best_loss"] is None else r["best_loss"]
                            for r in mine], float)
 
@@ -546,12 +673,16 @@ def _rows_from_runs(entry: dict, methods) -> list:
             hit = np.flatnonzero(np.nan_to_num(b, nan=math.inf) <= best_any * 1.01)
             return float(t[hit[0]]) if hit.size else math.inf
 
-        row = {"method": mname, "n_runs": len(mine), "median": float(np.median(losses)),
+        row = {"method": key, "n_runs": len(mine), "median": float(np.median(losses)),
                "min": float(np.min(losses)), "max": float(np.max(losses)),
                "evals_median": float(np.median([r["n_evals"] for r in mine])),
                "failed_median": float(np.median([r["n_failed"] for r in mine])),
                "time_to_1pct_median_s": float(np.median([t1(r) for r in mine])),
-               "compile_s": old.get(mname, {}).get("compile_s", math.nan)}
+               "compile_s": old.get(key, old.get(mname, {})).get("compile_s", math.nan)}
+        scored = [held[_run_label(r)] for r in mine if held and _run_label(r) in held]
+        if scored:
+            row["held_out_p95_median"] = float(np.median([v["p95"] for v in scored]))
+            row["held_out_mean_median"] = float(np.median([v["mean"] for v in scored]))
         rows.append(row)
     return rows
 
@@ -561,16 +692,20 @@ def replace_method_runs(study: dict, other: dict, problem: str, method: str,
     """``study`` with the runs of ``method`` on ``problem`` taken from ``other`` (a study of
     the same problem run again, e.g. after a fix to that method), rows recomputed."""
     e = study["problems"][problem]
-    new_runs = [r for r in other["problems"][problem]["runs"] if r["method"] == method]
+    o = other["problems"][problem]
+    new_runs = [r for r in o["runs"] if r["method"] == method]
     order = [r["method"] for r in e["rows"]]
-    if method not in order:
-        order.append(method)
+    if "held_out" in e or "held_out" in o:      # the held-out scores travel with their runs
+        e["held_out"] = {**{k: v for k, v in e.get("held_out", {}).items()
+                            if not k.startswith(method + " seed ")},
+                         **{_run_label(r): o["held_out"][_run_label(r)] for r in new_runs
+                            if _run_label(r) in o.get("held_out", {})}}
     e["runs"] = [r for r in e["runs"] if r["method"] != method] + new_runs
-    new_row = [r for r in other["problems"][problem]["rows"] if r["method"] == method]
+    new_rows = {r["method"]: r for r in o["rows"] if r["method"].split(" start ")[0] == method}
     e["rows"] = _rows_from_runs(e, order)
     for r in e["rows"]:
-        if r["method"] == method and new_row:
-            r["compile_s"] = new_row[0]["compile_s"]
+        if r["method"] in new_rows:
+            r["compile_s"] = new_rows[r["method"]]["compile_s"]
     e.setdefault("replaced", []).append(method)
     return study
 
@@ -707,6 +842,12 @@ def main(argv=None):
     m.add_argument("--seeds", type=int, default=3)
     m.add_argument("--cma-sigma0", dest="cma_sigma0", default="",
                    help="CMA-ES initial step per problem, e.g. rich=0.03 (default 0.3)")
+    m.add_argument("--starts", type=int, default=1, help="also run every method (one seed) "
+                   "from K - 1 perturbed hand-set starts (log-normal factors, --start-sigma)")
+    m.add_argument("--start-sigma", dest="start_sigma", type=float, default=START_SIGMA)
+    m.add_argument("--robust-samples", dest="robust_samples", type=int, default=None,
+                   help=f"plant samples per batch of the robust problem (default "
+                        f"{ROBUST_SAMPLES})")
     m.add_argument("--horizon", type=float, default=2.0)
     m.add_argument("--validation", type=int, default=16)
     m.add_argument("--eval-duration", dest="eval_duration", type=float, default=10.0)
@@ -751,7 +892,9 @@ def main(argv=None):
                             a.horizon, a.validation, a.eval_duration, a.out,
                             budgets=budgets,
                             cma_sigma0={k: float(v) for k, v in (
-                                x.split("=") for x in a.cma_sigma0.split(",") if x)})
+                                x.split("=") for x in a.cma_sigma0.split(",") if x)},
+                            starts=a.starts, start_sigma=a.start_sigma,
+                            robust_samples=a.robust_samples)
         print(res["table"])
         return
     if a.what == "gradient-free":

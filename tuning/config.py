@@ -60,7 +60,7 @@ from typing import Any
 from .constraints import CONSTRAINT_NAMES, Constraints, check_constraints
 from .loss import LossConfig, check_loss_config
 from .optimize import SCHEDULES, OptimizerConfig, check_optimizer_config
-from .params import GainSpace
+from .params import BOUND_FACTOR, GainSpace, hand_set_bounds
 from .problem import GRAD_MODES, RISKS
 from .robust import PlantSampler, check_sampler
 
@@ -120,7 +120,7 @@ METHOD_NAMES = ("default", "adam", "lbfgs", "gauss-newton", "nelder-mead", "cma-
 # 7-gain compound problem: over 10 s the constrained gains had mean z_c 1.35e-3 rad and RMS
 # yaw-rate error 6.2e-3 rad/s, the yaw-rate term's 2.96e-3 and 1.10 rad/s, ringing at 14 kN)
 YAW_DAMPING_DEFAULT = -0.04          # the hand-set compound gains: -0.044
-YAW_BOUND_FACTOR = 10.0              # bound of each positive free gain around its hand-set value
+YAW_BOUND_FACTOR = BOUND_FACTOR      # bound of each positive free gain around its hand-set value
 YAW_CONSTRAINT_CONTROLLERS = ("compound", "compound_ff")
 
 
@@ -141,11 +141,7 @@ def yaw_settings(cfg: "TuneConfig", controller: str, loss, constraints, bounds: 
         constraints = dataclasses.replace(constraints, yaw_damping_min=YAW_DAMPING_DEFAULT)
     if loss.w_yaw_rate == LossConfig().w_yaw_rate:
         loss = loss._replace(w_yaw_rate=0.0)
-    bounds = dict(bounds or {})
-    for name, v in hand_set.items():
-        if name not in bounds and v > 0:
-            bounds[name] = (v / YAW_BOUND_FACTOR, v * YAW_BOUND_FACTOR)
-    return loss, constraints, bounds
+    return loss, constraints, hand_set_bounds(hand_set, YAW_BOUND_FACTOR, bounds)
 
 _TOP_SCALARS = {
     # key: (kind, check, need)

@@ -38,9 +38,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["SIGNED_GAINS", "DEFAULT_FREE", "GainEntry", "GainSpace", "default_free"]
+__all__ = ["SIGNED_GAINS", "DEFAULT_FREE", "BOUND_FACTOR", "GainEntry", "GainSpace",
+           "default_free", "hand_set_bounds"]
 
 SIGNED_GAINS = ("h_v",)
+
+# factor of the default box around a positive gain's hand-set value (hand_set_bounds)
+BOUND_FACTOR = 10.0
 
 # Default free sets (tuning the compound controller on the paper motion). v_max is left out: the
 # paper motion never asks for a leg speed above v_min (model.md 9), so its gradient is zero there.
@@ -75,6 +79,24 @@ def default_free(controller_name: str) -> tuple[str, ...]:
         raise ValueError(f"controller = {controller_name!r} has no default free gains: must be "
                          f"one of {sorted(DEFAULT_FREE)} or give the free names explicitly")
     return DEFAULT_FREE[base]
+
+
+def hand_set_bounds(start: dict, factor: float = BOUND_FACTOR, bounds: dict | None = None) -> dict:
+    """``bounds`` (copied) plus the box [v / factor, v x factor] for every name of ``start``
+    ({name: start value in gain units}, e.g. :meth:`GainSpace.positive_start`) whose value v is
+    > 0 and that has no bound yet. This is the one rule for bounding positive gains around their
+    hand-set values: ``ups3s tune``'s yaw default (tuning/config.py ``yaw_settings``) and the
+    methods benchmark (tuning/compare.py) use it. Why: unbounded log-space gains can run to 0
+    (measured: K2, C and K1 to 1e-300..1e-17 on the 2 s compound, robust and 65-parameter
+    problems), a degenerate controller that a gains file refuses. Signed gains (h_v, network
+    weights) have no degenerate value and are left alone."""
+    if not (isinstance(factor, (int, float)) and math.isfinite(factor) and factor > 1):
+        raise ValueError(f"bound factor = {factor!r} is not allowed: must be a number > 1")
+    out = dict(bounds or {})
+    for name, v in start.items():
+        if name not in out and v > 0:
+            out[name] = (v / factor, v * factor)
+    return out
 
 
 class GainEntry(NamedTuple):
@@ -284,6 +306,11 @@ class GainSpace:
         """{name: value in gain units} of theta (n,) (a tied vector: its largest entry)."""
         theta = np.asarray(theta, dtype=float)
         return {e.name: float(self._forward_np(e, t)) for e, t in zip(self.entries, theta)}
+
+    def positive_start(self) -> dict:
+        """{name: start value in gain units} of the log-space (positive) entries."""
+        d = self.describe(self.theta0)
+        return {e.name: d[e.name] for e in self.entries if e.kind == "log"}
 
     def fingerprint(self) -> dict:
         """JSON-able static description (checkpoints refuse a mismatch)."""

@@ -73,9 +73,8 @@ def _problem(cfg: TuneConfig, name: str, free, bounds, init):
     if cfg.yaw != "rate-term":
         start = GainSpace(ctrl.default_gains(), free or None, None, init or None, None,
                           cfg.bound_mode, ctrl.name)
-        d = start.describe(start.theta0)
-        hand = {e.name: d[e.name] for e in start.entries if e.kind == "log"}
-        loss, constraints, bounds = yaw_settings(cfg, name, loss, constraints, bounds, hand)
+        loss, constraints, bounds = yaw_settings(cfg, name, loss, constraints, bounds,
+                                                 start.positive_start())
     return make_problem(name, horizon=cfg.horizon, free=free or None, bounds=bounds or None,
                         init=init or None, bound_mode=cfg.bound_mode, sensors=cfg.sensors,
                         loss=loss, sampler=cfg.robust.sampler,
