@@ -374,10 +374,11 @@ def _load() -> float:
     return os.getloadavg()[0]
 
 
-def save_run_gains(path, problem, runs) -> pathlib.Path:
+def save_run_gains(path, problem, runs, held_out: dict | None = None) -> pathlib.Path:
     """A gains file (ups3s_jax.control.save_gains, which validates every set) holding the tuned
     gains of every ok run of one problem of the methods benchmark as candidates (labels
-    :func:`_run_label`), the lowest-loss run recommended."""
+    :func:`_run_label`), the lowest-loss run recommended (with ``held_out`` scores: the lowest
+    held-out 95th percentile)."""
     import jax.numpy as jnp
 
     ok = [r for r in runs if r["status"] == "ok" and r["best_loss"] is not None]
@@ -385,7 +386,9 @@ def save_run_gains(path, problem, runs) -> pathlib.Path:
         return None
     cands = {_run_label(r): problem.space.to_gains(
         jnp.asarray(_theta_from_described(problem.space, r["gains"]))) for r in ok}
-    best = _run_label(min(ok, key=lambda r: r["best_loss"]))
+    scored = [r for r in ok if held_out and _run_label(r) in held_out]
+    best = _run_label(min(scored, key=lambda r: held_out[_run_label(r)]["p95"]) if scored
+                      else min(ok, key=lambda r: r["best_loss"]))
     return save_gains(path, problem.controller, cands[best], candidates=cands,
                       recommended=best)
 
@@ -540,7 +543,8 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
                 r, res = min(ok, key=lambda x: x[0]["best_loss"])
                 best_gains[pname] = (problem.controller, res.best_gains, r["method"])
         study["problems"][pname] = entry
-        save_run_gains(out / f"tuning_methods_{pname}_gains.json", problem, entry["runs"])
+        save_run_gains(out / f"tuning_methods_{pname}_gains.json", problem, entry["runs"],
+                       entry.get("held_out"))
         write_json(out / "tuning_methods.json", study)
         log(format_methods_table({pname: entry}))
     # rich vs compound on the 10 s evaluation
@@ -637,6 +641,10 @@ def merge_studies(paths, out="benchmarks/results", eval_duration: float = 10.0,
                                                      study.get("horizon_s", 2.0))
     if note:
         study["note"] = note
+    for pname, e in study["problems"].items():
+        save_run_gains(out / f"tuning_methods_{pname}_gains.json",
+                       method_problem(pname, study.get("horizon_s", 2.0),
+                                      e.get("n_plant_samples")), e["runs"], e.get("held_out"))
     write_json(out / "tuning_methods.json", study)
     table = format_methods_table(study["problems"], study.get("rich_vs_compound"),
                                  eval_duration)
