@@ -422,7 +422,8 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
                   validation: int = 16, eval_duration: float = 10.0,
                   out="benchmarks/results", log=print, budgets: dict | None = None,
                   cma_sigma0: dict | None = None, starts: int = 1,
-                  start_sigma: float = START_SIGMA, robust_samples: int | None = None) -> dict:
+                  start_sigma: float = START_SIGMA, robust_samples: int | None = None,
+                  start_indices=None) -> dict:
     """Every method on every problem at equal wall time (``budget_s`` per run, compile
     excluded and reported; ``budgets`` {problem: s} overrides per problem). Stochastic runs
     (CMA-ES everywhere; every method on the robust problem, whose plant draws depend on the
@@ -433,15 +434,18 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
     ``eval_duration`` s paper motion (tuning.report.evaluate: nominal plant, prototype
     sensors). ``cma_sigma0`` {problem: sigma0}: CMA-ES's initial step there (its best setting
     differs with the dimension: docs/tuning.md). ``starts``: every method also runs (one seed)
-    from starts 1 .. starts - 1 (:func:`perturbed_start` with ``start_sigma``), rows "METHOD
-    start K". ``robust_samples``: the robust problem's batch (default ``ROBUST_SAMPLES``).
+    from starts 1 .. starts - 1 (rows "METHOD start K"; ``start_indices``: run exactly these
+    starts, 0 = the hand-set one with its seeds). Start k is :func:`perturbed_start` (sigma
+    ``start_sigma``) of draw k, or, if that start's rollout is not a trusted finite one (no
+    method can move from it), of draw k + 1000, k + 2000, ... (the draws used and their
+    start losses are stored in the study's ``start_draws``). ``robust_samples``: the robust problem's batch (default ``ROBUST_SAMPLES``).
     Each problem's tuned gains (every run, the best one recommended) are written as a gains
     file, ``tuning_methods_<problem>_gains.json`` (which validates them)."""
     import math
 
     import numpy as np
 
-    from .methods import CMAES, tune
+    from .methods import CMAES, Evaluator, tune
     from .problem import make_problem
     from .report import evaluate, robust_comparison, write_json
     from .robust import validation_plants
@@ -460,6 +464,21 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
         programs: dict = {}
         runs = []
         stochastic_problem = problem.n_plant_samples > 0
+        indices = list(range(starts)) if start_indices is None else list(start_indices)
+        thetas = {0: np.asarray(problem.space.theta0, float)}
+        draws = {}
+        if any(k > 0 for k in indices):
+            probe = Evaluator(problem, programs=programs)   # compiles the shared "f" program
+            for k in (k for k in indices if k > 0):
+                for j in range(20):
+                    th = perturbed_start(problem.space, k + 1000 * j, start_sigma)
+                    v = probe.f(th)
+                    if math.isfinite(v):
+                        break
+                thetas[k] = th
+                draws[k] = {"draw": k + 1000 * j, "start_loss": v, "rejected_draws": j}
+                log(f"{pname}: start {k} = draw {k + 1000 * j} (sigma {start_sigma:g}), "
+                    f"start loss {v:.4g}, {j} draws rejected")
         for mname in methods:
             method = values[mname]
             if mname == "cma-es" and pname in (cma_sigma0 or {}):
@@ -467,14 +486,14 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
             if stochastic_problem and mname in ("lbfgs", "nelder-mead"):
                 continue        # their fixed-batch (SAA) runs are left out to fit the time
             n_seeds = seeds if (method.stochastic or stochastic_problem) else 1
-            for start, seed in [(0, sd) for sd in range(n_seeds)] + [
-                    (k, 0) for k in range(1, starts)]:
+            for start, seed in ([(0, sd) for sd in range(n_seeds)] if 0 in indices else []) + [
+                    (k, 0) for k in indices if k > 0]:
                 t0 = time.perf_counter()
                 label = f"{mname} seed {seed}" + (f" start {start}" if start else "")
                 try:
                     res = tune(problem, method, max_time_s=budget, seed=seed,
                                programs=programs,
-                               theta0=perturbed_start(problem.space, start, start_sigma))
+                               theta0=thetas[start])
                 except Exception as err:       # one broken run must not lose the study
                     log(f"{pname:9s} {label}: raised {err!r}; left out")
                     continue
@@ -515,7 +534,7 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
                                           if _program_of(mname, k))})
         entry = {"budget_s": budget, "free": problem.space.names,
                  "n_free": problem.space.size, "bounds": _bounds_of(problem.space),
-                 "n_plant_samples": problem.n_plant_samples,
+                 "n_plant_samples": problem.n_plant_samples, "start_draws": draws,
                  "grad_mode": problem.effective_grad_mode, "best_any": best_any,
                  "compile_s": {k: v[2] for k, v in programs.items()}, "rows": rows,
                  "runs": [r for r, _ in runs]}
@@ -853,6 +872,8 @@ def main(argv=None):
     m.add_argument("--starts", type=int, default=1, help="also run every method (one seed) "
                    "from K - 1 perturbed hand-set starts (log-normal factors, --start-sigma)")
     m.add_argument("--start-sigma", dest="start_sigma", type=float, default=START_SIGMA)
+    m.add_argument("--start-indices", dest="start_indices", default="",
+                   help="run exactly these starts, e.g. 2 or 0,2 (0: hand-set, its seeds)")
     m.add_argument("--robust-samples", dest="robust_samples", type=int, default=None,
                    help=f"plant samples per batch of the robust problem (default "
                         f"{ROBUST_SAMPLES})")
@@ -902,7 +923,9 @@ def main(argv=None):
                             cma_sigma0={k: float(v) for k, v in (
                                 x.split("=") for x in a.cma_sigma0.split(",") if x)},
                             starts=a.starts, start_sigma=a.start_sigma,
-                            robust_samples=a.robust_samples)
+                            robust_samples=a.robust_samples,
+                            start_indices=[int(x) for x in a.start_indices.split(",") if x]
+                            or None)
         print(res["table"])
         return
     if a.what == "gradient-free":
