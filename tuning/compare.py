@@ -717,18 +717,29 @@ def _rows_from_runs(entry: dict, methods) -> list:
 def replace_method_runs(study: dict, other: dict, problem: str, method: str,
                         compile_s: float | None = None) -> dict:
     """``study`` with the runs of ``method`` on ``problem`` taken from ``other`` (a study of
-    the same problem run again, e.g. after a fix to that method), rows recomputed."""
+    the same problem run again, e.g. after a fix to that method), rows recomputed.
+    ``method``: a method name (its runs from every start) or "NAME@K" (its runs from start K
+    only; 0: the hand-set start)."""
+    name, _, start = method.partition("@")
+
+    def sel(r):
+        return r["method"] == name and (not start or r.get("start", 0) == int(start))
+
     e = study["problems"][problem]
     o = other["problems"][problem]
-    new_runs = [r for r in o["runs"] if r["method"] == method]
+    new_runs = [r for r in o["runs"] if sel(r)]
     order = [r["method"] for r in e["rows"]]
     if "held_out" in e or "held_out" in o:      # the held-out scores travel with their runs
-        e["held_out"] = {**{k: v for k, v in e.get("held_out", {}).items()
-                            if not k.startswith(method + " seed ")},
+        gone = {_run_label(r) for r in e["runs"] if sel(r)}
+        e["held_out"] = {**{k: v for k, v in e.get("held_out", {}).items() if k not in gone},
                          **{_run_label(r): o["held_out"][_run_label(r)] for r in new_runs
                             if _run_label(r) in o.get("held_out", {})}}
-    e["runs"] = [r for r in e["runs"] if r["method"] != method] + new_runs
-    new_rows = {r["method"]: r for r in o["rows"] if r["method"].split(" start ")[0] == method}
+    if o.get("start_draws"):
+        e.setdefault("start_draws", {}).update(
+            {k: v for k, v in o["start_draws"].items() if not start or int(k) == int(start)})
+    e["runs"] = [r for r in e["runs"] if not sel(r)] + new_runs
+    new_keys = {_row_key(r) for r in new_runs}
+    new_rows = {r["method"]: r for r in o["rows"] if r["method"] in new_keys}
     e["rows"] = _rows_from_runs(e, order)
     for r in e["rows"]:
         if r["method"] in new_rows:
@@ -896,7 +907,8 @@ def main(argv=None):
     mr.add_argument("paths", nargs="+")
     mr.add_argument("--eval-duration", dest="eval_duration", type=float, default=10.0)
     mr.add_argument("--replace", action="append", default=[], metavar="PROBLEM:METHOD=PATH",
-                    help="take that method's runs on that problem from the study at PATH")
+                    help="take that method's runs (METHOD@K: from start K only) on that problem "
+                         "from the study at PATH")
     mr.add_argument("--note", default="", help="a paragraph above the tables (what was "
                                                "rerun, when, at what load)")
     mr.add_argument("--out", default="benchmarks/results")
