@@ -819,7 +819,7 @@ def format_methods_table(problems: dict, rich_vs_compound: dict | None = None,
 
 def plot_methods(study: dict):
     """A Figure of best loss so far against wall seconds (compile excluded), one panel per
-    problem, one colour per method, one line per seed; log y."""
+    problem, one colour per method, one line per seed (dashed: a perturbed start); log y."""
     import numpy as np
 
     from ups3s_jax.plotting import subplots
@@ -829,14 +829,18 @@ def plot_methods(study: dict):
                              squeeze=False)
     colours = {}
     for ax, (pname, e) in zip(axes[0], probs.items()):
+        labelled = set()
         for run in e["runs"]:
             t, b = (np.asarray(x, float) for x in run["curve"])
             b = np.where(np.isfinite(b), b, np.nan)
             if not np.any(np.isfinite(b)):
                 continue
+            first = run["method"] not in labelled
+            labelled.add(run["method"])
             c = colours.setdefault(run["method"], f"C{len(colours)}")
             ax.semilogy(np.maximum(t, 1e-2), b, color=c, lw=1,
-                        label=run["method"] if run["seed"] == 0 else None)
+                        ls="--" if run.get("start") else "-",
+                        label=run["method"] if first else None)
         ax.set_xscale("log")
         ax.set_xlabel("wall s (compile excluded)")
         ax.set_ylabel("best loss so far")
