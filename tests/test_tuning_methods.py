@@ -350,10 +350,11 @@ def test_benchmark_problems_bound_positive_gains_so_every_result_is_a_gains_file
         assert np.all(np.isfinite(th1)) and not np.allclose(th1, p.space.theta0)
     assert all(e.lo is None for e in method_problem("pid", horizon=0.31).space.entries)
     results = pathlib.Path(__file__).parents[1] / "benchmarks" / "results"
-    for pname, spec in METHOD_PROBLEMS.items():
+    for pname in METHOD_PROBLEMS:
         path = results / f"tuning_methods_{pname}_gains.json"
-        if not path.exists():
-            continue
         ctrl = method_problem(pname, horizon=0.31, n_plant_samples=2).controller
-        for label in read_gains_file(path).data.get("candidates", {}):
+        labels = list(read_gains_file(path).data["candidates"])
+        assert labels, path
+        for label in labels:
             load_gains(f"{path}#{label}", ctrl)
+        load_gains(path, ctrl)

@@ -1181,9 +1181,10 @@ class AugmentedLagrangian(Method):
 
 METHODS = {m.name: m for m in (Adam, LBFGS, GaussNewton, NelderMead, CMAES)}
 
-# The measured best default (docs/tuning.md, "Which method"): Gauss-Newton, on deterministic
-# problems and on robust ones (there on one fixed batch of plant samples, a sample average: it
-# scored the best held-out mean and 95th percentile of the methods measured).
+# The measured best default (docs/tuning.md, "Which method"): Gauss-Newton on the deterministic
+# problems (7 and 65 gains, bounded); on robust ones it runs on one fixed batch of plant samples
+# (a sample average), where the rerun with bounds and 16 samples measured CMA-ES better on the
+# held-out 95th percentile (docs/tuning.md): not changed yet, `--method cma-es` there.
 DEFAULT_METHOD = GaussNewton()
 
 
