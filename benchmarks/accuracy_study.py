@@ -26,6 +26,16 @@ without the quantiser. A sample whose reference moves by more than 1 % under suc
 perturbation has no mean z_c to 1 % for any step to match: its value is decided by which side
 of a quantisation step some reading falls. Table: benchmarks/results/accuracy_conditioning.md.
 
+Part 1c, the restated 1 % rule (run with the sweeps' table): a sample that fails the plain
+rule (unflagged and off by more than 1 % from the fine run) is run again on its own, as an
+ensemble of its own fine reference with the start's yaw offset by ``ENSEMBLE_OFFSETS`` (8
+members, both signs, 1e-7 .. 1e-4 rad; the same plant, noise and gains). It is
+*ill-conditioned* when some member is more than 1 % from the unperturbed reference: then the
+model does not determine its mean z_c to 1 %, and the default counts as right when it lies
+within the ensemble's range (reference included) widened by the 1 % band on each side; else
+the plain 1 % rule stands and it counts as wrong. Only the samples failing the plain rule are
+run, so it stays cheap; cached per sample in OUT_DIR/ensemble.json.
+
 Part 2, stiff reference: open loop (the zero-mean valve sine of ``validation``) and closed loop
 (PID, paper motion, ideal sensors) against scipy Radau at rtol 1e-9, at E' = 1e8, 2e8, 7e8 and
 1.4e9 Pa: max attitude and pressure deviation of the configs ``--radau-configs``. The Radau
@@ -65,6 +75,10 @@ DISTRIBUTIONS = ("standard", "wider")
 SENSORS = ("prototype", "unquantised")
 # start perturbations of the conditioning check, rad in yaw
 PERTURBATIONS = (1e-7, 1e-6, 1e-5)
+# the perturbed ensemble of the restated rule (module docstring, part 1c): start yaw offsets of
+# both signs, rad, all far below the inclinometer noise (5.6e-4 rad)
+ENSEMBLE_OFFSETS = (-1e-4, -1e-5, -1e-6, -1e-7, 1e-7, 1e-6, 1e-5, 1e-4)
+WRONG = 0.01   # the 1 % band in mean z_c (issue 14 item 4)
 
 
 def configs():
@@ -181,27 +195,37 @@ def _flagged(a, tol=None):
     return (le > tol) | a["metric/diverged"].astype(bool)
 
 
-def sweep_table(out_dir: pathlib.Path, n: int, duration: float) -> str:
+TABLE_TOLS = {"plain": (1e-3, 8e-4, 1e-4), "etd": (1e-3, 1e-4)}
+
+
+def sweep_table(out_dir: pathlib.Path, n: int, duration: float, ensemble: dict | None = None) -> str:
+    ensemble = {} if ensemble is None else ensemble
     runs = [(g, d, se) for se in SENSORS for d in DISTRIBUTIONS for g in GAINS]
     labels = [lb for lb in ("plain", "etd", "refined", "tight")
               if any(load_samples(out_dir / folder_name(g, d, se, lb)) is not None
                      for g, d, se in runs)]
     cols = []
     for lb in labels:
-        cols += [f"{lb} @1e-3", f"{lb} @1e-4"] if lb in ("plain", "etd") else [lb, f"{lb}: refined"]
+        cols += ([f"{lb} @{t:.0e}".replace("e-0", "e-") for t in TABLE_TOLS[lb]]
+                 if lb in TABLE_TOLS else [lb, f"{lb}: refined"])
     rows = [f"# The rollout against a 16x finer fixed step, {n}-sample Monte-Carlo sweeps, paper "
             f"motion {duration:g} s (benchmarks/accuracy_study.py)", "",
             "Per run: flagged (resolved False) / wrong = unflagged and off by > 1 % in mean z_c "
-            "from the fine run / largest relative error among the unflagged. plain: the default "
+            "from the fine run / wrong by the restated rule (an ill-conditioned sample, whose "
+            "perturbed fine-reference ensemble spreads beyond 1 %, is wrong only outside the "
+            "ensemble's range widened by 1 %; module docstring, part 1c) / largest relative "
+            "error among the unflagged. plain: the default "
             "RolloutConfig() (RK4 + estimate, 2 substeps, no refinement); etd: "
             "RolloutConfig(solver=ETDRK4(), substeps=1); each judged at its tolerance 1e-3 and, "
-            "re-thresholding its local_error metric, at 1e-4; refined / tight: in-scan "
+            "re-thresholding its local_error metric, at 8e-4 and 1e-4; refined / tight: in-scan "
             "refinement at 16 substeps, tolerance 1e-3 / 1e-4 (refined: samples (ticks)); fine: "
             "32 RK4 substeps (the reference). sensors: the prototype's (x1 quantised to 9e-5 m) "
-            "or the same unquantised (same noise). Samples: those of the sweep's spec that both "
+            "or the same unquantised (same noise). ill-cond.: samples failing the plain rule "
+            "(any config and tolerance shown) whose ensemble spreads beyond 1 %, of those "
+            "failing it. Samples: those of the sweep's spec that both "
             "the config's run and the reference hold (a partial sweep counts the chunks done).",
             "", "| gains | distribution | sensors | samples | " + " | ".join(cols)
-            + " | fine: flagged |", "|---|---|---|---:|" + "---|" * len(cols) + "---:|"]
+            + " | ill-cond. | fine: flagged |", "|---|---|---|---:|" + "---|" * len(cols) + "---|---:|"]
     for gname, dist, sens in runs:
         res = {}
         for label in labels + ["fine"]:
@@ -212,13 +236,27 @@ def sweep_table(out_dir: pathlib.Path, n: int, duration: float) -> str:
             continue
         n_common = min(len(_common(res[lb], res["fine"])[0]["sample_index"])
                        for lb in res if lb != "fine")
+        failing, ill = set(), set()
 
         def stats(a, tol=None):
             a, rel = _rel_error(a, res["fine"])
             unfl = ~_flagged(a, tol)
-            wrong = int(np.sum(unfl & (rel > 0.01)))
+            bad = np.flatnonzero(unfl & (rel > WRONG))
+            restated = 0
+            for j in bad:
+                i = int(a["sample_index"][j])
+                entry = ensemble.get(_tag(gname, dist, sens, i, n, duration))
+                failing.add(i)
+                if entry is None:
+                    restated = "?"
+                    continue
+                is_ill, wrong = restated_wrong(float(a["metric/zc_mean"][j]), entry)
+                if is_ill:
+                    ill.add(i)
+                if restated != "?":
+                    restated += int(wrong)
             worst = float(np.max(rel[unfl])) if unfl.any() else float("nan")
-            return f"{int((~unfl).sum())} / {wrong} / {worst:.1e}" + (
+            return f"{int((~unfl).sum())} / {bad.size} / {restated} / {worst:.1e}" + (
                 "" if len(rel) == n_common else f" ({len(rel)} samples)")
 
         def refined(a):
@@ -228,12 +266,79 @@ def sweep_table(out_dir: pathlib.Path, n: int, duration: float) -> str:
         cells = [gname, dist, sens, str(n_common)]
         for label in labels:
             if label not in res:
-                cells += ["-", "-"]
-            elif label in ("plain", "etd"):
-                cells += [stats(res[label]), stats(res[label], 1e-4)]
+                cells += ["-"] * (len(TABLE_TOLS[label]) if label in TABLE_TOLS else 2)
+            elif label in TABLE_TOLS:
+                cells += [stats(res[label], None if t == 1e-3 else t) for t in TABLE_TOLS[label]]
             else:
                 cells += [stats(res[label]), refined(res[label])]
+        cells.append(f"{len(ill)} of {len(failing)}")
         cells.append(str(int(np.sum(~res["fine"]["metric/resolved"].astype(bool)))))
+        rows.append("| " + " | ".join(cells) + " |")
+    return "\n".join(rows) + "\n"
+
+
+def newly_unflagged_wrong(out_dir: pathlib.Path, n: int, duration: float, sharper: dict):
+    """[(gains, distribution, sensors, sample)] that the step-doubling check unflags at some
+    tolerance of ``SHARPER_TOLS`` and that are > 1 % off (they need an ensemble)."""
+    out = []
+    for gname, dist, sens in [(g, d, se) for se in SENSORS for d in DISTRIBUTIONS for g in GAINS]:
+        fine = load_samples(out_dir / folder_name(gname, dist, sens, "fine"))
+        plain = load_samples(out_dir / folder_name(gname, dist, sens, "plain"))
+        if fine is None or plain is None:
+            continue
+        a, rel = _rel_error(plain, fine)
+        for j in np.flatnonzero(rel > WRONG):
+            e = sharper.get(_tag(gname, dist, sens, int(a["sample_index"][j]), n, duration))
+            if e is not None and any(e["at"][f"{t:g}"] <= t for t in SHARPER_TOLS):
+                out.append((gname, dist, sens, int(a["sample_index"][j])))
+    return out
+
+
+def sharper_table(out_dir: pathlib.Path, n: int, duration: float, ensemble: dict,
+                  sharper: dict) -> str:
+    """Item (c): flags and wrong samples of the default with the embedded estimate alone and
+    with the step-doubling check on the flagged ticks (a sample stays flagged only if some tick
+    whose embedded estimate exceeds the tolerance has a step-doubling estimate above it too)."""
+    rows = [f"# A sharper estimate on the flagged ticks: step doubling ({n} x {duration:g} s sweeps; "
+            "benchmarks/accuracy_study.py --parts sharper)", "",
+            "Per tick whose embedded (third-order FSAL) estimate exceeds the tolerance, the "
+            "tick again from the same state and input at 4 RK4 substeps; (y_2 - y_4) 16/15 "
+            "estimates the 2-substep tick's own local error (RK4's tick error ~ C H^5 / m^4 at "
+            "m substeps), scaled as the embedded estimate. Cells: flagged / wrong (plain 1 % "
+            "rule) / wrong by the restated rule (part 1c; '?': no ensemble for a newly "
+            "unflagged wrong sample) / largest relative error among the unflagged.", "",
+            "| gains | distribution | sensors | " + " | ".join(
+                f"embedded @{t:g} | step doubling @{t:g}" for t in SHARPER_TOLS) + " |",
+            "|---|---|---|" + "---|---|" * len(SHARPER_TOLS)]
+    for gname, dist, sens in [(g, d, se) for se in SENSORS for d in DISTRIBUTIONS for g in GAINS]:
+        fine = load_samples(out_dir / folder_name(gname, dist, sens, "fine"))
+        plain = load_samples(out_dir / folder_name(gname, dist, sens, "plain"))
+        if fine is None or plain is None:
+            continue
+        a, rel = _rel_error(plain, fine)
+        tags = [_tag(gname, dist, sens, int(i), n, duration) for i in a["sample_index"]]
+        cells = [gname, dist, sens]
+        for tol in SHARPER_TOLS:
+            emb_flag = _flagged(a, None if tol == 1e-3 else tol)
+            missing = [t for t, fl in zip(tags, emb_flag) if fl and t not in sharper]
+            if missing:
+                cells += [f"{emb_flag.sum()} flagged", f"{len(missing)} samples not checked"]
+                continue
+            sharp_flag = np.array([fl and (a["metric/diverged"][j]
+                                           or sharper[t]["at"][f"{tol:g}"] > tol)
+                                   for j, (t, fl) in enumerate(zip(tags, emb_flag))], bool)
+            for flag in (emb_flag, sharp_flag):
+                unfl = ~flag
+                bad = np.flatnonzero(unfl & (rel > WRONG))
+                restated = 0
+                for j in bad:
+                    entry = ensemble.get(tags[j])
+                    if entry is None:
+                        restated = "?"
+                        break
+                    restated += int(restated_wrong(float(a["metric/zc_mean"][j]), entry)[1])
+                worst = float(np.max(rel[unfl])) if unfl.any() else float("nan")
+                cells.append(f"{int(flag.sum())} / {bad.size} / {restated} / {worst:.1e}")
         rows.append("| " + " | ".join(cells) + " |")
     return "\n".join(rows) + "\n"
 
@@ -337,6 +442,171 @@ def conditioning_table(out_dir: pathlib.Path, n: int, duration: float,
     return "\n".join(rows) + "\n"
 
 
+def _tag(gname, dist, sens, i, n, duration) -> str:
+    return f"{gname}|{dist}|{sens}|{i}|{n}|{duration:g}"
+
+
+def ensemble_check(out_dir: pathlib.Path, n: int, duration: float, labels=("plain", "etd"),
+                   compute: bool = True, extra=()) -> dict:
+    """Part 1c (module docstring): the perturbed fine-reference ensemble of every sample that a
+    config of ``labels`` gets wrong by the plain rule at its tolerance (unflagged, > 1 % off),
+    in every sweep of OUT_DIR; cached in OUT_DIR/ensemble.json ({tag: {"sweep_ref", "ref",
+    "members"}}: the sweep's fine mean z_c, the same run on its own, and one per offset).
+    ``compute`` False: the cache only. ``extra``: more (gains, distribution, sensors, sample)
+    to run (the samples a sharper classifier leaves unflagged and > 1 % off)."""
+    cache_path = out_dir / "ensemble.json"
+    cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
+    if not compute:
+        return cache
+    cfg = configs()["fine"]
+    for gname, dist, sens in [(g, d, se) for se in SENSORS for d in DISTRIBUTIONS for g in GAINS]:
+        fine = load_samples(out_dir / folder_name(gname, dist, sens, "fine"))
+        if fine is None:
+            continue
+        for label in labels:
+            run = load_samples(out_dir / folder_name(gname, dist, sens, label))
+            if run is None:
+                continue
+            a, rel = _rel_error(run, fine)
+            _, r = _common(run, fine)
+            more = [i for g_, d_, s_, i in extra if (g_, d_, s_) == (gname, dist, sens)
+                    and label == "plain"]
+            pick = ~_flagged(a) & (rel > WRONG) | np.isin(a["sample_index"], more)
+            for j in np.flatnonzero(pick):
+                i = int(a["sample_index"][j])
+                tag = _tag(gname, dist, sens, i, n, duration)
+                if tag in cache:
+                    continue
+                t0 = time.perf_counter()
+                c, p, se, key, refs, g = sample_setup(gname, dist, i, n, duration, sens)
+                ref, _ = _mean_zc(c, p, se, key, refs, g, cfg)
+                members = [_mean_zc(c, p, se, key, refs, g, cfg, d)[0] for d in ENSEMBLE_OFFSETS]
+                cache[tag] = {"sweep_ref": float(r["metric/zc_mean"][j]), "ref": ref,
+                              "members": members, "offsets": list(ENSEMBLE_OFFSETS)}
+                cache_path.write_text(json.dumps(cache, indent=1))
+                print(f"ensemble {tag}: spread {ensemble_spread(cache[tag]):.1e} "
+                      f"({time.perf_counter() - t0:.0f} s)", flush=True)
+    return cache
+
+
+def ensemble_spread(entry) -> float:
+    """Largest relative distance of an ensemble member (the unperturbed run on its own
+    included) from the sweep's reference."""
+    ref = entry["sweep_ref"]
+    return max(abs(v / ref - 1) for v in [entry["ref"], *entry["members"]])
+
+
+def restated_wrong(value: float, entry) -> tuple[bool, bool]:
+    """(ill-conditioned, wrong) of a value that fails the plain rule, by the restated rule
+    (module docstring, part 1c): ill-conditioned when the ensemble spreads beyond the 1 % band
+    about the sweep's reference; then wrong only outside the ensemble's range widened by the
+    band; else wrong (the plain rule)."""
+    ref = entry["sweep_ref"]
+    if ensemble_spread(entry) <= WRONG:
+        return False, True
+    vals = [ref, entry["ref"], *entry["members"]]
+    lo, hi = min(vals) - WRONG * abs(ref), max(vals) + WRONG * abs(ref)
+    return True, not (lo <= value <= hi)
+
+
+@functools.lru_cache(maxsize=None)
+def _replay_jit():
+    """The default rollout of one sample and, from each tick's start state and input, the
+    tick again at 2 and 4 RK4 substeps: (embedded estimate per tick (N,), step-doubling
+    (Richardson) estimate of the 2-substep tick's own local error, scaled, per tick (N,), the
+    largest difference of the replayed 2-substep tick from the rollout's next state)."""
+    from ups3s_jax.integrate import RK4
+    from ups3s_jax.plant import initial_state
+    from ups3s_jax.rollout import (error_scale, integrate_tick, loop_inputs, loop_start,
+                                   loop_ticks, scaled_error)
+
+    def f(p, controller, gains, refs, key, sensors, config):
+        state0 = initial_state(refs.q[0], p, config.plant)
+        inputs = loop_inputs(refs, key, sensors, state0.q.dtype)
+        carry = loop_start(p, controller, gains, state0, inputs, sensors)
+        _, (states_c, u, (err, _)) = loop_ticks(p, controller, gains, carry, inputs, sensors,
+                                                config)
+        coarse = config._replace(solver=RK4(), refine_substeps=0)
+        fine = coarse._replace(substeps=2 * config.substeps)
+
+        def one(state_c, u_c):
+            y1, _ = integrate_tick(p, state_c, u_c, None, coarse)
+            y2, _ = integrate_tick(p, state_c, u_c, None, fine)
+            # RK4's local error per tick at m substeps ~ C H^5 / m^4: e(m) = (y_m - y_2m) 16/15
+            diff = jax.tree.map(lambda a, b: (a - b) * (16.0 / 15.0), y1, y2)
+            return scaled_error(diff, error_scale(state_c, p)), y1
+
+        rich, y1 = jax.vmap(one)(states_c, u)
+        replay = jnp.max(jnp.stack([jnp.max(jnp.abs(a[:-1] - b[1:])) for a, b in
+                                    zip(jax.tree.leaves(y1), jax.tree.leaves(states_c))]))
+        return err, rich, replay
+
+    return jax.jit(f, static_argnames=("controller", "config"))
+
+
+SHARPER_TOLS = (1e-3, 8e-4)
+
+
+def sharper_check(out_dir: pathlib.Path, n: int, duration: float, compute: bool = True) -> dict:
+    """Item (c): for every sample the default flags at the smallest of ``SHARPER_TOLS`` (every
+    sweep of OUT_DIR), the step-doubling estimate of the default's own tick error on the ticks
+    the embedded estimate flags: {tag: {"embedded": largest embedded estimate, "at": {tol:
+    largest step-doubling estimate over the ticks whose embedded estimate exceeds tol}}};
+    cached in OUT_DIR/sharper.json."""
+    cache_path = out_dir / "sharper.json"
+    cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
+    if not compute:
+        return cache
+    cfg = configs()["plain"]
+    for gname, dist, sens in [(g, d, se) for se in SENSORS for d in DISTRIBUTIONS for g in GAINS]:
+        plain = load_samples(out_dir / folder_name(gname, dist, sens, "plain"))
+        if plain is None:
+            continue
+        for j in np.flatnonzero(_flagged(plain, min(SHARPER_TOLS))):
+            i = int(plain["sample_index"][j])
+            tag = _tag(gname, dist, sens, i, n, duration)
+            if tag in cache:
+                continue
+            c, p, se, key, refs, g = sample_setup(gname, dist, i, n, duration, sens)
+            err, rich, replay = (np.asarray(x) for x in _replay_jit()(p, c, g, refs, key, se, cfg))
+            emb = np.nan_to_num(err, nan=np.inf)
+            cache[tag] = {"embedded": float(np.max(emb)),
+                          "sweep_embedded": float(plain["metric/local_error"][j]),
+                          "replay_diff": float(replay),
+                          "at": {f"{t:g}": float(np.max(rich[emb > t], initial=0.0))
+                                 for t in SHARPER_TOLS},
+                          "richardson_max": float(np.max(rich))}
+            if len(cache) % 20 == 0:
+                cache_path.write_text(json.dumps(cache, indent=1))
+                print(f"sharper: {len(cache)} samples", flush=True)
+    cache_path.write_text(json.dumps(cache, indent=1))
+    return cache
+
+
+def tuner_check(tols=(1e-3, 8e-4), max_evals: int = 600, horizon: float = 2.0) -> str:
+    """Item (b): the tuning methods' compound problem (``tuning.compare.method_problem``, 2 s,
+    ideal sensors, gains boxed to hand-set /10..x10) tuned by each method from the hand-set
+    start at each tolerance of the rollout's diagnostic: evaluations, failed evaluations (an
+    unresolved rollout counts as failed), best loss."""
+    from tuning.compare import method_problem
+    from tuning.methods import CMAES, GaussNewton, NelderMead, tune
+    rows = [f"# The diagnostic's tolerance and the tuner (benchmarks/accuracy_study.py --parts tuner)", "",
+            f"The methods benchmark's compound problem ({horizon:g} s, ideal sensors, bounded), "
+            f"hand-set start, seed 0, at most {max_evals} evaluations; failed: diverged or "
+            "unresolved rollouts (the trust test).", "",
+            "| method | tolerance | evaluations | failed | best loss | stop |",
+            "|---|---:|---:|---:|---:|---|"]
+    base = method_problem("compound", horizon)
+    for method in (GaussNewton(), NelderMead(), CMAES()):
+        for tol in tols:
+            problem = base.with_config(base.config._replace(error_tolerance=tol))
+            res = tune(problem, method, max_evals=max_evals, seed=0)
+            rows.append(f"| {type(method).__name__} | {tol:g} | {res.n_evals} | {res.n_failed} "
+                        f"| {res.best_loss:.6g} | {res.stop_reason} |")
+            print(rows[-1], flush=True)
+    return "\n".join(rows) + "\n"
+
+
 def _radau_cached(path: pathlib.Path, compute, cached_only: bool = False):
     """Radau result cached in ``path`` (npz of the PlantState fields, wall time): the fixed-step
     configs can be compared again without rerunning the stiff solver. ``cached_only``: None
@@ -350,6 +620,7 @@ def _radau_cached(path: pathlib.Path, compute, cached_only: bool = False):
     t0 = time.perf_counter()
     states = compute()
     wall = time.perf_counter() - t0
+    print(f"Radau {path.name}: {wall:.0f} s", flush=True)
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez(path, wall_s=wall, **{k: np.asarray(getattr(states, k)) for k in PlantState._fields})
     return PlantState(*(np.asarray(getattr(states, k)) for k in PlantState._fields)), wall
@@ -429,9 +700,14 @@ def main(argv=None):
     ap.add_argument("--n-samples", type=int, default=256)
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--radau-duration", type=float, default=2.0)
-    ap.add_argument("--parts", default="sweeps,radau")
+    ap.add_argument("--parts", default="sweeps,radau",
+                    help="comma list of sweeps, conditioning, sharper, tuner, radau")
     ap.add_argument("--configs", default="fine,plain,refined")
     ap.add_argument("--radau-configs", default="plain,rk4,etd,fine")
+    ap.add_argument("--radau-moduli", default="1e8,2e8,7e8,1.4e9",
+                    help="bulk moduli (Pa) of the Radau part, in the order they run (each "
+                    "finished Radau run is cached, so a cheap-first order loses least when a "
+                    "long run is cut off)")
     ap.add_argument("--sweeps", default=None, help="order of the sweeps, e.g. "
                     "compound_tuned:standard,pid_hand-set:wider (default: all)")
     ap.add_argument("--table-only", action="store_true")
@@ -442,8 +718,20 @@ def main(argv=None):
         if not a.table_only:
             run_sweeps(out, a.n_samples, a.duration, tuple(a.configs.split(",")),
                        sweep_order(a.sweeps))
-        text = sweep_table(out, a.n_samples, a.duration)
+        ens = ensemble_check(out, a.n_samples, a.duration, compute=not a.table_only)
+        text = sweep_table(out, a.n_samples, a.duration, ens)
         (HERE / "results" / "accuracy_sweeps.md").write_text(text)
+        print(text, flush=True)
+    if "sharper" in parts:
+        sharp = sharper_check(out, a.n_samples, a.duration, compute=not a.table_only)
+        ens = ensemble_check(out, a.n_samples, a.duration, compute=not a.table_only,
+                             extra=newly_unflagged_wrong(out, a.n_samples, a.duration, sharp))
+        text = sharper_table(out, a.n_samples, a.duration, ens, sharp)
+        (HERE / "results" / "accuracy_sharper.md").write_text(text)
+        print(text, flush=True)
+    if "tuner" in parts:
+        text = tuner_check()
+        (HERE / "results" / "accuracy_tuner.md").write_text(text)
         print(text, flush=True)
     if "conditioning" in parts:
         text = conditioning_table(out, a.n_samples, a.duration)
@@ -451,8 +739,11 @@ def main(argv=None):
         print(text, flush=True)
     if "radau" in parts:
         text = radau_table(a.radau_duration, out, tuple(a.radau_configs.split(",")),
+                           tuple(float(m) for m in a.radau_moduli.split(",")),
                            cached_only=a.table_only)
-        (HERE / "results" / "accuracy_radau.md").write_text(text)
+        name = ("accuracy_radau.md" if a.radau_duration == 2 else
+                f"accuracy_radau_{a.radau_duration:g}s.md")
+        (HERE / "results" / name).write_text(text)
         print(text, flush=True)
 
 

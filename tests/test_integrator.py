@@ -223,6 +223,29 @@ def test_quantised_loop_amplifies_a_perturbation_the_smooth_loop_keeps():
     assert quantised > 5e-6, quantised      # measured 1.4e-5: a reading flipped, then more
 
 
+def test_restated_one_percent_rule_of_the_accuracy_study():
+    # the verification's rule for a sample that fails the plain 1 % rule (docs/model.md section
+    # 6, benchmarks/accuracy_study.py part 1c): ill-conditioned when its own perturbed
+    # fine-reference ensemble spreads beyond 1 %; then right within the ensemble's range widened
+    # by 1 %, otherwise (and for a well-conditioned sample always) wrong
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(
+        "accuracy_study", pathlib.Path(__file__).resolve().parents[1] / "benchmarks"
+        / "accuracy_study.py")
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    assert len(study.ENSEMBLE_OFFSETS) >= 5
+    assert min(study.ENSEMBLE_OFFSETS) < 0 < max(study.ENSEMBLE_OFFSETS)   # both signs
+    calm = {"sweep_ref": 1.0, "ref": 1.0, "members": [1.0 + 1e-3, 1.0 - 2e-3]}
+    assert study.restated_wrong(1.05, calm) == (False, True)
+    spread = {"sweep_ref": 1.0, "ref": 1.0, "members": [0.97, 1.0, 1.06]}
+    assert study.ensemble_spread(spread) == pytest.approx(0.06)
+    assert study.restated_wrong(1.05, spread) == (True, False)      # inside the spread
+    assert study.restated_wrong(1.065, spread) == (True, False)     # within 1 % of its edge
+    assert study.restated_wrong(1.08, spread) == (True, True)
+    assert study.restated_wrong(0.95, spread) == (True, True)
+
+
 def test_etdrk4_weights_and_stiff_scalar_mode():
     # the Cox-Matthews weights: RK4's at d = 0, continuous across the series / closed-form switch
     h = 1e-3
