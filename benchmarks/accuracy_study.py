@@ -289,7 +289,8 @@ def newly_unflagged_wrong(out_dir: pathlib.Path, n: int, duration: float, sharpe
         a, rel = _rel_error(plain, fine)
         for j in np.flatnonzero(rel > WRONG):
             e = sharper.get(_tag(gname, dist, sens, int(a["sample_index"][j]), n, duration))
-            if e is not None and any(e["at"][f"{t:g}"] <= t for t in SHARPER_TOLS):
+            if e is not None and (any(e["at"][f"{t:g}"] <= t for t in SHARPER_TOLS)
+                                  or e["richardson_max"] <= 1e-3):
                 out.append((gname, dist, sens, int(a["sample_index"][j])))
     return out
 
@@ -307,9 +308,12 @@ def sharper_table(out_dir: pathlib.Path, n: int, duration: float, ensemble: dict
             "m substeps), scaled as the embedded estimate. Cells: flagged / wrong (plain 1 % "
             "rule) / wrong by the restated rule (part 1c; '?': no ensemble for a newly "
             "unflagged wrong sample) / largest relative error among the unflagged.", "",
+            "'every tick': the step-doubling estimate of every tick replaces the embedded one "
+            "(only where every sample of the sweep was checked).", "",
             "| gains | distribution | sensors | " + " | ".join(
-                f"embedded @{t:g} | step doubling @{t:g}" for t in SHARPER_TOLS) + " |",
-            "|---|---|---|" + "---|---|" * len(SHARPER_TOLS)]
+                f"embedded @{t:g} | step doubling on its flagged ticks @{t:g}" for t in SHARPER_TOLS)
+            + " | step doubling, every tick @1e-3 |",
+            "|---|---|---|" + "---|---|" * len(SHARPER_TOLS) + "---|"]
     for gname, dist, sens in [(g, d, se) for se in SENSORS for d in DISTRIBUTIONS for g in GAINS]:
         fine = load_samples(out_dir / folder_name(gname, dist, sens, "fine"))
         plain = load_samples(out_dir / folder_name(gname, dist, sens, "plain"))
@@ -328,19 +332,31 @@ def sharper_table(out_dir: pathlib.Path, n: int, duration: float, ensemble: dict
                                            or sharper[t]["at"][f"{tol:g}"] > tol)
                                    for j, (t, fl) in enumerate(zip(tags, emb_flag))], bool)
             for flag in (emb_flag, sharp_flag):
-                unfl = ~flag
-                bad = np.flatnonzero(unfl & (rel > WRONG))
-                restated = 0
-                for j in bad:
-                    entry = ensemble.get(tags[j])
-                    if entry is None:
-                        restated = "?"
-                        break
-                    restated += int(restated_wrong(float(a["metric/zc_mean"][j]), entry)[1])
-                worst = float(np.max(rel[unfl])) if unfl.any() else float("nan")
-                cells.append(f"{int(flag.sum())} / {bad.size} / {restated} / {worst:.1e}")
+                cells.append(_flag_cell(flag, a, rel, tags, ensemble))
+        if all(t in sharper for t in tags):
+            every_flag = np.array([bool(a["metric/diverged"][j]) or
+                                   sharper[t]["richardson_max"] > 1e-3
+                                   for j, t in enumerate(tags)], bool)
+            cells.append(_flag_cell(every_flag, a, rel, tags, ensemble))
+        else:
+            cells.append("-")
         rows.append("| " + " | ".join(cells) + " |")
     return "\n".join(rows) + "\n"
+
+
+def _flag_cell(flag, a, rel, tags, ensemble) -> str:
+    """flagged / wrong / wrong restated / largest unflagged error of a classification."""
+    unfl = ~flag
+    bad = np.flatnonzero(unfl & (rel > WRONG))
+    restated = 0
+    for j in bad:
+        entry = ensemble.get(tags[j])
+        if entry is None:
+            restated = "?"
+            break
+        restated += int(restated_wrong(float(a["metric/zc_mean"][j]), entry)[1])
+    worst = float(np.max(rel[unfl])) if unfl.any() else float("nan")
+    return f"{int(flag.sum())} / {bad.size} / {restated} / {worst:.1e}"
 
 
 def sample_setup(gname: str, dist: str, i: int, n: int, duration: float,
@@ -489,6 +505,27 @@ def ensemble_check(out_dir: pathlib.Path, n: int, duration: float, labels=("plai
     return cache
 
 
+def ensemble_table(ensemble: dict) -> str:
+    """The perturbed ensembles of part 1c, one row per sample: each member's relative
+    distance from the sweep's reference."""
+    offsets = next(iter(ensemble.values()))["offsets"] if ensemble else list(ENSEMBLE_OFFSETS)
+    rows = ["# Perturbed fine-reference ensembles of the samples failing the plain 1 % rule "
+            "(benchmarks/accuracy_study.py, part 1c)", "",
+            "Each member: mean z_c of the sample's 32-substep reference with the start's yaw "
+            "offset by the column's rad, relative to the sweep's reference run (own: the same "
+            "run alone, unbatched). ill-conditioned: some member more than 1 % away.", "",
+            "| gains | distribution | sensors | sample | own | " + " | ".join(
+                f"{o:+.0e}" for o in offsets) + " | spread | ill-conditioned |",
+            "|---|---|---|---:|---:|" + "---:|" * len(offsets) + "---:|---|"]
+    for tag, e in ensemble.items():
+        g, d, se, i, _, _ = tag.split("|")
+        ref = e["sweep_ref"]
+        rows.append(f"| {g} | {d} | {se} | {i} | {e['ref'] / ref - 1:+.1e} | " + " | ".join(
+            f"{m / ref - 1:+.1e}" for m in e["members"]) + f" | {ensemble_spread(e):.1e} | "
+            f"{'yes' if ensemble_spread(e) > WRONG else 'no'} |")
+    return "\n".join(rows) + "\n"
+
+
 def ensemble_spread(entry) -> float:
     """Largest relative distance of an ensemble member (the unperturbed run on its own
     included) from the sweep's reference."""
@@ -547,26 +584,37 @@ def _replay_jit():
 SHARPER_TOLS = (1e-3, 8e-4)
 
 
-def sharper_check(out_dir: pathlib.Path, n: int, duration: float, compute: bool = True) -> dict:
+def sharper_check(out_dir: pathlib.Path, n: int, duration: float, compute: bool = True,
+                  every=(), budget_s: float | None = None) -> dict:
     """Item (c): for every sample the default flags at the smallest of ``SHARPER_TOLS`` (every
     sweep of OUT_DIR), the step-doubling estimate of the default's own tick error on the ticks
     the embedded estimate flags: {tag: {"embedded": largest embedded estimate, "at": {tol:
     largest step-doubling estimate over the ticks whose embedded estimate exceeds tol}}};
-    cached in OUT_DIR/sharper.json."""
+    cached in OUT_DIR/sharper.json. ``every``: [(gains, distribution, sensors)] whose every
+    sample is checked (its "richardson_max", the step-doubling estimate on every tick, is then
+    known for the unflagged samples too). The unquantised sweeps (the integrator judged alone)
+    go first; ``budget_s``: stop starting samples after this many seconds (the table says
+    which sweeps are incomplete)."""
     cache_path = out_dir / "sharper.json"
     cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
     if not compute:
         return cache
     cfg = configs()["plain"]
-    for gname, dist, sens in [(g, d, se) for se in SENSORS for d in DISTRIBUTIONS for g in GAINS]:
+    t_start = time.perf_counter()
+    for gname, dist, sens in [(g, d, se) for se in SENSORS[::-1] for d in DISTRIBUTIONS
+                              for g in GAINS]:
         plain = load_samples(out_dir / folder_name(gname, dist, sens, "plain"))
         if plain is None:
             continue
-        for j in np.flatnonzero(_flagged(plain, min(SHARPER_TOLS))):
+        pick = (np.ones(len(plain["sample_index"]), bool) if (gname, dist, sens) in every
+                else _flagged(plain, min(SHARPER_TOLS)))
+        for j in np.flatnonzero(pick):
             i = int(plain["sample_index"][j])
             tag = _tag(gname, dist, sens, i, n, duration)
             if tag in cache:
                 continue
+            if budget_s is not None and time.perf_counter() - t_start > budget_s:
+                break
             c, p, se, key, refs, g = sample_setup(gname, dist, i, n, duration, sens)
             err, rich, replay = (np.asarray(x) for x in _replay_jit()(p, c, g, refs, key, se, cfg))
             emb = np.nan_to_num(err, nan=np.inf)
@@ -597,10 +645,12 @@ def tuner_check(tols=(1e-3, 8e-4), max_evals: int = 600, horizon: float = 2.0) -
             "| method | tolerance | evaluations | failed | best loss | stop |",
             "|---|---:|---:|---:|---:|---|"]
     base = method_problem("compound", horizon)
+    problems = {tol: base.with_config(base.config._replace(error_tolerance=tol)) for tol in tols}
+    programs = {tol: {} for tol in tols}          # compiled once per tolerance
     for method in (GaussNewton(), NelderMead(), CMAES()):
         for tol in tols:
-            problem = base.with_config(base.config._replace(error_tolerance=tol))
-            res = tune(problem, method, max_evals=max_evals, seed=0)
+            res = tune(problems[tol], method, max_evals=max_evals, seed=0,
+                       programs=programs[tol])
             rows.append(f"| {type(method).__name__} | {tol:g} | {res.n_evals} | {res.n_failed} "
                         f"| {res.best_loss:.6g} | {res.stop_reason} |")
             print(rows[-1], flush=True)
@@ -710,6 +760,10 @@ def main(argv=None):
                     "long run is cut off)")
     ap.add_argument("--sweeps", default=None, help="order of the sweeps, e.g. "
                     "compound_tuned:standard,pid_hand-set:wider (default: all)")
+    ap.add_argument("--sharper-every", default="",
+                    help="sweeps (as --sweeps) whose every sample the sharper part checks")
+    ap.add_argument("--sharper-budget", type=float, default=None,
+                    help="s: the sharper part starts no sample after this long")
     ap.add_argument("--table-only", action="store_true")
     a = ap.parse_args(argv)
     out = pathlib.Path(a.out_dir)
@@ -721,13 +775,17 @@ def main(argv=None):
         ens = ensemble_check(out, a.n_samples, a.duration, compute=not a.table_only)
         text = sweep_table(out, a.n_samples, a.duration, ens)
         (HERE / "results" / "accuracy_sweeps.md").write_text(text)
+        (HERE / "results" / "accuracy_ensemble.md").write_text(ensemble_table(ens))
         print(text, flush=True)
     if "sharper" in parts:
-        sharp = sharper_check(out, a.n_samples, a.duration, compute=not a.table_only)
+        sharp = sharper_check(out, a.n_samples, a.duration, compute=not a.table_only,
+                              every=sweep_order(a.sharper_every) if a.sharper_every else (),
+                              budget_s=a.sharper_budget)
         ens = ensemble_check(out, a.n_samples, a.duration, compute=not a.table_only,
                              extra=newly_unflagged_wrong(out, a.n_samples, a.duration, sharp))
         text = sharper_table(out, a.n_samples, a.duration, ens, sharp)
         (HERE / "results" / "accuracy_sharper.md").write_text(text)
+        (HERE / "results" / "accuracy_ensemble.md").write_text(ensemble_table(ens))
         print(text, flush=True)
     if "tuner" in parts:
         text = tuner_check()
