@@ -49,8 +49,8 @@ import jax.numpy as jnp
 
 from .kinematics import (LegComponents, LegGeometry, _stack_legs, leg_geometry_components,
                          leg_jacobian_components, leg_sum)
-from .linalg import (as_mat, as_vec, madd, materialize, mmatmul, mmatvec, mouter, mscale, mskew, msolve,
-                     mtranspose, stack_mat, stack_vec, vadd, vcross, vdot, vscale, vsub)
+from .linalg import (as_mat, as_vec, broadcast_last, madd, materialize, mmatmul, mmatvec, mouter,
+                     mscale, mskew, msolve, mtranspose, stack_mat, stack_vec, vadd, vcross, vdot, vscale, vsub)
 from .params import Params
 
 __all__ = [
@@ -107,8 +107,9 @@ def _platform_inertia(rot, p: Params):
 
 
 def _legs(x):
-    """A per-sample scalar as a per-leg one (broadcast over the leg axis)."""
-    return jnp.asarray(x)[..., None]
+    """A per-sample scalar as a per-leg one (repeated over the leg axis; ``linalg.broadcast_last``:
+    its reverse mode adds the legs instead of reducing them in a kernel of its own)."""
+    return broadcast_last(x)
 
 
 def mechanism_terms(q, p: Params) -> MechanismTerms:

@@ -14,8 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .linalg import (as_vec, materialize, mmatmul, msolve, solve3, stack_mat, stack_vec,
-                     vcross, vnorm, vscale)
+from .linalg import (as_vec, broadcast_last, materialize, mmatmul, msolve, solve3, stack_mat,
+                     stack_vec, unstack_last, vcross, vnorm, vscale)
 from .params import Params, home_attitude, lower_joints, upper_joints_platform
 
 __all__ = [
@@ -50,8 +50,10 @@ __all__ = [
 
 
 def leg_sum(x):
-    """Sum over the leg axis (last, length 3), written as adds of slices (fused, no reduce)."""
-    return x[..., 0] + x[..., 1] + x[..., 2]
+    """Sum over the leg axis (last, length 3), written as adds of its entries (fused, no reduce;
+    the entries taken by ``linalg.unstack_last``, whose reverse mode is one concatenate)."""
+    a, b, c = unstack_last(x)
+    return a + b + c
 
 
 def _leg_constants(p: Params):
@@ -118,8 +120,9 @@ def leg_geometry_components(q, p: Params) -> LegComponents:
     rot = rotation_components(q)
     lower, upper = _leg_constants(p)
     # per-sample R entries against per-leg joint vectors: one (..., 3 legs) array per component
-    arm = tuple(r[0][..., None] * upper[0] + r[1][..., None] * upper[1] + r[2][..., None] * upper[2]
-                for r in rot)
+    # (broadcast_last: reverse mode sums the legs by adds, not by a reduce kernel)
+    arm = tuple(broadcast_last(r[0]) * upper[0] + broadcast_last(r[1]) * upper[1]
+                + broadcast_last(r[2]) * upper[2] for r in rot)
     h = jnp.asarray(p.joint_height)[..., None]
     d = (arm[0] - lower[0], arm[1] - lower[1], (h + arm[2]) - lower[2])
     length = vnorm(d)

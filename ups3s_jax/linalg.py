@@ -21,11 +21,12 @@ J W) are well conditioned in the workspace (model.md 2), where it is as accurate
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 __all__ = [
     # components
-    "as_vec", "stack_vec", "as_mat", "stack_mat", "materialize",
+    "as_vec", "stack_vec", "as_mat", "stack_mat", "materialize", "unstack_last", "broadcast_last",
     "vadd", "vsub", "vscale", "vneg", "vdot", "vcross", "vnorm",
     "mtranspose", "mmatvec", "mvecmat", "mmatmul", "mscale", "madd", "mskew", "mouter",
     "mgram", "mdet", "minv", "msolve",
@@ -59,6 +60,30 @@ def stack_mat(m):
     return jnp.stack([stack_vec(r) for r in m], -2)
 
 
+def unstack_last(x):
+    """The entries of ``x`` along its last axis, as a tuple of arrays (``x[..., i]`` each).
+
+    Written with ``lax.split`` rather than indexing: the values are the same, but reverse mode
+    transposes a split into one ``concatenate`` of the cotangents, where it transposes each
+    ``x[..., i]`` into a ``pad`` of the full array; XLA:CPU keeps each of those pads as a kernel
+    of its own (87 of the 269 kernels of the plant right-hand side's VJP at B = 1,
+    docs/performance.md)."""
+    x = jnp.asarray(x)
+    n = x.shape[-1]
+    return tuple(jnp.reshape(v, v.shape[:-1])
+                 for v in jax.lax.split(x, [1] * n, axis=x.ndim - 1))
+
+
+def broadcast_last(x, n: int = 3):
+    """``x`` (...) repeated along a new last axis of length ``n``: (..., n).
+
+    Equal to broadcasting ``x[..., None]`` against an (..., n) array, but as a ``concatenate``,
+    whose reverse mode is slices and adds (fused into the consumers) instead of a ``reduce``
+    (a kernel of its own on XLA:CPU)."""
+    x = jnp.asarray(x)[..., None]
+    return jnp.concatenate([x] * n, axis=-1)
+
+
 def materialize(values, ref):
     """``values`` unchanged (an exact identity for finite ``ref``), but evaluated once.
 
@@ -68,13 +93,17 @@ def materialize(values, ref):
     ``1 + (ref - ref)``, a runtime 1.0 that XLA cannot fold (floating-point x - x is not
     simplified: it is NaN for inf); a division counts as expensive, so the result is stored once
     (one kernel: XLA:CPU has no multi-output fusion) and the consumers read slices of it.
-    Division by exactly 1.0 is exact; the derivative passes unchanged (d(ref - ref) = 0).
+    Division by exactly 1.0 is exact; the derivative passes unchanged (the divisor is under
+    ``stop_gradient``: its derivative is 0, and autodiff then spends nothing on it).
 
     Shapes: leading axes are batch axes shared with ``ref``; values with fewer axes are aligned
     at the front (a per-sample scalar of shape S packs with per-leg values of shape S + (3,)).
     Returns a tuple of arrays of the common (broadcast) shape.
     """
-    one = 1.0 + (ref - ref)
+    # the runtime 1.0 is a constant to autodiff (its derivative is 0 anyway): without the
+    # stop_gradient reverse mode still computes the cotangents of ``ref`` and of the divisor
+    # (a reduce over the packed values and its own kernels per call)
+    one = jax.lax.stop_gradient(1.0 + (ref - ref))
     vals = [jnp.asarray(v) for v in values]
     nd = max([v.ndim for v in vals] + [one.ndim])
 
@@ -85,8 +114,12 @@ def materialize(values, ref):
     vals = jnp.broadcast_arrays(one, *(pad(v) for v in vals))[1:]
     if len(vals) == 1:
         return (vals[0] / one,)
-    packed = jnp.stack(vals, -1) / one[..., None]
-    return tuple(packed[..., i] for i in range(len(vals)))
+    # stacked on a new leading axis (each value a contiguous block) and unstacked by a split,
+    # whose reverse mode is one concatenate, not one pad per value: the right-hand side's VJP at
+    # B = 1 15 % faster than with the values on the last axis (docs/performance.md)
+    packed = jnp.stack(vals, 0) / one[None]
+    return tuple(jnp.reshape(v, v.shape[1:])
+                 for v in jax.lax.split(packed, [1] * len(vals), axis=0))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -25,7 +25,7 @@ import numpy as np
 from . import hydraulics as hyd
 from .dynamics import forward_dynamics_components, inverse_dynamics, mechanism_terms
 from .kinematics import attitude_rate_components, leg_geometry_components, min_leg_length
-from .linalg import as_vec, materialize, stack_vec, vdot
+from .linalg import as_vec, broadcast_last, materialize, stack_vec, vdot
 from .params import Params, piston_areas
 
 __all__ = ["PlantState", "PlantConfig", "PlantOutputs", "plant_rhs", "plant_outputs",
@@ -109,7 +109,7 @@ def _pressures_c(state: PlantState, velocity, spool, p: Params, config: PlantCon
 
 def _leg_rates(terms, omega):
     """x2 = J omega per leg, (..., 3 legs)."""
-    return vdot(terms.jacobian, tuple(jnp.asarray(w)[..., None] for w in omega))
+    return vdot(terms.jacobian, tuple(broadcast_last(w) for w in omega))
 
 
 def plant_rhs_components(state: PlantState, valve_input, p: Params, disturbance=None,
