@@ -297,8 +297,14 @@ def _fsal_rk4_pass(rhs, y0, h, substeps: int, error_norm, k1=None):
         return (y_sub, k, total, k4, err, k_first)
 
     start = tmap(jnp.zeros_like, y0) if k1 is None else k1
-    y_end, _, _, _, err, k1 = jax.lax.fori_loop(0, first + 4 * substeps, body,
-                                                (y0, start, start, start, err0, start))
+    evaluations = first + 4 * substeps
+    carry = jax.lax.fori_loop(0, evaluations - 1, body, (y0, start, start, start, err0, start))
+    # The last evaluation (the rate at the end of the last step) feeds only the error estimate,
+    # which is not differentiated: outside the loop, reverse mode drops it (its recomputation
+    # and its pullback), where inside the loop every iteration's pullback runs, with a zero
+    # cotangent for this one. The same body, so the same arithmetic; the program holds a second
+    # copy of the right-hand side (docs/performance.md).
+    y_end, _, _, _, err, k1 = body(evaluations - 1, carry)
     return y_end, err, k1
 
 
