@@ -1,6 +1,6 @@
 """Micro-benchmarks behind docs/performance.md's batch diagnosis (float64, one host device).
 
-    python benchmarks/rhs_micro.py [--batch 256] [--steps 2000] [--bound]
+    python benchmarks/rhs_micro.py [--batch 256] [--steps 2000] [--bound] [--scaling] [--kernels]
 
 1. The vmapped plant right-hand side (``plant_rhs_components``, full plant, dynamic valve) on a
    batch of states with bulk moduli 2e8..1.4e9 Pa, iterated ``--steps`` times in a ``fori_loop``
@@ -17,6 +17,11 @@
 ``--scaling`` times the RHS alone at B = 1, 2, 4, 8, 16, 64: per evaluation, a fixed cost per
 kernel shows as a per-sample time that falls with B toward the arithmetic's (docs/performance.md).
 
+``--kernels`` compiles the loop of 1. and 3. at B = 1 (and the same with ``jax.jvp``, the
+tuner's forward mode) and counts, in the optimized HLO of the loop body, the XLA:CPU kernels
+(fusions) and the transcendental operations, next to the time per evaluation: at B = 1 about
+7 ns of an evaluation is fixed per kernel (docs/performance.md, "the pullback's kernels").
+
 ``--bound`` replaces sin, cos, tanh and softplus by a cheap odd polynomial inside the RHS before
 timing it (wrong physics; a lower bound on what faster transcendentals could give).
 """
@@ -24,6 +29,8 @@ timing it (wrong physics; a lower bound on what faster transcendentals could giv
 from __future__ import annotations
 
 import argparse
+import collections
+import re
 import statistics
 import time
 
@@ -46,7 +53,9 @@ def _median_time(fn, *args, repeats=5):
     return statistics.median(times)
 
 
-def rhs_per_sample_ns(batch: int, steps: int, reverse: bool = False) -> float:
+def _rhs_loop(batch: int, steps: int, mode: str = "forward"):
+    """(jitted loop, its argument): ``steps`` evaluations of the vmapped RHS; ``mode`` "forward",
+    "vjp" (forward + pullback of a cotangent) or "jvp" (forward + one tangent)."""
     p = ups.default_params()
     s0 = state_components(initial_state(jnp.zeros(3), p))
     states = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + jnp.shape(x)), s0)
@@ -59,16 +68,55 @@ def rhs_per_sample_ns(batch: int, steps: int, reverse: bool = False) -> float:
             return plant_rhs_components(s, u, p.replace(bulk_modulus=m))
 
         def body(_, s):
-            if not reverse:
-                rates = jax.vmap(one)(s, moduli, valve)
-                return jax.tree.map(lambda a, r: a + 1e-7 * r, s, rates)
-            rates, pullback = jax.vjp(lambda st: jax.vmap(one)(st, moduli, valve), s)
-            (cotangent,) = pullback(jax.tree.map(lambda r: 1e-3 * r, rates))
-            return jax.tree.map(lambda a, r, c: a + 1e-7 * r + 1e-12 * c, s, rates, cotangent)
+            rhs = lambda st: jax.vmap(one)(st, moduli, valve)  # noqa: E731
+            if mode == "forward":
+                return jax.tree.map(lambda a, r: a + 1e-7 * r, s, rhs(s))
+            if mode == "jvp":
+                rates, extra = jax.jvp(rhs, (s,), (jax.tree.map(lambda x: 1e-3 * x, s),))
+            else:
+                rates, pullback = jax.vjp(rhs, s)
+                (extra,) = pullback(jax.tree.map(lambda r: 1e-3 * r, rates))
+            return jax.tree.map(lambda a, r, c: a + 1e-7 * r + 1e-12 * c, s, rates, extra)
 
         return jax.lax.fori_loop(0, steps, body, states)
 
-    return _median_time(loop, states, moduli) / (steps * batch) * 1e9
+    return loop, (states, moduli)
+
+
+def rhs_per_sample_ns(batch: int, steps: int, reverse: bool = False) -> float:
+    loop, args = _rhs_loop(batch, steps, "vjp" if reverse else "forward")
+    return _median_time(loop, *args) / (steps * batch) * 1e9
+
+
+TRANSCENDENTALS = ("exponential", "log", "log-plus-one", "sqrt", "rsqrt", "tanh", "sine",
+                   "cosine", "logistic", "power")
+
+
+def hlo_kernels(compiled_text: str) -> tuple:
+    """(kernels, transcendental ops by name) of the largest computation of an optimized HLO
+    module (the loop body): fusions are counted as kernels, the operations inside the fused
+    computations they call as operations."""
+    comps = re.split(r"\n(?=\S)", compiled_text)
+    body = max(comps, key=lambda c: c.count(" fusion("))
+    called = set(re.findall(r"calls=%?([\w.\-]+)", body))
+    ops = collections.Counter()
+    for c in comps:
+        m = re.match(r"%?([\w.\-]+) ", c)
+        if m and m.group(1) in called:
+            for op in re.findall(r"= \S+ ([\w\-]+)\(", c):
+                if op in TRANSCENDENTALS:
+                    ops[op] += 1
+    return len(re.findall(r" fusion\(", body)), dict(sorted(ops.items()))
+
+
+def kernel_report(steps: int = 20000):
+    """Per mode at B = 1: ns per evaluation, kernels and transcendental ops of the loop body."""
+    out = {}
+    for mode in ("forward", "jvp", "vjp"):
+        loop, args = _rhs_loop(1, steps, mode)
+        kernels, ops = hlo_kernels(loop.lower(*args).compile().as_text())
+        out[mode] = (_median_time(loop, *args) / steps * 1e9, kernels, ops)
+    return out
 
 
 def elementwise_ns(steps: int = 20000) -> dict:
@@ -99,7 +147,15 @@ def main(argv=None):
                     help="time the RHS with sin/cos/tanh/softplus replaced by a polynomial")
     ap.add_argument("--scaling", action="store_true",
                     help="only the RHS per evaluation at B = 1 .. 64")
+    ap.add_argument("--kernels", action="store_true",
+                    help="only B = 1: forward, jvp, vjp: time, kernels, transcendentals")
     a = ap.parse_args(argv)
+    if a.kernels:
+        rep = kernel_report()
+        for mode, (ns, kernels, ops) in rep.items():
+            print(f"{mode:7s} B = 1: {ns:6.0f} ns per evaluation = {ns / rep['forward'][0]:.2f}x "
+                  f"the forward; {kernels} kernels in the loop body; transcendentals {ops}")
+        return
     if a.scaling:
         for b in (1, 2, 4, 8, 16, 64):
             ns = rhs_per_sample_ns(b, 20000 if b <= 16 else 4000)
