@@ -10,6 +10,7 @@ in all on the 2-core development machine); the constraint test runs on an analyt
 
 import json
 import math
+import re
 
 import jax
 
@@ -358,3 +359,61 @@ def test_benchmark_problems_bound_positive_gains_so_every_result_is_a_gains_file
         for label in labels:
             load_gains(f"{path}#{label}", ctrl)
         load_gains(path, ctrl)
+
+
+class NoisyToyProblem(ToyProblem):
+    """A stochastic toy (no rollout): each key draws a batch of 4 'plants', residuals
+    (theta - a - z_i) / 2 with z_i ~ N(0, 0.5^2) per axis, so the population optimum is a and
+    one batch's optimum is a plus its noise. Failures as the trust rule makes them (NaN,
+    ``unresolved``, tuning/problem.py): every point where theta1 > 2.3 (trials out there must be
+    rejected), and every point on one batch in ten."""
+
+    def __init__(self):
+        super().__init__()
+        self.constraints = Constraints()
+        self.n_plant_samples = 4
+
+    def _parts(self, theta, key=None):
+        kz, kb = jax.random.split(key)
+        z = 0.5 * jax.random.normal(kz, (4, 2), theta.dtype)
+        r = (theta[None, :] - jnp.asarray(self.a) - z) / 2.0
+        bad = (theta[1] > 2.3) | (jax.random.uniform(kb) < 0.1)
+        r = jnp.where(bad, jnp.nan, r).reshape(-1)
+        loss = jnp.sum(r**2)
+        zz = jnp.zeros(())
+        terms = LossTerms(loss, *([zz] * 12), jnp.zeros((), bool), zz, bad)
+        return r, terms, jnp.zeros(0), jnp.zeros(0)
+
+    def al_objective(self, theta, key, lam, mu):
+        _, terms, g, gt = self._parts(theta, key)
+        return terms.loss, (terms, g, gt)
+
+    def al_residuals(self, theta, key, lam, mu):
+        r, terms, g, gt = self._parts(theta, key)
+        return r, (terms, g, gt)
+
+
+def test_sample_averaged_gauss_newton_finds_the_population_optimum_and_keeps_the_trust_rule():
+    # fixed batch (SAA on 4 samples) lands on that batch's optimum; the aggregated models of
+    # fresh batches (GaussNewton.aggregate) land near the population one, a = (1, 2)
+    prob = NoisyToyProblem()
+    programs = {}           # "f" and "gn" compile once for the six runs
+    errs = {}
+    for label, method in (("fixed", GaussNewton()),
+                          ("aggregated", GaussNewton(resample=True, aggregate=0.95))):
+        e = []
+        for seed in range(3):
+            res = tune(prob, method, max_evals=240, seed=seed, programs=programs)
+            assert res.ok
+            e.append(np.linalg.norm(res.best_theta - prob.a))
+            if label == "aggregated":
+                # the run reports its counts; it met failures and took no step into the
+                # failure region theta1 > 2.3
+                m = re.search(r"accepted (\d+) \(of which the current point failed on the "
+                              r"batch (\d+)\), rejected (\d+), trial failed (\d+)",
+                              res.stop_reason)
+                assert m and int(m[1]) > 0 and int(m[4]) > 0, res.stop_reason
+                assert res.n_failed > 0
+                assert res.best_theta[1] <= 2.3
+        errs[label] = float(np.median(e))
+    assert errs["aggregated"] < 0.5 * errs["fixed"], errs

@@ -340,6 +340,9 @@ def _method_values():
             "nelder-mead": NelderMead(), "cma-es": CMAES(),
             # stochastic problems: a fresh batch of plant samples per Jacobian
             "gauss-newton-resample": GaussNewton(resample=True),
+            # ... and sample averaging across iterations: the models of the ~20 latest batches
+            # aggregated, each trial judged on a batch of its own (GaussNewton.aggregate)
+            "gauss-newton-avg": GaussNewton(resample=True, aggregate=0.95, max_step=1.0),
             # 4 damping values per Jacobian as one batch of trial rollouts
             "gauss-newton-4": GaussNewton(trials=4)}
 
@@ -755,6 +758,7 @@ def _program_of(method: str, program: str) -> bool:
             "gauss-newton-b10": program in ("gn", "f", "r"),
             "gauss-newton-b20": program in ("gn", "f", "r"),
             "gauss-newton-resample": program in ("gn", "f"),
+            "gauss-newton-avg": program in ("gn", "f"),
             "gauss-newton-4": program in ("gn", "f", "f_batch4"), "nelder-mead": program == "f",
             "cma-es": program.startswith("f_batch") or program == "f"}[method]
 

@@ -747,7 +747,31 @@ class GaussNewton(Method):
     problem: letting such steps raise the damping by Nielsen's rule drove it from ~20 to 400
     within 10 steps of small gains). A fresh Jacobian's steps adapt the damping as without
     updates. The log keeps only inner products (:class:`_Secant`), so checkpoints stay small
-    and a resumed run stays bit-identical. Not with ``resample`` or ``trials`` > 1."""
+    and a resumed run stays bit-identical. Not with ``resample`` or ``trials`` > 1.
+
+    ``aggregate`` in (0, 1) (stochastic problems, with ``resample``): sample averaging across
+    iterations. Every Jacobian, on its own fresh batch k at its own point x_k, is kept as a
+    linear model of that batch's residuals (as the reduced pieces A_k = J_k^T J_k,
+    b_k = J_k^T r_k, x_k: nothing large is stored), and the step at x minimises the weighted
+    sum of all kept models, each recentred at x (A = sum w_k A_k, b = sum w_k (b_k +
+    A_k (x - x_k)), w_k = aggregate^(age)), i.e. a sample average over the ~1 / (1 - aggregate)
+    latest batches instead of one. The trial x + d is judged on a batch that took no part in
+    proposing it: batch j is drawn fresh, the current point's and the trial's losses on it (two
+    forward batches); the trial is accepted when it is lower there (common random numbers; an
+    unbiased comparison, where judging on the batch that proposed the step rewards fitting that
+    batch), and the accepted point's Jacobian on batch j becomes the newest model. Trust rule
+    (tuning/problem.py): a trial on which any sample of its batch is unresolved or diverged is
+    rejected (damping up), so no step is ever taken because a sample stopped counting; a
+    trial resolved on a batch on which the *current* point fails is accepted (the move is to
+    where every sample is resolved; skipping such batches would let the iterate settle where
+    hard samples fail, the very artefact the rule is for). Result: the mean of the points accepted in
+    the second half of the budget (Polyak averaging: a noisy acceptance test makes the accepted
+    points wander about the optimum), or the final accepted point when there are none.
+    ``max_step`` (theta units, None: none) scales a longer step down to that largest
+    coordinate, and sigmoid-bounded entries stay within |theta| <= ``SIGMOID_THETA_MAX``
+    (Marquardt's diag(J^T J) scaling gives a flat coordinate a huge step, which saturates the
+    sigmoid where its gradient vanishes). Measured on the robust benchmark problem:
+    docs/tuning.md."""
 
     damping: float = 1e-3
     up: float = 4.0
@@ -757,10 +781,24 @@ class GaussNewton(Method):
     trials: int = 1
     broyden: int | None = None
     refresh_below: float = 0.25
+    aggregate: float = 0.0
+    max_step: float | None = None
     name: ClassVar[str] = "gauss-newton"
     gradient: ClassVar[bool] = True
 
     def __post_init__(self):
+        if not (isinstance(self.aggregate, (int, float)) and not isinstance(self.aggregate, bool)
+                and 0.0 <= self.aggregate < 1.0):
+            raise ValueError(f"GaussNewton.aggregate = {self.aggregate!r} is not allowed: must "
+                             "be a number in [0, 1) (0: no sample averaging across batches)")
+        if self.max_step is not None and not (isinstance(self.max_step, (int, float))
+                                              and math.isfinite(self.max_step)
+                                              and self.max_step > 0):
+            raise ValueError(f"GaussNewton.max_step = {self.max_step!r} is not allowed: must be "
+                             "a finite number > 0 (theta units) or None")
+        if self.aggregate and not self.resample:
+            raise ValueError(f"GaussNewton.aggregate = {self.aggregate!r} needs resample=True "
+                             "(it averages the models of fresh batches)")
         if self.broyden is not None and not (isinstance(self.broyden, int)
                                              and not isinstance(self.broyden, bool)
                                              and self.broyden >= 0):
@@ -775,6 +813,8 @@ class GaussNewton(Method):
         return BROYDEN_STEPS if n >= BROYDEN_MIN_PARAMS else 0
 
     def run(self, ev: Evaluator, theta0, tol: Tolerance):
+        if self.aggregate and _is_stochastic(ev.problem):
+            return self._run_aggregated(ev, theta0, tol)
         if (self.broyden_steps(np.size(theta0)) > 0 and self.trials == 1
                 and not (self.resample and _is_stochastic(ev.problem))):
             return self._run_secant(ev, theta0, tol)
@@ -860,6 +900,83 @@ class GaussNewton(Method):
             return x, reason
         return None, reason
 
+    def _run_aggregated(self, ev: Evaluator, theta0, tol: Tolerance):
+        """Levenberg-Marquardt on the aggregated models of fresh batches, trials judged on a
+        batch of their own (class docstring, ``aggregate``)."""
+        x = np.asarray(theta0, float)
+        lam = self.damping
+        gamma = float(self.aggregate)
+        models = []                     # (A_k, b_k, x_k), oldest first
+        tail = []                       # accepted points in the second half of the budget
+        keep = max(1, math.ceil(math.log(1e-3) / math.log(gamma)))   # weights >= 1e-3
+        cap = _sigmoid_theta_cap(ev.problem, x.size)
+        counts = {"accepted": 0, "rejected": 0, "trial_failed": 0, "current_failed": 0}
+        reason = "budget"
+        batch = 0
+
+        def usable(val, a):
+            return math.isfinite(val) and np.all(np.isfinite(a))
+
+        try:
+            val, a, b = ev.gn(x, batch)
+            while not usable(val, a) and batch < 9:
+                batch += 1
+                val, a, b = ev.gn(x, batch)
+            if not usable(val, a):
+                return None, "failed (the start's rollout failed)"
+            models.append((a, b, x.copy()))
+            while True:
+                n_k = len(models)
+                w = gamma ** np.arange(n_k - 1, -1, -1, dtype=float)
+                A = sum(wk * ak for wk, (ak, _, _) in zip(w, models)) / w.sum()
+                B = sum(wk * (bk + ak @ (x - xk)) for wk, (ak, bk, xk) in zip(w, models)) \
+                    / w.sum()
+                d_diag = np.maximum(np.diag(A), 1e-12 * max(np.max(np.diag(A)), 1e-300))
+                try:
+                    step = np.linalg.solve(A + lam * np.diag(d_diag), -B)
+                except np.linalg.LinAlgError:
+                    lam = min(lam * self.up, self.max_damping)
+                    continue
+                if self.max_step is not None and np.max(np.abs(step)) > self.max_step:
+                    step = step * (self.max_step / np.max(np.abs(step)))
+                step = np.clip(x + step, -cap, cap) - x
+                batch += 1
+                cur = ev.f(x, batch)
+                trial = ev.f(x + step, batch)
+                if not math.isfinite(trial):
+                    counts["trial_failed"] += 1
+                    lam = min(lam * self.up, self.max_damping)
+                    continue
+                if not math.isfinite(cur):
+                    # the current point fails on this batch and the trial does not: the trial
+                    # is taken (a move to where every sample is resolved; judging only on the
+                    # batches the current point survives would let it settle where hard
+                    # samples fail, measured: 70 of 115 batches redrawn)
+                    counts["current_failed"] += 1
+                elif not trial < cur:
+                    # x sqrt(up), not x up: near the optimum about half of the good steps lose
+                    # the noisy comparison, and x up against / 3 would freeze the iterate
+                    lam = min(lam * math.sqrt(self.up), self.max_damping)
+                    counts["rejected"] += 1
+                    continue
+                x = x + step
+                lam = max(lam * self.down, 1e-12)
+                counts["accepted"] += 1
+                if ev.fraction_spent() >= 0.5:
+                    tail.append(x.copy())
+                # the accepted point's model, on the batch it was judged on
+                val_t, a_t, b_t = ev.gn(x, batch)
+                if usable(val_t, a_t):
+                    models = (models + [(a_t, b_t, x.copy())])[-keep:]
+        except BudgetExhausted as e:
+            reason = f"budget ({e})"
+        reason += ("; accepted {accepted} (of which the current point failed on the batch "
+                   "{current_failed}), rejected {rejected}, trial failed {trial_failed}"
+                   ).format(**counts)
+        if tail:          # Polyak averaging of the accepted points of the budget's second half
+            return np.mean(tail, axis=0), reason + f"; mean of the last {len(tail)} accepted"
+        return x, reason
+
     def _run_secant(self, ev: Evaluator, theta0, tol: Tolerance):
         """Levenberg-Marquardt with Broyden updates of the Jacobian between full ones (class
         docstring)."""
@@ -929,6 +1046,22 @@ class GaussNewton(Method):
         except BudgetExhausted as e:
             reason = f"budget ({e})"
         return None, reason
+
+
+# |theta| limit of a sigmoid-bounded entry in the aggregated Gauss-Newton: sigmoid(4.6) = 0.99,
+# a gain within 1 % of its box's (log) width from the edge, where the sigmoid's slope is still
+# 0.01 (measured: the fixed-batch runs left K2 and C at theta = -20.7 / +20.7, slope 1e-9, from
+# where no gradient brings them back)
+SIGMOID_THETA_MAX = 4.6
+
+
+def _sigmoid_theta_cap(problem, n: int) -> np.ndarray:
+    """Per entry |theta| limit: SIGMOID_THETA_MAX for sigmoid-bounded entries, inf else."""
+    space = getattr(problem, "space", None)
+    entries = getattr(space, "entries", None)
+    if not entries or getattr(space, "bound_mode", None) != "sigmoid":
+        return np.full(n, np.inf)
+    return np.array([SIGMOID_THETA_MAX if e.lo is not None else np.inf for e in entries])
 
 
 def _step_converged(step, value, stall: "_Stall", tol: Tolerance) -> str:
