@@ -3,6 +3,7 @@
     python -m tuning.compare gradient-free [--controllers compound,pid] [--horizon 2] [--steps 20]
     python -m tuning.compare robust [--controller compound] [--horizon 2] [--steps 12]
                                     [--samples 4] [--validation 16]
+    python -m tuning.compare robust-diagnosis [STUDY_JSON] [--plants 48] [--toward LABEL]
     python -m tuning.compare methods [--problems compound,pid,rich,robust] [--budget 120]
                                      [--seeds 3] [--budgets rich=90] [--starts 3]
                                      [--robust-samples 16] [--out benchmarks/results]
@@ -44,7 +45,7 @@ from ups3s_jax.rollout import RolloutConfig
 from .params import BOUND_FACTOR
 
 __all__ = ["gradient_free_study", "nominal_vs_robust", "methods_study", "yaw_study", "main",
-           "METHOD_PROBLEMS"]
+           "METHOD_PROBLEMS", "robust_diagnosis"]
 
 
 def gradient_free_study(controllers=("compound", "pid"), horizon: float = 2.0, steps: int = 20,
@@ -855,6 +856,81 @@ def plot_methods(study: dict):
     return fig
 
 
+def robust_diagnosis(study_path="benchmarks/results/tuning_methods.json", n_plants: int = 48,
+                     seed: int = 777, toward: str = "cma-es seed 2", points: int = 9,
+                     out="benchmarks/results", log=print) -> dict:
+    """Why the gradient methods lose on the robust problem: every tuned set of the study's
+    robust runs (and the hand-set gains) on ``n_plants`` plants drawn from PRNGKey(``seed``)
+    (neither a training nor the held-out draw), 2 s, the training loss per plant (mean,
+    median, mean of the worst quarter, the yaw term, unresolved count); the loss along the
+    straight line (theta) from the hand-set gains to the run ``toward`` (``points`` points);
+    and the cosine between the negative gradient of the mean loss at the hand-set gains and
+    that line, with the cosine of each 16-plant slice's gradient against the whole one's.
+    Writes ``tuning_methods_robust_diagnosis.json`` / ``.md`` in ``out``."""
+    import numpy as np
+    import jax.numpy as jnp
+
+    from .report import write_json
+    from .robust import sample_plants
+
+    study = json.loads(pathlib.Path(study_path).read_text())
+    e = study["problems"]["robust"]
+    prob = method_problem("robust", study.get("horizon_s", 2.0), e.get("n_plant_samples"))
+    t0 = np.asarray(prob.space.theta0, float)
+    cands = {"hand-set": t0}
+    cands.update({_run_label(r): _theta_from_described(prob.space, r["gains"])
+                  for r in e["runs"] if r["status"] == "ok"})
+    plants = sample_plants(jax.random.PRNGKey(seed), n_plants, prob.nominal)
+    keys = jax.random.split(jax.random.PRNGKey(seed + 1), n_plants)
+
+    def per_plant(th):
+        loss, terms = jax.vmap(lambda p, k: prob.plant_loss(th, p, k))(plants, keys)
+        return loss, (terms.unresolved, terms.yaw)
+
+    one = jax.jit(per_plant)
+    line = {f"line {i}/{points - 1}": t0 + i / (points - 1) * (cands[toward] - t0)
+            for i in range(points)}
+    rows = {}
+    for name, th in {**cands, **line}.items():
+        li, (unres, yaw) = jax.tree.map(np.asarray, one(jnp.asarray(th)))
+        ok = ~unres & np.isfinite(li)
+        li = np.sort(li[ok])
+        q = li[-max(1, int(np.ceil(0.25 * li.size))):]
+        held = e.get("held_out", {}).get(name, {})
+        rows[name] = {"mean": float(li.mean()), "median": float(np.median(li)),
+                      "worst_quarter_mean": float(q.mean()),
+                      "yaw_term_mean": float(yaw[ok].mean()),
+                      "unresolved": int((~ok).sum()), "held_out_p95": held.get("p95")}
+    jac, _ = jax.jit(jax.jacfwd(per_plant, has_aux=True))(jnp.asarray(t0))
+    jac = np.asarray(jac)
+    g = jac.mean(axis=0)
+    d = cands[toward] - t0
+    slices = [jac[k:k + 16].mean(axis=0) for k in range(0, n_plants - 15, 16)]
+    res = {"n_plants": n_plants, "seed": seed, "toward": toward, "rows": rows,
+           "free": prob.space.names, "gradient_at_hand_set": g.tolist(),
+           "cos_descent_vs_line": float(-g @ d / (np.linalg.norm(g) * np.linalg.norm(d))),
+           "cos_16_plant_slices_vs_all": [float(x @ g / (np.linalg.norm(x) * np.linalg.norm(g)))
+                                          for x in slices]}
+    write_json(pathlib.Path(out) / "tuning_methods_robust_diagnosis.json", res)
+    lines = [f"Robust problem, {n_plants} plants (PRNGKey({seed})), 2 s, training loss per plant",
+             "", "| gains | mean | median | worst-quarter mean | yaw term | unresolved | "
+             "held-out p95 |", "|---|---:|---:|---:|---:|---:|---:|"]
+    for name, r in rows.items():
+        hp = "" if r["held_out_p95"] is None else f"{r['held_out_p95']:.3e}"
+        lines.append(f"| {name} | {r['mean']:.2f} | {r['median']:.2f} | "
+                     f"{r['worst_quarter_mean']:.2f} | {r['yaw_term_mean']:.2f} | "
+                     f"{r['unresolved']} | {hp} |")
+    lines += ["", f"line: theta from the hand-set gains to {toward}; gradient of the mean loss at "
+              f"the hand-set gains {dict(zip(prob.space.names, np.round(g, 1).tolist()))}; "
+              f"cosine of its negative with the line {res['cos_descent_vs_line']:.3f}; cosine "
+              "of each 16-plant slice's gradient with it "
+              + ", ".join(f"{c:.2f}" for c in res["cos_16_plant_slices_vs_all"])]
+    table = "\n".join(lines)
+    atomic_write_text(pathlib.Path(out) / "tuning_methods_robust_diagnosis.md", table + "\n")
+    log(table)
+    return res
+
+
 def main(argv=None):
     import jax
 
@@ -910,6 +986,12 @@ def main(argv=None):
     y.add_argument("--eval-duration", dest="eval_duration", type=float, default=10.0)
     y.add_argument("--variants", default="", help="comma-separated label prefixes")
     y.add_argument("--out", default="benchmarks/results")
+    rd = sub.add_parser("robust-diagnosis", help="the robust runs' gains on a larger plant "
+                                                  "batch, a line scan and the gradient's direction")
+    rd.add_argument("study", nargs="?", default="benchmarks/results/tuning_methods.json")
+    rd.add_argument("--plants", type=int, default=48)
+    rd.add_argument("--toward", default="cma-es seed 2")
+    rd.add_argument("--out", default="benchmarks/results")
     mr = sub.add_parser("methods-report", help="merge methods-study JSONs, add the rich vs "
                                                "compound evaluation, write the table and plot")
     mr.add_argument("paths", nargs="+")
@@ -925,6 +1007,9 @@ def main(argv=None):
         print(yaw_study(a.zeta_min, a.horizon, a.max_evals, a.eval_duration, a.out,
                         variants=[v for v in a.variants.split(",") if v] or None,
                         bound_factor=a.bound_factor or None, tag=a.tag)["table"])
+        return
+    if a.what == "robust-diagnosis":
+        robust_diagnosis(a.study, a.plants, toward=a.toward, out=a.out)
         return
     if a.what == "methods-report":
         repl = []
