@@ -1317,7 +1317,9 @@ METHODS = {m.name: m for m in (Adam, LBFGS, GaussNewton, NelderMead, CMAES)}
 # The measured best default (docs/tuning.md, "Which method"): Gauss-Newton on the deterministic
 # problems (7 and 65 gains, bounded); on robust ones it runs on one fixed batch of plant samples
 # (a sample average), where the rerun with bounds and 16 samples measured CMA-ES better on the
-# held-out 95th percentile (docs/tuning.md): not changed yet, `--method cma-es` there.
+# held-out 95th percentile (docs/tuning.md), also better than Gauss-Newton with sample averaging
+# across iterations (GaussNewton(resample=True, aggregate=0.95, max_step=1.0)): not changed yet,
+# `--method cma-es` there.
 DEFAULT_METHOD = GaussNewton()
 
 
