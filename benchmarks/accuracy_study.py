@@ -311,7 +311,8 @@ def sharper_table(out_dir: pathlib.Path, n: int, duration: float, ensemble: dict
             "'every tick': the step-doubling estimate of every tick replaces the embedded one "
             "(only where every sample of the sweep was checked).", "",
             "| gains | distribution | sensors | " + " | ".join(
-                f"embedded @{t:g} | step doubling on its flagged ticks @{t:g}" for t in SHARPER_TOLS)
+                f"embedded @{t:.0e} | step doubling on its flagged ticks @{t:.0e}".replace(
+                    "e-0", "e-") for t in SHARPER_TOLS)
             + " | step doubling, every tick @1e-3 |",
             "|---|---|---|" + "---|---|" * len(SHARPER_TOLS) + "---|"]
     for gname, dist, sens in [(g, d, se) for se in SENSORS for d in DISTRIBUTIONS for g in GAINS]:
@@ -631,7 +632,7 @@ def sharper_check(out_dir: pathlib.Path, n: int, duration: float, compute: bool 
     return cache
 
 
-def tuner_check(tols=(1e-3, 8e-4), max_evals: int = 600, horizon: float = 2.0) -> str:
+def tuner_check(tols=(1e-3, 8e-4), max_evals: int = 400, horizon: float = 2.0) -> str:
     """Item (b): the tuning methods' compound problem (``tuning.compare.method_problem``, 2 s,
     ideal sensors, gains boxed to hand-set /10..x10) tuned by each method from the hand-set
     start at each tolerance of the rollout's diagnostic: evaluations, failed evaluations (an
