@@ -36,18 +36,26 @@ within the ensemble's range (reference included) widened by the 1 % band on each
 the plain 1 % rule stands and it counts as wrong. Only the samples failing the plain rule are
 run, so it stays cheap; cached per sample in OUT_DIR/ensemble.json.
 
+Part 1d, a sharper estimate (``--parts sharper``, item (c) of the verification): on the ticks
+whose embedded estimate flags a sample, the step-doubling estimate of the default tick's own
+error (the tick again at twice the substeps); table benchmarks/results/accuracy_sharper.md.
+Part 1e, the tolerance and the tuner (``--parts tuner``): the methods benchmark's compound
+problem tuned at tolerance 1e-3 and 8e-4; table benchmarks/results/accuracy_tuner.md.
+
 Part 2, stiff reference: open loop (the zero-mean valve sine of ``validation``) and closed loop
 (PID, paper motion, ideal sensors) against scipy Radau at rtol 1e-9, at E' = 1e8, 2e8, 7e8 and
 1.4e9 Pa: max attitude and pressure deviation of the configs ``--radau-configs``. The Radau
 runs are cached in OUT_DIR; ``--table-only`` tabulates the cached ones.
 
     python benchmarks/accuracy_study.py [--n-samples 256] [--duration 10] [--radau-duration 2]
-        [--out-dir /tmp/accuracy_study] [--parts sweeps,conditioning,radau]
+        [--out-dir /tmp/accuracy_study] [--parts sweeps,conditioning,sharper,tuner,radau]
         [--configs fine,plain,etd] [--sweeps compound_tuned:standard[:unquantised],...]
         [--radau-configs plain,etd,fine] [--table-only]
 
 Sweep folders under OUT_DIR resume (a rerun recomputes nothing finished, chunk by chunk). Tables
-go to benchmarks/results/accuracy_sweeps.md, accuracy_conditioning.md and accuracy_radau.md.
+go to benchmarks/results/accuracy_sweeps.md (with accuracy_ensemble.md), accuracy_conditioning.md,
+accuracy_sharper.md, accuracy_tuner.md and accuracy_radau.md (2 s; other durations
+accuracy_radau_<T>s.md).
 """
 
 from __future__ import annotations
