@@ -35,6 +35,7 @@ section 6.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -261,12 +262,36 @@ class RK4Embedded(Solver):
                 jnp.where(over, fine_err, err), over)
 
 
+def _packing(y0):
+    """(pack, unpack) for pytrees shaped like ``y0``: all leaves raveled into one 1-D array of
+    their common dtype, and back (a split, whose reverse mode is one concatenate)."""
+    leaves, treedef = jax.tree.flatten(y0)
+    dtype = jnp.result_type(*leaves)
+    shapes = [jnp.shape(x) for x in leaves]
+    sizes = [math.prod(sh) for sh in shapes]
+
+    def pack(tree):
+        return jnp.concatenate([jnp.reshape(jnp.broadcast_to(jnp.asarray(x, dtype), sh), (-1,))
+                                for x, sh in zip(jax.tree.leaves(tree), shapes)])
+
+    def unpack(flat):
+        parts = jax.lax.split(flat, sizes)
+        return jax.tree.unflatten(treedef, [jnp.reshape(v, sh) for v, sh in zip(parts, shapes)])
+
+    return pack, unpack
+
+
 def _fsal_rk4_pass(rhs, y0, h, substeps: int, error_norm, k1=None):
     """``substeps`` RK4 steps of h from y0 with the FSAL third-order estimate, as one loop over
     right-hand-side evaluations (k1, then k2 k3 k4 k5 per step; k5 is the next step's k1;
     ``k1`` given: the first evaluation is skipped). Returns (state, largest ``error_norm`` of
     (h/6)(k4 - k5) over the steps, the k1 at y0). The stage states and the weighted sum are
-    those of :func:`rk4_step_looped`, so the states are RK4's bit for bit."""
+    those of :func:`rk4_step_looped`, so the states are RK4's bit for bit.
+
+    The loop carries each pytree (state, rates, weighted sum) packed into one array: the stage
+    arithmetic and its selection by ``jnp.where`` are then one operation per carry instead of
+    one per leaf (the plant state has ten leaves; at B = 1 each was a kernel of its own,
+    docs/performance.md). The same elementwise arithmetic in the same order."""
     leaves = jax.tree.leaves(y0)
     dtype = jnp.result_type(*leaves) if leaves else jnp.float32
     h = jnp.asarray(h, dtype)
@@ -274,8 +299,8 @@ def _fsal_rk4_pass(rhs, y0, h, substeps: int, error_norm, k1=None):
     a_tab = jnp.asarray([0.5, 0.5, 1.0, 0.0], dtype) * h
     b_tab = jnp.asarray([0.0, 0.0, 0.0, 1.0 / 6.0], dtype) * h
     w_tab = jnp.asarray([2.0, 2.0, 1.0, 0.0], dtype)
-    tmap = jax.tree.map
-    err0 = jnp.zeros(jnp.shape(error_norm(tmap(jnp.zeros_like, y0))), dtype)
+    pack, unpack = _packing(y0)
+    err0 = jnp.zeros(jnp.shape(error_norm(jax.tree.map(jnp.zeros_like, y0))), dtype)
     # without k1, evaluation 0 is an end-of-step stage at y0 with zero rates (y0 + 0 + 0): the
     # right-hand side stays one copy in the program
     first = 1 if k1 is None else 0
@@ -284,28 +309,30 @@ def _fsal_rk4_pass(rhs, y0, h, substeps: int, error_norm, k1=None):
         y_sub, k_prev, total, k4, err, k_first = c
         s = (j - first) % 4 if first == 0 else jnp.where(j == 0, 3, (j - 1) % 4)
         a, b = a_tab[s], b_tab[s]
-        y_stage = tmap(lambda y, kp, t: (y + a * kp) + b * t, y_sub, k_prev, total)
-        k = rhs(y_stage)
+        y_stage = (y_sub + a * k_prev) + b * total
+        k = pack(rhs(unpack(y_stage)))
         at_end = s == 3
-        step_err = error_norm(tmap(lambda u, v: jnp.abs((h / 6.0) * (u - v)), k4, k))
+        step_err = error_norm(unpack(jnp.abs((h / 6.0) * (k4 - k))))
         err = jnp.where(at_end & (j >= first), jnp.maximum(err, step_err), err)
-        y_sub = tmap(lambda y, ys: jnp.where(at_end, ys, y), y_sub, y_stage)
-        total = tmap(lambda t, kk: jnp.where(at_end, kk, t + w_tab[s] * kk), total, k)
-        k4 = tmap(lambda old, kk: jnp.where(s == 2, kk, old), k4, k)
+        y_sub = jnp.where(at_end, y_stage, y_sub)
+        total = jnp.where(at_end, k, total + w_tab[s] * k)
+        k4 = jnp.where(s == 2, k, k4)
         if first:
-            k_first = tmap(lambda old, kk: jnp.where(j == 0, kk, old), k_first, k)
+            k_first = jnp.where(j == 0, k, k_first)
         return (y_sub, k, total, k4, err, k_first)
 
-    start = tmap(jnp.zeros_like, y0) if k1 is None else k1
+    y0_flat = pack(y0)
+    start = jnp.zeros_like(y0_flat) if k1 is None else pack(k1)
     evaluations = first + 4 * substeps
-    carry = jax.lax.fori_loop(0, evaluations - 1, body, (y0, start, start, start, err0, start))
+    carry = jax.lax.fori_loop(0, evaluations - 1, body,
+                              (y0_flat, start, start, start, err0, start))
     # The last evaluation (the rate at the end of the last step) feeds only the error estimate,
     # which is not differentiated: outside the loop, reverse mode drops it (its recomputation
     # and its pullback), where inside the loop every iteration's pullback runs, with a zero
     # cotangent for this one. The same body, so the same arithmetic; the program holds a second
     # copy of the right-hand side (docs/performance.md).
     y_end, _, _, _, err, k1 = body(evaluations - 1, carry)
-    return y_end, err, k1
+    return unpack(y_end), err, unpack(k1)
 
 
 
