@@ -216,7 +216,8 @@ class RK4Embedded(Solver):
     ``error`` holds |h/6 (k4 - k5)| per component.
 
     :meth:`integrate_checked` (what the rollout calls) runs the control period as one loop over
-    right-hand-side evaluations (``_fsal_rk4_pass``, one copy of the right-hand side), and its
+    right-hand-side evaluations (``_fsal_rk4_pass``: one copy of the right-hand side in the loop,
+    one for the last evaluation after it), and its
     refinement as a second such loop behind a ``cond``. With ``stage_loop=False`` the stages are
     written out instead (``_fsal_rk4_unrolled``: a loop over the substeps, or no loop with
     ``unroll >= substeps``); the same arithmetic, states equal to round-off (1 ulp: XLA fuses
