@@ -666,6 +666,37 @@ def tuner_check(tols=(1e-3, 8e-4), max_evals: int = 400, horizon: float = 2.0) -
     return "\n".join(rows) + "\n"
 
 
+def robust_tolerance_count(n: int = 256, duration: float = 2.0, tols=(1e-3, 8e-4)) -> str:
+    """Item (b), the robust problem's side: a batch of the robust tuning problem fails when one
+    of its 16 samples is unresolved. On n plants of the standard distribution (the sweeps';
+    sensors without the quantiser, nominal noise), 2 s rollouts with the hand-set compound
+    gains and the robust problem's recommended gains (tuning_methods_robust_gains.json): how
+    many exceed each tolerance, and the chance that a batch of 16 holds one."""
+    from ups3s_jax.sweeps import run_sweep
+    gains_path = HERE / "results" / "tuning_methods_robust_gains.json"
+    robust = json.loads(gains_path.read_text())
+    rows = ["# The tolerance and the robust tuning problem's batches (benchmarks/accuracy_study.py "
+            "--parts robust-tol)", "",
+            f"{n} plants of the standard distribution, {duration:g} s of the paper motion, "
+            "sensors without the quantiser (nominal noise), default RolloutConfig(); samples "
+            "whose largest tick estimate exceeds the tolerance, and 1 - (1 - f)^16, the chance "
+            "that a batch of 16 such plants holds one.", "",
+            "| gains | " + " | ".join(f"> {t:g}: samples / P(batch of 16)" for t in tols) + " |",
+            "|---|" + "---|" * len(tols)]
+    for name, gains in (("compound hand-set", None),
+                        (f"robust-tuned ({robust['recommended']})", robust["gains"])):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = run_sweep(spec_for("standard", n), "compound", gains, duration=duration,
+                            config=configs()["plain"], refine_substeps=0,
+                            sensors=sensors_for("unquantised"))
+        le = np.nan_to_num(np.asarray(res.metrics["local_error"]), nan=np.inf)
+        cells = [f"{int(np.sum(le > t))} / {1 - (1 - np.mean(le > t)) ** 16:.3f}" for t in tols]
+        rows.append(f"| {name} | " + " | ".join(cells) + " |")
+        print(rows[-1], flush=True)
+    return "\n".join(rows) + "\n"
+
+
 def _radau_cached(path: pathlib.Path, compute, cached_only: bool = False):
     """Radau result cached in ``path`` (npz of the PlantState fields, wall time): the fixed-step
     configs can be compared again without rerunning the stiff solver. ``cached_only``: None
@@ -760,7 +791,7 @@ def main(argv=None):
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--radau-duration", type=float, default=2.0)
     ap.add_argument("--parts", default="sweeps,radau",
-                    help="comma list of sweeps, conditioning, sharper, tuner, radau")
+                    help="comma list of sweeps, conditioning, sharper, tuner, robust-tol, radau")
     ap.add_argument("--configs", default="fine,plain,refined")
     ap.add_argument("--radau-configs", default="plain,rk4,etd,fine")
     ap.add_argument("--radau-moduli", default="1e8,2e8,7e8,1.4e9",
@@ -799,6 +830,10 @@ def main(argv=None):
     if "tuner" in parts:
         text = tuner_check()
         (HERE / "results" / "accuracy_tuner.md").write_text(text)
+        print(text, flush=True)
+    if "robust-tol" in parts:
+        text = robust_tolerance_count()
+        (HERE / "results" / "accuracy_tuner_robust.md").write_text(text)
         print(text, flush=True)
     if "conditioning" in parts:
         text = conditioning_table(out, a.n_samples, a.duration)
