@@ -621,8 +621,12 @@ class Adam(Method):
                 state = jax.tree.map(jnp.asarray, state)
                 losses.append(np.asarray(info.loss))
                 step += 1
-                if np.all(np.asarray(info.grad_norm) <= tol.gtol
-                          * np.maximum(1.0, np.abs(np.nan_to_num(info.loss, nan=1.0)))):
+                # a failed step (no finite loss / gradient: its grad_norm is not a measurement)
+                # never counts as converged (measured: on the robust problem a first batch that
+                # failed stopped Adam after 1 evaluation, "converged (gradient norm)")
+                if np.all(np.asarray(info.finite)) and np.all(
+                        np.asarray(info.grad_norm) <= tol.gtol
+                        * np.maximum(1.0, np.abs(np.nan_to_num(info.loss, nan=1.0)))):
                     reason = "converged (gradient norm)"
                     break
                 if (not stochastic and step > self.warmup_steps
