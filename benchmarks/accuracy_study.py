@@ -285,16 +285,21 @@ def sweep_table(out_dir: pathlib.Path, n: int, duration: float, ensemble: dict |
     return "\n".join(rows) + "\n"
 
 
+def _default_vs_fine(out_dir: pathlib.Path):
+    """(gains, distribution, sensors, the default's samples, their relative error from the
+    fine run) for every sweep of OUT_DIR with both runs."""
+    for gname, dist, sens in [(g, d, se) for se in SENSORS for d in DISTRIBUTIONS for g in GAINS]:
+        fine = load_samples(out_dir / folder_name(gname, dist, sens, "fine"))
+        plain = load_samples(out_dir / folder_name(gname, dist, sens, "plain"))
+        if fine is not None and plain is not None:
+            yield (gname, dist, sens, *_rel_error(plain, fine))
+
+
 def newly_unflagged_wrong(out_dir: pathlib.Path, n: int, duration: float, sharper: dict):
     """[(gains, distribution, sensors, sample)] that the step-doubling check unflags at some
     tolerance of ``SHARPER_TOLS`` and that are > 1 % off (they need an ensemble)."""
     out = []
-    for gname, dist, sens in [(g, d, se) for se in SENSORS for d in DISTRIBUTIONS for g in GAINS]:
-        fine = load_samples(out_dir / folder_name(gname, dist, sens, "fine"))
-        plain = load_samples(out_dir / folder_name(gname, dist, sens, "plain"))
-        if fine is None or plain is None:
-            continue
-        a, rel = _rel_error(plain, fine)
+    for gname, dist, sens, a, rel in _default_vs_fine(out_dir):
         for j in np.flatnonzero(rel > WRONG):
             e = sharper.get(_tag(gname, dist, sens, int(a["sample_index"][j]), n, duration))
             if e is not None and (any(e["at"][f"{t:g}"] <= t for t in SHARPER_TOLS)
@@ -323,12 +328,7 @@ def sharper_table(out_dir: pathlib.Path, n: int, duration: float, ensemble: dict
                     "e-0", "e-") for t in SHARPER_TOLS)
             + " | step doubling, every tick @1e-3 |",
             "|---|---|---|" + "---|---|" * len(SHARPER_TOLS) + "---|"]
-    for gname, dist, sens in [(g, d, se) for se in SENSORS for d in DISTRIBUTIONS for g in GAINS]:
-        fine = load_samples(out_dir / folder_name(gname, dist, sens, "fine"))
-        plain = load_samples(out_dir / folder_name(gname, dist, sens, "plain"))
-        if fine is None or plain is None:
-            continue
-        a, rel = _rel_error(plain, fine)
+    for gname, dist, sens, a, rel in _default_vs_fine(out_dir):
         tags = [_tag(gname, dist, sens, int(i), n, duration) for i in a["sample_index"]]
         cells = [gname, dist, sens]
         for tol in SHARPER_TOLS:
