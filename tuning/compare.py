@@ -339,6 +339,8 @@ def _method_values():
             "gauss-newton-plain": GaussNewton(broyden=0),
             "gauss-newton-b10": GaussNewton(broyden=10), "gauss-newton-b20": GaussNewton(broyden=20),
             "nelder-mead": NelderMead(), "cma-es": CMAES(),
+            # twice the learning rate (robust problem: Adam's seeds agreed within 2 % at 0.1)
+            "adam-lr0.2": Adam(learning_rate=0.2),
             # stochastic problems: a fresh batch of plant samples per Jacobian
             "gauss-newton-resample": GaussNewton(resample=True),
             # ... and sample averaging across iterations: the models of the ~20 latest batches
@@ -753,7 +755,8 @@ def replace_method_runs(study: dict, other: dict, problem: str, method: str,
 
 
 def _program_of(method: str, program: str) -> bool:
-    return {"adam": program.startswith("adam"), "lbfgs": program in ("fg", "gn"),
+    return {"adam": program.startswith("adam"), "adam-lr0.2": program.startswith("adam"),
+            "lbfgs": program in ("fg", "gn"),
             "gauss-newton": program in ("gn", "f", "r"),
             "gauss-newton-plain": program in ("gn", "f"),
             "gauss-newton-b10": program in ("gn", "f", "r"),
