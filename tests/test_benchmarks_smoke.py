@@ -10,10 +10,18 @@ import sys
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
+def _env(**extra):
+    """The child's environment: this checkout first on the path, so a script under benchmarks/
+    (whose own folder is sys.path[0]) imports the code under test, not whatever ups3s is
+    installed."""
+    path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)
+    return {**os.environ, "PYTHONPATH": path, **extra}
+
+
 def test_benchmark_script_single_section(tmp_path):
     cmd = [sys.executable, str(ROOT / "benchmarks" / "run.py"), "--quick", "--sections", "single",
            "--out", str(tmp_path), "--tag", "smoke"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT, env=_env())
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     res = json.loads((tmp_path / "performance_quick_smoke.json").read_text())
     single = res["single"]
@@ -38,7 +46,7 @@ def test_profile_script_attributes_the_rhs_kernels(tmp_path):
     # as after `import ups3s_jax` in the parent: the script must drop the whole-loop option that
     # the child inherits, or the trace has no per-fusion events
     from ups3s_jax.runtime import SMALL_WHILE_LOOP_OPTION
-    env = {**os.environ, "XLA_FLAGS": f"--xla_backend_extra_options={SMALL_WHILE_LOOP_OPTION}"}
+    env = _env(XLA_FLAGS=f"--xla_backend_extra_options={SMALL_WHILE_LOOP_OPTION}")
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT, env=env)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     summary = json.loads(proc.stdout[proc.stdout.index("\n{") + 1:])["rhs"]
@@ -59,7 +67,7 @@ def test_gpu_script_cpu_smoke(tmp_path):
     out = tmp_path / "gpu"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "gpu.py"), "--sizes", "4", "--duration",
            "0.3", "--check", "4", "--repeats", "1", "--controller", "pid", "--out", str(out)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT, env=_env())
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     res = json.loads(out.with_suffix(".json").read_text())
     rows = {r["dtype"]: r for r in res["rows"]}
