@@ -332,9 +332,9 @@ def test_benchmark_problems_bound_positive_gains_so_every_result_is_a_gains_file
     import pathlib
 
     from ups3s_jax.control import load_gains, read_gains_file, save_gains
-    from tuning.compare import METHOD_PROBLEMS, method_problem, perturbed_start
+    from tuning.compare import METHOD_PROBLEMS, _bounds_of, method_problem, perturbed_start
 
-    for pname in ("compound", "rich", "robust"):
+    for pname in ("compound", "rich", "robust", "robust-cvar"):
         p = method_problem(pname, horizon=0.31, n_plant_samples=2)
         hand = p.space.positive_start()
         assert hand and all(e.kind != "log" or (e.lo, e.hi) == pytest.approx(
@@ -350,6 +350,11 @@ def test_benchmark_problems_bound_positive_gains_so_every_result_is_a_gains_file
         th1 = perturbed_start(p.space, 1)
         assert np.all(np.isfinite(th1)) and not np.allclose(th1, p.space.theta0)
     assert all(e.lo is None for e in method_problem("pid", horizon=0.31).space.entries)
+    # the tail-trained robust variant differs from "robust" only in its batch aggregation
+    r, c = (method_problem(n, horizon=0.31) for n in ("robust", "robust-cvar"))
+    assert (r.risk, c.risk, c.cvar_alpha) == ("mean", "cvar", 0.25)
+    assert c.n_plant_samples == r.n_plant_samples == 16 and _bounds_of(c.space) == _bounds_of(
+        r.space)
     results = pathlib.Path(__file__).parents[1] / "benchmarks" / "results"
     for pname in METHOD_PROBLEMS:
         path = results / f"tuning_methods_{pname}_gains.json"

@@ -11,8 +11,9 @@
 methods: every method of tuning/methods.py (adam, lbfgs, gauss-newton, nelder-mead, cma-es) at
 equal wall time per run (compile excluded and reported) on (i) the 7-gain compound problem, (ii)
 PID, (iii) the 50+-parameter controller, (iv) robust compound (a batch of ROBUST_SAMPLES = 16
-plant samples, scored on the fixed held-out plants over 10 s); positive gains bounded to
-hand-set /10..x10 on (i), (iii), (iv) (METHOD_PROBLEMS); stochastic runs over 3 seeds (median,
+plant samples, scored on the fixed held-out plants over 10 s; "robust-cvar": the same trained on
+each batch's worst quarter); positive gains bounded to hand-set /10..x10 on (i), (iii), (iv)
+(METHOD_PROBLEMS); stochastic runs over 3 seeds (median,
 spread); ``--starts K``: every method also from K - 1 perturbed starts. Writes
 tuning_methods.md / .json / .png (best loss against wall time) and each problem's tuned gains
 as a gains file (tuning_methods_<problem>_gains.json).
@@ -269,6 +270,7 @@ def format_yaw_table(study: dict) -> str:
 # ``ups3s tune``'s PID (its tuned kp, ki stay near the hand-set values).
 RICH_CONTROLLER = "compound_ff"
 ROBUST_SAMPLES = 16
+ROBUST_CVAR_ALPHA = 0.25
 METHOD_PROBLEMS = {
     "compound": dict(controller="compound", sensors="ideal", bound_factor=BOUND_FACTOR),
     "pid": dict(controller="pid", sensors="ideal"),
@@ -278,6 +280,12 @@ METHOD_PROBLEMS = {
                  bound_factor=BOUND_FACTOR),
     "robust": dict(controller="compound", sensors="ideal", n_plant_samples=ROBUST_SAMPLES,
                    bound_factor=BOUND_FACTOR),
+    # the robust problem trained on its tail: each batch's loss is the mean of its worst
+    # quarter (risk "cvar", tuning/problem.py aggregate_terms) instead of the batch mean, since
+    # the held-out score is a 95th percentile (docs/tuning.md, issue 16 (iv)); same plants,
+    # bounds, batch and held-out scoring as "robust" (Gauss-Newton needs risk "mean")
+    "robust-cvar": dict(controller="compound", sensors="ideal", n_plant_samples=ROBUST_SAMPLES,
+                        bound_factor=BOUND_FACTOR, risk="cvar", cvar_alpha=ROBUST_CVAR_ALPHA),
 }
 
 
