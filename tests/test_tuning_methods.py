@@ -225,8 +225,10 @@ def test_yaw_damping_constraint_is_satisfied_on_a_small_problem():
     problem = make_problem("compound", horizon=0.2, sensors="ideal", free=["v_min"],
                            loss=LossConfig(t_start=0.05),
                            constraints=Constraints(yaw_damping_min=limit))
-    zeta0 = float(loop_values(problem.nominal, problem.controller,
-                              problem.controller.default_gains(), margin=False)[0])
+    # jitted: one compile (op by op, the linearisation took longer than this whole test)
+    yaw_damping = jax.jit(lambda gains: loop_values(problem.nominal, problem.controller, gains,
+                                                    margin=False)[0])
+    zeta0 = float(yaw_damping(problem.controller.default_gains()))
     assert zeta0 < limit - 5e-3, zeta0
     res = tune(problem, AugmentedLagrangian(NelderMead(initial_step=0.2), inner_evals=15),
                max_evals=90)
@@ -234,8 +236,7 @@ def test_yaw_damping_constraint_is_satisfied_on_a_small_problem():
     rep = res.feasibility["yaw_damping_min"]
     assert res.feasibility["feasible"] and rep["satisfied"], res.feasibility
     assert rep["limit"] == limit and rep["value"] >= limit - 0.05 * 1e-3   # FEASIBILITY_TOL
-    zeta = float(loop_values(problem.nominal, problem.controller, res.best_gains,
-                             margin=False)[0])
+    zeta = float(yaw_damping(res.best_gains))
     np.testing.assert_allclose(zeta, rep["value"], rtol=1e-6)
     assert res.history["max_violation"][0] > 0          # the start was infeasible
 
