@@ -44,11 +44,18 @@ problem tuned at tolerance 1e-3 and 8e-4; table benchmarks/results/accuracy_tune
 
 Part 2, stiff reference: open loop (the zero-mean valve sine of ``validation``) and closed loop
 (PID, paper motion, ideal sensors) against scipy Radau at rtol 1e-9, at E' = 1e8, 2e8, 7e8 and
-1.4e9 Pa: max attitude and pressure deviation of the configs ``--radau-configs``. The Radau
-runs are cached in OUT_DIR; ``--table-only`` tabulates the cached ones.
+1.4e9 Pa: max attitude and pressure deviation of the configs ``--radau-configs`` (closed loop:
+and the relative error of mean z_c from 1 s). The Radau runs are cached in OUT_DIR;
+``--table-only`` tabulates the cached ones.
+
+Part 2b, drift (``--parts drift``, the first of ``--radau-moduli`` at ``--radau-duration``): the
+closed loop's cached Radau run against 2-64 substeps in mean z_c and per second, the default
+tick's true local error against its estimate (at friction reversals and elsewhere), restarts
+and perturbed starts of the 32-substep run, and the yaw time shift (``drift_table``); table
+benchmarks/results/accuracy_drift_<T>s.md.
 
     python benchmarks/accuracy_study.py [--n-samples 256] [--duration 10] [--radau-duration 2]
-        [--out-dir /tmp/accuracy_study] [--parts sweeps,conditioning,sharper,tuner,radau]
+        [--out-dir /tmp/accuracy_study] [--parts sweeps,conditioning,sharper,tuner,radau,drift]
         [--configs fine,plain,etd] [--sweeps compound_tuned:standard[:unquantised],...]
         [--radau-configs plain,etd,fine] [--table-only]
 
@@ -720,6 +727,7 @@ def radau_table(duration: float, out_dir: pathlib.Path, labels=("plain", "rk4"),
                 moduli=(1e8, 2e8, 7e8, 1.4e9), cached_only: bool = False) -> str:
     import ups3s_jax as ups
     from ups3s_jax.control import get_controller
+    from ups3s_jax.metrics import comprehensive_error
     from ups3s_jax.plant import initial_state
     from ups3s_jax.references import paper_motion
     from ups3s_jax.rollout import reference_samples, run_closed_loop
@@ -734,9 +742,11 @@ def radau_table(duration: float, out_dir: pathlib.Path, labels=("plain", "rk4"),
              "", "Open loop: the zero-mean valve sine of `validation.open_loop_test_input` "
              "(amplitude 0.2); closed loop: hand-set PID, paper motion, ideal sensors. Max over "
              "the run of |fixed step - Radau|; resolved: the rollout's own diagnostic (largest "
-             "scaled tick estimate).", "",
+             "scaled tick estimate); mean z_c rel (closed loop): |mean z_c from 1 s - Radau's| "
+             "/ Radau's.", "",
              "| loop | E' (Pa) | config | max attitude dev (rad) | max pressure dev (Pa) | "
-             "resolved (estimate) | Radau wall (s) |", "|---|---|---|---:|---:|---|---:|"]
+             "resolved (estimate) | Radau wall (s) | mean z_c rel |",
+             "|---|---|---|---:|---:|---|---:|---:|"]
     pid = get_controller("pid")
     for modulus in moduli:
         p = ups.default_params().replace(bulk_modulus=jnp.asarray(modulus))
@@ -754,7 +764,7 @@ def radau_table(duration: float, out_dir: pathlib.Path, labels=("plain", "rk4"),
             emax = float(jnp.max(err))
             res = "-" if not np.isfinite(emax) else f"{emax <= cfgs[label].error_tolerance} ({emax:.1e})"
             lines.append(f"| open | {modulus:.1e} | {label} | {dq:.2e} | {dp:.2e} | "
-                         f"{res} | {t_radau:.0f} |")
+                         f"{res} | {t_radau:.0f} | - |")
         # closed loop, PID, ideal sensors
         ref = paper_motion(control_times(duration, 1e-3))
         refs = reference_samples(ref, p)
@@ -764,7 +774,7 @@ def radau_table(duration: float, out_dir: pathlib.Path, labels=("plain", "rk4"),
             lambda: closed_loop_radau(p, pid, pid.default_gains(), refs, state0)[0], cached_only)
         for loop, got in (("open", stiff), ("closed (PID)", states)):
             if got is None:
-                lines.append(f"| {loop} | {modulus:.1e} | - | not run | | | |")
+                lines.append(f"| {loop} | {modulus:.1e} | - | not run | | | | |")
         for label in (labels if states is not None else ()):
             tr = jax.jit(run_closed_loop, static_argnames=("controller", "config"))(
                 p, pid, pid.default_gains(), refs, state0, jax.random.PRNGKey(0),
@@ -775,12 +785,229 @@ def radau_table(duration: float, out_dir: pathlib.Path, labels=("plain", "rk4"),
             emax = float(jnp.nanmax(tr.local_error)) if bool(jnp.any(jnp.isfinite(
                 tr.local_error))) else float("nan")
             res = "-" if not np.isfinite(emax) else f"{bool(tr.resolved)} ({emax:.1e})"
+            zc = [float(np.mean(np.asarray(comprehensive_error(jnp.asarray(qq), refs.q))[
+                np.asarray(refs.t) >= 1.0])) for qq in (tr.q, states.q)]
             lines.append(f"| closed (PID) | {modulus:.1e} | {label} | {dq:.2e} | {dp:.2e} | "
-                         f"{res} | {t_radau:.0f} |")
+                         f"{res} | {t_radau:.0f} | {abs(zc[0] / zc[1] - 1):.1e} |")
         print("\n".join(lines[-2 * len(labels):]), flush=True)
     if any("not run" in line for line in lines):
         lines.append("")
         lines.append("Rows marked 'not run': no cached Radau run (--table-only).")
+    return "\n".join(lines) + "\n"
+
+
+# the drift part (part 2b): the runs it compares with the cached Radau closed loop
+DRIFT_CONFIGS = ("plain", "s4", "s8", "fine", "s64")
+
+
+def drift_table(out_dir: pathlib.Path, duration: float = 10.0, modulus: float = 1e8) -> str:
+    """Part 2b (``--parts drift``): the closed loop of the Radau part (hand-set PID, paper motion,
+    ideal sensors) at one modulus, against its cached Radau run: what the state deviation means
+    for mean z_c (from 1 s; the 1 % rule: the default against the 16x finer step), when it
+    develops and why. (a) mean z_c and the largest attitude deviation per second at 2, 4, 8, 32
+    and 64 RK4 substeps; (b) the default tick's true local error (one default tick from each
+    state of the 32-substep run, against that run's next state, scaled as the diagnostic scales)
+    against its own estimate, at ticks where a leg's velocity changes sign (Coulomb friction
+    reverses) and elsewhere; (c) the default with those ticks integrated at 32 substeps; (d)
+    restarts: the default's state at T continued at 32 substeps, and the reverse; (e) the
+    32-substep run from perturbed starts; (f) the time shift that best aligns the default's yaw
+    with the reference's per second."""
+    import ups3s_jax as ups
+    from ups3s_jax import rollout as R
+    from ups3s_jax.control import get_controller
+    from ups3s_jax.integrate import RK4Embedded
+    from ups3s_jax.metrics import comprehensive_error
+    from ups3s_jax.plant import (PlantState, initial_state, plant_outputs_components,
+                                 plant_rhs_components, state_arrays)
+    from ups3s_jax.references import paper_motion
+    from ups3s_jax.sensors import SensorConfig
+    from ups3s_jax.simulation import control_times
+
+    radau, _ = _radau_cached(out_dir / f"radau_closed_{modulus:.1e}_{duration:g}s.npz", None,
+                             cached_only=True)
+    head = [f"# Closed-loop drift against Radau: hand-set PID, E' = {modulus:.1e} Pa, "
+            f"{duration:g} s (benchmarks/accuracy_study.py --parts drift)", ""]
+    if radau is None:
+        return "\n".join(head + ["Not run: no cached Radau closed loop (run --parts radau "
+                                 f"--radau-duration {duration:g} first)."]) + "\n"
+    p = ups.default_params().replace(bulk_modulus=jnp.asarray(modulus))
+    pid = get_controller("pid")
+    g = pid.default_gains()
+    refs = R.reference_samples(paper_motion(control_times(duration, 1e-3)), p)
+    s0 = initial_state(refs.q[0], p)
+    sc = SensorConfig.ideal()
+    t = np.asarray(refs.t)
+    cfgs = dict(configs(), s4=R.RolloutConfig(substeps=4), s8=R.RolloutConfig(substeps=8),
+                s64=R.RolloutConfig(substeps=64, solver=RK4Embedded()))
+    plain, fine = cfgs["plain"], cfgs["fine"]
+    seconds = range(int(np.ceil(duration)))
+
+    def mean_zc(q):
+        z = np.asarray(comprehensive_error(jnp.asarray(q), refs.q))
+        return float(z[t >= 1.0].mean())
+
+    def per_second(dev, tt=t):
+        return " ".join(f"{dev[(tt >= k) & (tt < k + 1)].max():.1e}" if np.any(tt >= k) else "-"
+                        for k in seconds)
+
+    run = _run_closed_loop_jit()
+    z_radau = mean_zc(radau.q)
+    q = {}
+    lines = head + [
+        f"Mean z_c from 1 s: Radau {z_radau:.6e} rad. rel: |mean z_c - Radau's| / Radau's; "
+        "vs 32: against the 32-substep run (the 1 % rule's 16x finer step). Deviations: "
+        "max over the run of |q - Radau| per axis, and per second the largest over the axes.",
+        "", "| substeps | mean z_c rel | vs 32 | estimate (resolved) | max dev roll / pitch / "
+        "yaw (rad) | largest dev in second 0, 1, ... (rad) |", "|---|---:|---:|---|---|---|"]
+    trs = {}
+    for label in DRIFT_CONFIGS:
+        trs[label] = run(p, pid, g, refs, s0, jax.random.PRNGKey(0), sc, cfgs[label])
+        q[label] = np.asarray(trs[label].q)
+    for label in DRIFT_CONFIGS:
+        tr, dq = trs[label], np.abs(q[label] - radau.q)
+        lines.append(f"| {cfgs[label].substeps} | {abs(mean_zc(q[label]) / z_radau - 1):.1e} | "
+                     f"{abs(mean_zc(q[label]) / mean_zc(q['fine']) - 1):.1e} | "
+                     f"{float(jnp.nanmax(tr.local_error)):.1e} ({bool(tr.resolved)}) | "
+                     + " / ".join(f"{x:.1e}" for x in dq.max(0)) + f" | {per_second(dq.max(1))} |")
+        print(lines[-1], flush=True)
+
+    # (b) the default tick's true local error from the 32-substep run's states
+    inputs = R.loop_inputs(refs, jax.random.PRNGKey(0), sc, s0.q.dtype)
+    carry0 = R.loop_start(p, pid, g, s0, inputs, sc)
+    sl = lambda a, b: jax.tree.map(lambda x: x[a:b], inputs)  # noqa: E731
+    ticks = jax.jit(lambda c, inp, cfg: R.loop_ticks(p, pid, g, c, inp, sc, cfg),
+                    static_argnums=(2,))
+    _, (states, u, _) = ticks(carry0, inputs, fine)
+    ours, (est, _) = jax.jit(jax.vmap(lambda s, uu: R.integrate_tick(p, s, uu, None, plain)))(
+        states, u)
+    ours = state_arrays(jax.tree.map(lambda a: a[:-1], ours))
+    theirs = state_arrays(jax.tree.map(lambda a: a[1:], states))
+    est = np.asarray(est)[:-1]
+    scale = state_arrays(R.error_scale(jax.tree.map(lambda a: a[0], states), p))
+    parts = {f: np.max(np.abs(np.asarray(getattr(ours, f)) - np.asarray(getattr(theirs, f)))
+                       / np.asarray(getattr(scale, f)), axis=1) for f in PlantState._fields}
+    true = np.max(np.stack(list(parts.values())), 0)
+    vel = np.asarray(jax.jit(jax.vmap(lambda s, uu: plant_outputs_components(s, uu, p).velocity))(
+        states, u))
+    rev = np.any(np.sign(vel[:-1]) != np.sign(vel[1:]), axis=1)
+    worst = int(np.argmax(true))
+    # two other estimates of the same tick: the second-order embedded one (h/6)(k3 - k2) of each
+    # substep, and step doubling (one RK4 step of the whole tick against the two substeps, / 15)
+    scale_c = R.error_scale(jax.tree.map(lambda a: a[0], states), p)
+
+    def other_estimates(s, uu):
+        f = lambda y: plant_rhs_components(y, uu, p)  # noqa: E731
+        ax = lambda y, k, h: jax.tree.map(lambda a, b: a + h * b, y, k)  # noqa: E731
+
+        def rk4(y, h):
+            k1 = f(y)
+            k2 = f(ax(y, k1, h / 2))
+            k3 = f(ax(y, k2, h / 2))
+            k4 = f(ax(y, k3, h))
+            e = R.scaled_error(jax.tree.map(lambda a, b: (h / 6) * (a - b), k3, k2), scale_c)
+            return jax.tree.map(lambda y0, a, b, c, d: y0 + h / 6 * (a + 2 * b + 2 * c + d),
+                                y, k1, k2, k3, k4), e
+        half = plain.dt / plain.substeps
+        y, e1 = rk4(s, half)
+        y, e2 = rk4(y, half)
+        big, _ = rk4(s, plain.dt)
+        return (jnp.maximum(e1, e2),
+                R.scaled_error(jax.tree.map(lambda a, b: (a - b) / 15.0, big, y), scale_c))
+    est_k32, est_double = (np.asarray(x)[:-1] for x in jax.jit(jax.vmap(other_estimates))(
+        states, u))
+    lines += ["", "The default tick's true local error (scaled as the diagnostic scales: q 1 rad, "
+              "omega 1 rad/s, pressures by the supply pressure, spool 1, spool rate 100 1/s) "
+              "against its own estimate, from each state of the 32-substep run:", "",
+              "| ticks | count | largest true | estimate | largest estimate | largest true / "
+              "estimate | median true / estimate |", "|---|---:|---:|---|---:|---:|---:|"]
+    for name, m in (("a leg velocity reverses", rev), ("no reversal", ~rev), ("all", rev | ~rev)):
+        for ename, e in (("the rollout's, (h/6)(k4 - k5)", est), ("(h/6)(k3 - k2)", est_k32),
+                         ("step doubling / 15", est_double)):
+            r = true[m] / e[m]
+            lines.append(f"| {name} | {int(m.sum())} | {true[m].max():.1e} | {ename} | "
+                         f"{e[m].max():.1e} | {r.max():.0f} | {np.median(r):.2f} |")
+    lines += ["", f"Largest true local error {true[worst]:.1e} at t = {t[worst]:.3f} s (its "
+              f"estimate {est[worst]:.1e}), in "
+              f"{max(parts, key=lambda f: parts[f][worst])}; per component the largest true: "
+              + ", ".join(f"{f} {parts[f].max():.1e}" for f in parts) + "."]
+
+    # (c) the default with the reversal ticks at 32 substeps
+    def hybrid(s0):
+        def tick(carry, inp):
+            st, ctrl = carry
+            rf, nd, na, _ = inp
+            ctrl, uu = pid.step(ctrl, R._measure_components(p, st, rf.t, nd, na, sc), rf, g)
+            uu = jnp.asarray(uu)
+            new, _ = R.integrate_tick(p, st, uu, None, plain)
+            v0 = plant_outputs_components(st, uu, p).velocity
+            v1 = plant_outputs_components(new, uu, p).velocity
+            need = jnp.any(jnp.sign(v0) != jnp.sign(v1))
+            new = jax.lax.cond(need, lambda: R.integrate_tick(p, st, uu, None, fine)[0],
+                               lambda: new)
+            return (new, ctrl), (jnp.stack(st.q, -1), need)
+        return jax.lax.scan(tick, carry0, inputs)[1]
+    qh, need = (np.asarray(x) for x in jax.jit(hybrid)(s0))
+    lines += ["", "| variant | mean z_c rel | largest dev per second vs 32 substeps (rad) |",
+              "|---|---:|---|",
+              f"| default | {abs(mean_zc(q['plain']) / z_radau - 1):.1e} | "
+              f"{per_second(np.abs(q['plain'] - q['fine']).max(1))} |",
+              f"| default, its {int(need.sum())} reversal ticks at 32 substeps | "
+              f"{abs(mean_zc(qh) / z_radau - 1):.1e} | "
+              f"{per_second(np.abs(qh - q['fine']).max(1))} |"]
+
+    # (d) restarts
+    n = len(t)
+    for T in (1.0, 6.0):
+        k = int(round(T / 1e-3))
+        if k >= n:
+            continue
+        c_plain, _ = ticks(carry0, sl(0, k), plain)
+        c_fine, _ = ticks(carry0, sl(0, k), fine)
+        for name, c, first, cfg in (
+                (f"default to {T:g} s, then 32 substeps", c_plain, "plain", fine),
+                (f"32 substeps to {T:g} s, then the default", c_fine, "fine", plain)):
+            _, (st, _, _) = ticks(c, sl(k, n), cfg)
+            qq = np.concatenate([q[first][:k], np.stack([np.asarray(x) for x in st.q], -1)])
+            lines.append(f"| {name} | {abs(mean_zc(qq) / z_radau - 1):.1e} | "
+                         f"{per_second(np.abs(qq - q['fine']).max(1))} |")
+    # (e) perturbed starts of the 32-substep run
+    for name, s in (("32 substeps, start yaw +1e-7 rad", s0._replace(
+                        q=s0.q + jnp.asarray([0.0, 0.0, 1e-7]))),
+                    ("32 substeps, start yaw -1e-7 rad", s0._replace(
+                        q=s0.q - jnp.asarray([0.0, 0.0, 1e-7]))),
+                    ("32 substeps, start roll rate +1e-4 rad/s", s0._replace(
+                        omega=s0.omega + jnp.asarray([1e-4, 0.0, 0.0])))):
+        qq = np.asarray(run(p, pid, g, refs, s, jax.random.PRNGKey(0), sc, fine).q)
+        lines.append(f"| {name} | {abs(mean_zc(qq) / z_radau - 1):.1e} | "
+                     f"{per_second(np.abs(qq - q['fine']).max(1))} |")
+    print("\n".join(lines[-6:]), flush=True)
+
+    # (f) the default's yaw as a time-shifted copy of the reference's
+    lines += ["", "Against the 32-substep run, per second: the deviation, the time shift of the "
+              "32-substep run that best aligns it with the default (of yaw; of all six chamber "
+              "pressures together), and the deviation left after that shift.", "",
+              "| second | yaw dev (rad) | shift (ms) | left (rad) | pressure dev (Pa) | "
+              "shift (ms) | left (Pa) |", "|---:|---:|---:|---:|---:|---:|---:|"]
+    shifts = np.linspace(-1e-3, 1e-3, 2001)
+    press = {c: np.concatenate([np.asarray(trs[c].pressure_a), np.asarray(trs[c].pressure_b)],
+                               axis=1) for c in ("plain", "fine")}
+
+    def aligned(a, b, m):
+        left = [max(np.abs(a[m, i] - np.interp(t[m] + d, t, b[:, i])).max()
+                    for i in range(a.shape[1])) for d in shifts]
+        j = int(np.argmin(left))
+        return f"{np.abs(a[m] - b[m]).max():.1e} | {shifts[j] * 1e3:+.3f} | {left[j]:.1e}"
+    for k in seconds:
+        m = (t >= k) & (t < k + 1)
+        lines.append(f"| {k} | {aligned(q['plain'][:, 2:], q['fine'][:, 2:], m)} | "
+                     f"{aligned(press['plain'], press['fine'], m)} |")
+    yaw = np.asarray(radau.q)[:, 2] - np.asarray(refs.q)[:, 2]
+    spool = np.abs(np.asarray(trs["fine"].spool_position))
+    lines += ["", f"The loop itself (32 substeps): yaw error {yaw.min():+.2f} .. {yaw.max():+.2f} "
+              f"rad about the reference; spool at or beyond its stop (|x_v| >= 1) on "
+              f"{np.mean(np.any(spool >= 1.0, axis=1)):.0%} of the ticks; lowest chamber pressure "
+              f"{min(np.min(trs['fine'].pressure_a), np.min(trs['fine'].pressure_b)) / 1e3:.1f} "
+              "kPa."]
     return "\n".join(lines) + "\n"
 
 
@@ -791,7 +1018,8 @@ def main(argv=None):
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--radau-duration", type=float, default=2.0)
     ap.add_argument("--parts", default="sweeps,radau",
-                    help="comma list of sweeps, conditioning, sharper, tuner, robust-tol, radau")
+                    help="comma list of sweeps, conditioning, sharper, tuner, robust-tol, radau, "
+                    "drift")
     ap.add_argument("--configs", default="fine,plain,refined")
     ap.add_argument("--radau-configs", default="plain,rk4,etd,fine")
     ap.add_argument("--radau-moduli", default="1e8,2e8,7e8,1.4e9",
@@ -838,6 +1066,10 @@ def main(argv=None):
     if "conditioning" in parts:
         text = conditioning_table(out, a.n_samples, a.duration)
         (HERE / "results" / "accuracy_conditioning.md").write_text(text)
+        print(text, flush=True)
+    if "drift" in parts:
+        text = drift_table(out, a.radau_duration, float(a.radau_moduli.split(",")[0]))
+        (HERE / "results" / f"accuracy_drift_{a.radau_duration:g}s.md").write_text(text)
         print(text, flush=True)
     if "radau" in parts:
         text = radau_table(a.radau_duration, out, tuple(a.radau_configs.split(",")),
