@@ -1,10 +1,14 @@
-"""Peak memory of a reverse-mode gradient through a closed-loop rollout.
+"""Peak memory of a reverse-mode gradient through a closed-loop rollout, and its growth with the
+horizon.
 
-    python benchmarks/gradient_memory.py [--duration 20] [--controller pid]
+    python benchmarks/gradient_memory.py [--duration 20] [--controller pid] [--no-checkpoint]
+    python benchmarks/gradient_memory.py --controller compound --duration 1,10,60
 
 Reports XLA's compiled memory analysis of jit(grad(loss)) (temporaries + arguments + outputs:
-exact and repeatable) with and without ``jax.checkpoint`` on the substep block, and the process
-peak RSS after running it (includes the Python/JAX runtime itself).
+exact and repeatable) for the rollout's per-tick checkpoint (``RolloutConfig.checkpoint``) or
+without it, per horizon and per simulated second (a constant per-second figure is memory that
+grows linearly with the horizon by a fixed amount per tick), and the process peak RSS after
+running it (includes the Python/JAX runtime itself and every earlier horizon of the run).
 """
 
 import argparse
@@ -29,28 +33,31 @@ def loss_fn(gains, p, controller, reference, config):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--duration", default="20", help="s; several as a comma-separated list")
     ap.add_argument("--controller", default="pid")
     ap.add_argument("--no-checkpoint", action="store_true")
     a = ap.parse_args()
     p = ups.default_params()
     controller = get_controller(a.controller)
     gains = controller.default_gains()
-    reference = ups.paper_motion(control_times(a.duration))
     config = ups.RolloutConfig(checkpoint=not a.no_checkpoint)
     grad = jax.jit(jax.value_and_grad(loss_fn), static_argnames=("controller", "config"))
-    compiled = grad.lower(gains, p, controller=controller, reference=reference,
-                          config=config).compile()
-    mem = compiled.memory_analysis()
-    total = (mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes)
-    t0 = time.perf_counter()
-    value, g = compiled(gains, p, reference=reference)
-    jax.block_until_ready(g)
-    wall = time.perf_counter() - t0
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"{a.controller}, {a.duration:g} s, checkpoint={not a.no_checkpoint}: "
-          f"XLA temp {mem.temp_size_in_bytes / 2**20:.1f} MiB, total {total / 2**20:.1f} MiB; "
-          f"process peak RSS {rss:.0f} MiB; gradient wall {wall:.2f} s; loss {float(value):.3e}")
+    for duration in (float(d) for d in a.duration.split(",")):
+        reference = ups.paper_motion(control_times(duration))
+        compiled = grad.lower(gains, p, controller=controller, reference=reference,
+                              config=config).compile()
+        mem = compiled.memory_analysis()
+        total = (mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes)
+        t0 = time.perf_counter()
+        value, g = compiled(gains, p, reference=reference)
+        jax.block_until_ready(g)
+        wall = time.perf_counter() - t0
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        temp = mem.temp_size_in_bytes / 2**20
+        print(f"{a.controller}, {duration:g} s, checkpoint={not a.no_checkpoint}: "
+              f"XLA temp {temp:.2f} MiB ({temp / duration:.3f} MiB per simulated s), total "
+              f"{total / 2**20:.2f} MiB; process peak RSS {rss:.0f} MiB; gradient wall "
+              f"{wall:.2f} s; loss {float(value):.3e}", flush=True)
 
 
 if __name__ == "__main__":

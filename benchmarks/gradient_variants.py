@@ -12,17 +12,23 @@ compiled gradient's XLA temp memory. XLA_FLAGS as the process has them (ups3s_ja
 small-while-loop option on import unless UPS3S_XLA_DEFAULTS=0).
 
 Variants (RolloutConfig unless said):
-  default         RolloutConfig(): per-tick checkpoint, each RHS of the stage loop rematerialised
-  no_rhs_remat    the default without the per-RHS rematerialisation (the program before it)
+  default         RolloutConfig(): each tick under jax.checkpoint saving only the stage states
+                  (integrate.STAGE_STATE), each RHS of the stage loop rematerialised
+  advance         the checkpoint before 2026-12-18 #10: on the plant's integration alone,
+                  nothing saved (the controller's residuals stored, the stages recomputed)
+  no_rhs_remat    the default without the per-RHS rematerialisation
   unrolled        stage_loop=False, substep_unroll=2: no loop inside the tick
   substep_loop    stage_loop=False: a loop over the substeps, stages written out
   rk4             solver=RK4() (no estimate)
-  no_checkpoint   checkpoint=False (every residual of every tick stored)
-  tick            the whole tick (sensors, controller, plant) under one jax.checkpoint
+  no_checkpoint   checkpoint=False (every residual of every tick stored but the RHS's)
+  tick            the whole tick under one jax.checkpoint that saves nothing
+  rhs_transcendentals  the default, with the per-RHS rematerialisation saving the outputs of
+                  its transcendental functions (sin, cos, exp, log, log1p, sqrt, tanh, logistic)
 
 ``--open-loop``: the integration alone, an open-loop rollout of the tick's integration
-(``integrate_tick`` under ``jax.checkpoint`` in a scan over given valve inputs from rest at
-home; no sensors, no controller), gradient of a loss of its states w.r.t. the inputs.
+(``integrate_tick`` under ``jax.checkpoint``, with the rollout's policy but for ``advance``, in
+a scan over given valve inputs from rest at home; no sensors, no controller), gradient of a loss
+of its states w.r.t. the inputs.
 """
 
 from __future__ import annotations
@@ -47,6 +53,8 @@ from ups3s_jax.simulation import compiled_rollout, control_times  # noqa: E402
 
 VARIANTS = {
     "default": ups.RolloutConfig(),
+    "advance": ups.RolloutConfig(checkpoint=False),
+    "rhs_transcendentals": ups.RolloutConfig(),
     "no_rhs_remat": ups.RolloutConfig(),
     "unrolled": ups.RolloutConfig(stage_loop=False, substep_unroll=2),
     "substep_loop": ups.RolloutConfig(stage_loop=False),
@@ -54,6 +62,15 @@ VARIANTS = {
     "no_checkpoint": ups.RolloutConfig(checkpoint=False),
     "tick": ups.RolloutConfig(checkpoint=False),
 }
+
+
+_TRANSCENDENTAL = {jax.lax.sin_p, jax.lax.cos_p, jax.lax.exp_p, jax.lax.log_p, jax.lax.log1p_p,
+                   jax.lax.sqrt_p, jax.lax.tanh_p, jax.lax.logistic_p}
+
+
+def _save_transcendentals(prim, *_, **__):
+    """A checkpoint policy: save the outputs of the transcendental functions."""
+    return prim in _TRANSCENDENTAL
 
 
 def timed(fn, repeats):
@@ -70,7 +87,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=2.0)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--variants", default="default,no_rhs_remat,unrolled")
+    ap.add_argument("--variants", default="default,advance,no_checkpoint")
     ap.add_argument("--open-loop", action="store_true", help="the tick's integration alone")
     args = ap.parse_args()
     print(f"# XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}; load {os.getloadavg()}", flush=True)
@@ -98,8 +115,12 @@ def main():
             return jnp.mean(ups.smooth_comprehensive_error(traj) ** 2)
 
         if args.open_loop:
-            def loss(u, config=config):
-                adv = jax.checkpoint(lambda s, uu: integrate_tick(p, s, uu, None, config)[0])
+            # the tick's checkpoint as the rollout's (saving the stage states), or as before
+            policy = None if name == "advance" else rollout_module._SAVE_STAGE_STATES
+
+            def loss(u, config=config, policy=policy):
+                adv = jax.checkpoint(lambda s, uu: integrate_tick(p, s, uu, None, config)[0],
+                                     policy=policy)
 
                 def step(s, uu):
                     new = adv(s, uu)
@@ -107,8 +128,15 @@ def main():
                 return jnp.sum(jax.lax.scan(step, s0, u)[1])
 
         remat, scan = rollout_module._plant_rhs_remat, jax.lax.scan
+        tick_integration = rollout_module.integrate_tick
         if name == "no_rhs_remat":
             rollout_module._plant_rhs_remat = rollout_module.plant_rhs_components
+        if name == "rhs_transcendentals":
+            rollout_module._plant_rhs_remat = jax.checkpoint(
+                rollout_module.plant_rhs_components, static_argnums=(4,), prevent_cse=False,
+                policy=_save_transcendentals)
+        if name == "advance":
+            rollout_module.integrate_tick = jax.checkpoint(tick_integration, static_argnums=(4,))
         if name == "tick":
             def patched(f, *a, **kw):
                 return scan(jax.checkpoint(f) if f.__name__ == "tick" else f, *a, **kw)
@@ -122,6 +150,7 @@ def main():
             tcg = time.perf_counter() - t0
         finally:
             rollout_module._plant_rhs_remat, jax.lax.scan = remat, scan
+            rollout_module.integrate_tick = tick_integration
         mem = grad.memory_analysis().temp_size_in_bytes / 2**20
         tf = timed(lambda: jax.block_until_ready(fwd(arg)), args.repeats)
         tg = timed(lambda: jax.block_until_ready(grad(arg)), args.repeats)

@@ -131,11 +131,12 @@ def test_embedded_error_estimate_is_third_order_and_rk4_states_unchanged():
 
 
 def test_reverse_mode_through_the_rematerialised_tick_matches_finite_differences():
-    # the rollout's tick in reverse mode (checkpointed tick, each right-hand side of the stage
-    # loop rematerialised: rollout.integrate_tick) against central differences, 20 ticks with
-    # the valves moving; measured agreement 4e-10 relative
+    # the rollout's tick in reverse mode (checkpointed tick saving only the stage states, each
+    # right-hand side of the stage loop rematerialised: rollout.loop_ticks, integrate_tick)
+    # against central differences, 20 ticks with the valves moving; measured agreement 4e-10
+    # relative
     from ups3s_jax.plant import initial_state, state_components
-    from ups3s_jax.rollout import integrate_tick
+    from ups3s_jax.rollout import _SAVE_STAGE_STATES, integrate_tick
 
     s0 = state_components(initial_state(ups.home_attitude(P), P))
     u = s0.spool_position + 0.3 * jnp.sin(jnp.arange(20)[:, None] * 0.3 + jnp.arange(3))
@@ -143,7 +144,8 @@ def test_reverse_mode_through_the_rematerialised_tick_matches_finite_differences
 
     def loss(u, modulus):
         p = P.replace(bulk_modulus=modulus)
-        tick = jax.checkpoint(lambda s, uu: (integrate_tick(p, s, uu, None, config)[0], None))
+        tick = jax.checkpoint(lambda s, uu: (integrate_tick(p, s, uu, None, config)[0], None),
+                              policy=_SAVE_STAGE_STATES)
         s, _ = jax.lax.scan(tick, s0, u)
         return s.q[0] * 1e3 + s.q[1] ** 2 * 1e4 + s.pressure_a[0] * 1e-7
 

@@ -39,9 +39,16 @@ import math
 
 import jax
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
 
 __all__ = ["rk4_step", "rk4_step_looped", "integrate_fixed", "Solver", "RK4", "RK4Embedded",
-           "ETDRK4", "etd_weights", "SOLVERS", "batch_any"]
+           "ETDRK4", "etd_weights", "SOLVERS", "batch_any", "STAGE_STATE"]
+
+# The name (``jax.ad_checkpoint.checkpoint_name``, an identity) of the state at which each
+# right-hand side of a stage loop is evaluated (:func:`rk4_step_looped`, the default solver's
+# loop): a reverse-mode checkpoint whose policy saves it (``rollout.loop_ticks``) stores these
+# few values per evaluation instead of recomputing the tick's stages in the backward pass.
+STAGE_STATE = "ups3s_stage_state"
 
 
 def _axpy(state, rate, h):
@@ -71,7 +78,7 @@ def rk4_step_looped(rhs, state, h):
 
     def stage(i, carry):
         k_prev, total = carry
-        k = rhs(_axpy(state, k_prev, shift[i]))
+        k = rhs(checkpoint_name(_axpy(state, k_prev, shift[i]), STAGE_STATE))
         # stage 0: total = 0 + 1 * k1 = k1 exactly, as in a + 2 b + 2 c + d
         total = jax.tree.map(lambda t, kk: jnp.where(i == 0, kk, t + weight[i] * kk), total, k)
         return k, total
@@ -310,7 +317,7 @@ def _fsal_rk4_pass(rhs, y0, h, substeps: int, error_norm, k1=None):
         y_sub, k_prev, total, k4, err, k_first = c
         s = (j - first) % 4 if first == 0 else jnp.where(j == 0, 3, (j - 1) % 4)
         a, b = a_tab[s], b_tab[s]
-        y_stage = (y_sub + a * k_prev) + b * total
+        y_stage = checkpoint_name((y_sub + a * k_prev) + b * total, STAGE_STATE)
         k = pack(rhs(unpack(y_stage)))
         at_end = s == 3
         step_err = error_norm(unpack(jnp.abs((h / 6.0) * (k4 - k))))

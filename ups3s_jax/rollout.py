@@ -7,9 +7,11 @@ Per control tick k (t_k = k dt):
   2. the controller maps (ctrl_state, measurement, reference sample k, gains) -> (ctrl_state, u_k),
   3. the plant is integrated over [t_k, t_k + dt] with u_k held, in ``substeps`` RK4 steps.
 The trajectory records the state at t_k and the input u_k applied from t_k on.
-Step 3 is wrapped in ``jax.checkpoint``, so a reverse-mode gradient stores only the per-tick
-carry and recomputes the substeps: memory grows with the horizon by the carry alone. Inside it,
-each right-hand-side evaluation of the stage loop is rematerialised too (``integrate_tick``).
+Each tick is wrapped in ``jax.checkpoint`` with a policy that saves only the solver's named stage
+states (``integrate.STAGE_STATE``), so a reverse-mode gradient stores per tick the carry and the
+input of each right-hand-side evaluation (a constant number of values per tick) and recomputes
+the sensors, the controller and each evaluation's residuals in the backward pass
+(``loop_ticks``, ``integrate_tick``).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import jax.numpy as jnp
 
 from . import sensors as sens
 from .control.base import Controller, Measurement, ReferenceSample
-from .integrate import RK4Embedded, Solver
+from .integrate import STAGE_STATE, RK4Embedded, Solver
 from .linalg import as_vec, stack_vec
 from .params import Params
 from .plant import (PlantConfig, PlantState, actuator_displacement_components,
@@ -49,9 +51,11 @@ class RolloutConfig(NamedTuple):
     """Static settings of a rollout (hashable).
 
     dt: s, control period (1 kHz); substeps: RK4 steps per control period (plant step dt/substeps,
-    see docs/model.md for the measured choice); plant: PlantConfig; checkpoint: rematerialise the
-    substeps in reverse mode (each right-hand side of the stage loop is rematerialised either
-    way, ``integrate_tick``); unroll: scan unroll factor (ticks); substep_unroll: unroll factor
+    see docs/model.md for the measured choice); plant: PlantConfig; checkpoint: in reverse
+    mode store per tick only the carry and the solver's stage states and recompute the rest of
+    the tick (``loop_ticks``; False stores every residual of the tick but those of the
+    right-hand sides of the stage loop, which are rematerialised either way,
+    ``integrate_tick``); unroll: scan unroll factor (ticks); substep_unroll: unroll factor
     of the substep loop (1: a loop over the RK4 steps; ``substeps``: fully inlined);
     stage_loop: the four RK4 stages as a loop over one copy of the plant right-hand side
     (identical arithmetic, about 4x smaller program and faster compile; see
@@ -235,6 +239,9 @@ def _measure(t, q, x1, noise_displacement, noise_attitude, sensor_config) -> Mea
 # off: inside a loop there is nothing for XLA to merge, and the barrier it adds costs fusion
 _plant_rhs_remat = jax.checkpoint(plant_rhs_components, static_argnums=(4,), prevent_cse=False)
 
+# the per-tick checkpoint's policy (see loop_ticks)
+_SAVE_STAGE_STATES = jax.checkpoint_policies.save_only_these_names(STAGE_STATE)
+
 
 def integrate_tick(p: Params, state_c: PlantState, u_c, wrench_c, config: RolloutConfig):
     """The plant over one control period with the input ``u_c`` (..., 3) held: the solver's
@@ -246,13 +253,14 @@ def integrate_tick(p: Params, state_c: PlantState, u_c, wrench_c, config: Rollou
     estimate of the tick (NaN for a solver without one) and whether it was refined."""
     rhs = lambda s: plant_rhs_components(s, u_c, p, wrench_c, config.plant)  # noqa: E731
     if config.stage_loop and config.solver.evaluations_in_loop:
-        # reverse mode: the tick's recomputation stores only each evaluation's input state, and
-        # the pullback loop recomputes that evaluation's residuals where it needs them, instead
-        # of stacking every intermediate of every evaluation of the loop (~5x the forward's
-        # kernels): the gradient 11 % faster, its compile 40 % shorter, the same memory
-        # (docs/performance.md). Also without the per-tick checkpoint (checkpoint=False then
-        # stores the stage states, not every intermediate: measured 119 instead of 190 ms and
-        # 6 instead of 108 MiB for 2 s). No effect on forward mode or without derivatives.
+        # reverse mode: the tick stores only each evaluation's input state (the stage state,
+        # which the per-tick checkpoint's policy saves, loop_ticks), and the pullback loop
+        # recomputes that evaluation's residuals where it needs them, instead of stacking every
+        # intermediate of every evaluation of the loop (~5x the forward's kernels): measured
+        # with the former checkpoint on the integration alone, the gradient 11 % faster, its
+        # compile 40 % shorter, the same memory (docs/performance.md). Also without the
+        # per-tick checkpoint (checkpoint=False: 119 instead of 190 ms and 6 instead of 108 MiB
+        # for 2 s). No effect on forward mode or without derivatives.
         rhs = lambda s: _plant_rhs_remat(s, u_c, p, wrench_c, config.plant)  # noqa: E731
     # the rates and the per-chamber pressure diagonal (the linear part of an exponential solver)
     linear = lambda s: plant_rhs_and_pressure_diagonal_components(  # noqa: E731
@@ -332,12 +340,6 @@ def loop_ticks(p: Params, controller: Controller, gains: Any, carry, inputs,
     """The scan over the ticks of ``inputs`` (any number of them) from ``carry``: (final carry,
     records (plant states in component form, u, (local error, refined)) per tick)."""
 
-    def advance(state_c: PlantState, u_c, wrench_c):
-        return integrate_tick(p, state_c, u_c, wrench_c, config)
-
-    if config.checkpoint:
-        advance = jax.checkpoint(advance)
-
     def tick(carry, inputs):
         state_c, ctrl = carry
         ref, nd, na, wrench = inputs
@@ -345,8 +347,20 @@ def loop_ticks(p: Params, controller: Controller, gains: Any, carry, inputs,
         ctrl, u = controller.step(ctrl, measurement, ref, gains)
         u = jnp.asarray(u)
         wrench_c = None if wrench is None else (as_vec(wrench[0]), as_vec(wrench[1]))
-        new, tick_error = advance(state_c, u, wrench_c)
+        new, tick_error = integrate_tick(p, state_c, u, wrench_c, config)
         return (new, ctrl), (state_c, u, tick_error)
+
+    if config.checkpoint:
+        # reverse mode stores, per tick, the carry and the stage states the solver names
+        # (integrate.STAGE_STATE: the input of each right-hand-side evaluation of its stage
+        # loop), and recomputes the rest in the backward pass: the sensors and the controller,
+        # and each evaluation's residuals from its stored input (integrate_tick). Against the
+        # former checkpoint on the plant's integration alone, which stored the controller's
+        # residuals and recomputed the tick's stages: the gradient 0.76x, less memory
+        # (docs/performance.md). A solver that names no stage state (stages written out,
+        # ETDRK4) has the whole tick recomputed. No effect on forward mode or without
+        # derivatives.
+        tick = jax.checkpoint(tick, policy=_SAVE_STAGE_STATES)
 
     return jax.lax.scan(tick, carry, inputs, unroll=config.unroll)
 
