@@ -52,7 +52,7 @@ Part 2b, drift (``--parts drift``, the first of ``--radau-moduli`` at ``--radau-
 closed loop's cached Radau run against 2-64 substeps in mean z_c and per second, the default
 tick's true local error against its estimate (at friction reversals and elsewhere), restarts
 and perturbed starts of the 32-substep run, and the yaw time shift (``drift_table``); table
-benchmarks/results/accuracy_drift_<T>s.md.
+benchmarks/results/accuracy_drift_<T>s_<E'>.md.
 
     python benchmarks/accuracy_study.py [--n-samples 256] [--duration 10] [--radau-duration 2]
         [--out-dir /tmp/accuracy_study] [--parts sweeps,conditioning,sharper,tuner,radau,drift]
@@ -1068,8 +1068,10 @@ def main(argv=None):
         (HERE / "results" / "accuracy_conditioning.md").write_text(text)
         print(text, flush=True)
     if "drift" in parts:
-        text = drift_table(out, a.radau_duration, float(a.radau_moduli.split(",")[0]))
-        (HERE / "results" / f"accuracy_drift_{a.radau_duration:g}s.md").write_text(text)
+        modulus = float(a.radau_moduli.split(",")[0])
+        text = drift_table(out, a.radau_duration, modulus)
+        tag = f"{modulus:.2g}".replace("e+0", "e").replace("e+", "e")
+        (HERE / "results" / f"accuracy_drift_{a.radau_duration:g}s_{tag}.md").write_text(text)
         print(text, flush=True)
     if "radau" in parts:
         text = radau_table(a.radau_duration, out, tuple(a.radau_configs.split(",")),
