@@ -41,6 +41,10 @@ whose embedded estimate flags a sample, the step-doubling estimate of the defaul
 error (the tick again at twice the substeps); table benchmarks/results/accuracy_sharper.md.
 Part 1e, the tolerance and the tuner (``--parts tuner``): the methods benchmark's compound
 problem tuned at tolerance 1e-3 and 8e-4; table benchmarks/results/accuracy_tuner.md.
+Part 1f, friction reversals (``--parts reversal``): on a few sweep samples and the nominal plants,
+the default tick's true local error at the ticks where a leg's velocity reverses against its
+estimate, and the default with those ticks at 32 substeps; table
+benchmarks/results/accuracy_reversal.md.
 
 Part 2, stiff reference: open loop (the zero-mean valve sine of ``validation``) and closed loop
 (PID, paper motion, ideal sensors) against scipy Radau at rtol 1e-9, at E' = 1e8, 2e8, 7e8 and
@@ -55,7 +59,7 @@ and perturbed starts of the 32-substep run, and the yaw time shift (``drift_tabl
 benchmarks/results/accuracy_drift_<T>s_<E'>.md.
 
     python benchmarks/accuracy_study.py [--n-samples 256] [--duration 10] [--radau-duration 2]
-        [--out-dir /tmp/accuracy_study] [--parts sweeps,conditioning,sharper,tuner,radau,drift]
+        [--out-dir /tmp/accuracy_study] [--parts sweeps,conditioning,sharper,tuner,radau,drift,reversal]
         [--configs fine,plain,etd] [--sweeps compound_tuned:standard[:unquantised],...]
         [--radau-configs plain,etd,fine] [--table-only]
 
@@ -796,6 +800,125 @@ def radau_table(duration: float, out_dir: pathlib.Path, labels=("plain", "rk4"),
     return "\n".join(lines) + "\n"
 
 
+def _true_local_error(p, states, u, plain):
+    """The default tick's true local error along a run: one ``plain`` tick from each recorded
+    state (component form, (N,) leading) with its input, against the run's next state, scaled
+    as the diagnostic scales. Returns (true (N-1,), its per-field parts {field: (N-1,)}, the
+    tick's own estimate (N-1,), reversal (N-1,): a leg's velocity changes sign over the tick)."""
+    from ups3s_jax import rollout as R
+    from ups3s_jax.plant import PlantState, plant_outputs_components, state_arrays
+    ours, (est, _) = jax.jit(jax.vmap(lambda s, uu: R.integrate_tick(p, s, uu, None, plain)))(
+        states, u)
+    ours = state_arrays(jax.tree.map(lambda a: a[:-1], ours))
+    theirs = state_arrays(jax.tree.map(lambda a: a[1:], states))
+    scale = state_arrays(R.error_scale(jax.tree.map(lambda a: a[0], states), p))
+    parts = {f: np.max(np.abs(np.asarray(getattr(ours, f)) - np.asarray(getattr(theirs, f)))
+                       / np.asarray(getattr(scale, f)), axis=1) for f in PlantState._fields}
+    vel = np.asarray(jax.jit(jax.vmap(lambda s, uu: plant_outputs_components(s, uu, p).velocity))(
+        states, u))
+    return (np.max(np.stack(list(parts.values())), 0), parts, np.asarray(est)[:-1],
+            np.any(np.sign(vel[:-1]) != np.sign(vel[1:]), axis=1))
+
+
+def _reversals_refined(p, controller, gains, carry0, inputs, sensors, plain, fine):
+    """The closed loop of ``inputs`` from ``carry0`` (``rollout.loop_start``) at the ``plain``
+    step, each tick over which a leg's velocity changes sign (Coulomb friction reverses)
+    integrated again with ``fine``: (q (N, 3), refined (N,))."""
+    from ups3s_jax import rollout as R
+    from ups3s_jax.plant import plant_outputs_components
+
+    def run():
+        def tick(carry, inp):
+            st, ctrl = carry
+            rf, nd, na, _ = inp
+            ctrl, uu = controller.step(ctrl, R._measure_components(p, st, rf.t, nd, na, sensors),
+                                       rf, gains)
+            uu = jnp.asarray(uu)
+            new, _ = R.integrate_tick(p, st, uu, None, plain)
+            v0 = plant_outputs_components(st, uu, p).velocity
+            v1 = plant_outputs_components(new, uu, p).velocity
+            need = jnp.any(jnp.sign(v0) != jnp.sign(v1))
+            new = jax.lax.cond(need, lambda: R.integrate_tick(p, st, uu, None, fine)[0],
+                               lambda: new)
+            return (new, ctrl), (jnp.stack(st.q, -1), need)
+        return jax.lax.scan(tick, carry0, inputs)[1]
+    return tuple(np.asarray(x) for x in jax.jit(run)())
+
+
+# samples of the 256 x 10 s sweeps checked by the reversal part: the verification's one real
+# miss (228), the ill-conditioned PID sample 212, and two right ones (controls of the
+# conditioning table); "nominal" rows: the nominal plant, prototype sensors, key 0
+REVERSAL_SAMPLES = ("compound tuned:wider:228:unquantised", "pid hand-set:wider:212:unquantised",
+                    "compound hand-set:standard:65:prototype",
+                    "compound tuned:standard:28:prototype", "compound hand-set:nominal:0:prototype",
+                    "pid hand-set:nominal:0:prototype")
+
+
+def reversal_table(samples=REVERSAL_SAMPLES, n: int = 256, duration: float = 10.0) -> str:
+    """Part 1f (``--parts reversal``): per sample, the default tick's true local error along its
+    32-substep run (``_true_local_error``) at the ticks where a leg's velocity reverses and
+    elsewhere, and the default's mean z_c error with those ticks integrated at 32 substeps
+    (``_reversals_refined``)."""
+    import ups3s_jax as ups
+    from ups3s_jax import rollout as R
+    from ups3s_jax.metrics import comprehensive_error
+    from ups3s_jax.plant import initial_state
+    from ups3s_jax.references import paper_motion
+    from ups3s_jax.sensors import SensorConfig
+    from ups3s_jax.simulation import control_times
+    plain, fine = configs()["plain"], configs()["fine"]
+    rows = ["# The estimate at friction reversals (benchmarks/accuracy_study.py --parts reversal)",
+            "", f"Samples of the {n} x {duration:g} s sweeps (gains:distribution:sample:sensors; "
+            "nominal: the nominal plant, prototype sensors, key 0). true: the default tick's "
+            "local error from each state of the 32-substep run against that run's next state, "
+            "scaled as the diagnostic scales; estimate: the tick's own (the diagnostic's); "
+            "reversal ticks: a leg's velocity changes sign over the tick. rel: |mean z_c from 1 "
+            "s - the 32-substep run's| / it.", "",
+            "| sample | E' (Pa) | reversal ticks | largest true: reversal / other | largest "
+            "true / estimate: reversal / other | ticks true > 1e-3 (at a reversal; estimate <= "
+            "1e-3) | default: largest estimate, rel | reversal ticks at 32 substeps: rel |",
+            "|---|---:|---:|---|---|---|---|---:|"]
+    for spec in samples:
+        gname, dist, i, sens = spec.split(":")
+        if dist == "nominal":
+            controller, gains = controller_and_gains(gname)
+            from ups3s_jax.control import get_controller
+            c = get_controller(controller)
+            g = c.default_gains() if gains is None else jax.tree.map(jnp.asarray, gains)
+            p = ups.default_params()
+            refs = R.reference_samples(paper_motion(control_times(duration, 1e-3)), p)
+            se, key = SensorConfig(), jax.random.PRNGKey(0)
+        else:
+            c, p, se, key, refs, g = sample_setup(gname, dist, int(i), n, duration, sens)
+        t = np.asarray(refs.t)
+        s0 = initial_state(refs.q[0], p)
+        inputs = R.loop_inputs(refs, key, se, s0.q.dtype)
+        carry0 = R.loop_start(p, c, g, s0, inputs, se)
+        ticks = jax.jit(lambda cfg: R.loop_ticks(p, c, g, carry0, inputs, se, cfg)[1],
+                        static_argnums=0)
+        states, u, _ = ticks(fine)
+        sp, _, (le, _) = ticks(plain)
+        true, _, est, rev = _true_local_error(p, states, u, plain)
+        qh, need = _reversals_refined(p, c, g, carry0, inputs, se, plain, fine)
+
+        def mz(q):
+            z = np.asarray(comprehensive_error(jnp.asarray(q), refs.q))
+            return float(z[t >= 1.0].mean())
+        stack = lambda st: np.stack([np.asarray(x) for x in st.q], -1)  # noqa: E731
+        zf = mz(stack(states))
+        big = true > 1e-3
+        ratio = true / est
+        rows.append(
+            f"| {spec} | {float(p.bulk_modulus):.2e} | {int(rev.sum())} | "
+            f"{true[rev].max(initial=0):.1e} / {true[~rev].max():.1e} | "
+            f"{ratio[rev].max(initial=0):.0f} / {ratio[~rev].max():.0f} | {int(big.sum())} "
+            f"({int((big & rev).sum())}; {int((big & (est <= 1e-3)).sum())}) | "
+            f"{float(np.max(le)):.1e}, {abs(mz(stack(sp)) / zf - 1):.1e} | "
+            f"{abs(mz(qh) / zf - 1):.1e} |")
+        print(rows[-1], flush=True)
+    return "\n".join(rows) + "\n"
+
+
 # the drift part (part 2b): the runs it compares with the cached Radau closed loop
 DRIFT_CONFIGS = ("plain", "s4", "s8", "fine", "s64")
 
@@ -817,8 +940,7 @@ def drift_table(out_dir: pathlib.Path, duration: float = 10.0, modulus: float = 
     from ups3s_jax.control import get_controller
     from ups3s_jax.integrate import RK4Embedded
     from ups3s_jax.metrics import comprehensive_error
-    from ups3s_jax.plant import (PlantState, initial_state, plant_outputs_components,
-                                 plant_rhs_components, state_arrays)
+    from ups3s_jax.plant import initial_state, plant_rhs_components
     from ups3s_jax.references import paper_motion
     from ups3s_jax.sensors import SensorConfig
     from ups3s_jax.simulation import control_times
@@ -878,18 +1000,7 @@ def drift_table(out_dir: pathlib.Path, duration: float = 10.0, modulus: float = 
     ticks = jax.jit(lambda c, inp, cfg: R.loop_ticks(p, pid, g, c, inp, sc, cfg),
                     static_argnums=(2,))
     _, (states, u, _) = ticks(carry0, inputs, fine)
-    ours, (est, _) = jax.jit(jax.vmap(lambda s, uu: R.integrate_tick(p, s, uu, None, plain)))(
-        states, u)
-    ours = state_arrays(jax.tree.map(lambda a: a[:-1], ours))
-    theirs = state_arrays(jax.tree.map(lambda a: a[1:], states))
-    est = np.asarray(est)[:-1]
-    scale = state_arrays(R.error_scale(jax.tree.map(lambda a: a[0], states), p))
-    parts = {f: np.max(np.abs(np.asarray(getattr(ours, f)) - np.asarray(getattr(theirs, f)))
-                       / np.asarray(getattr(scale, f)), axis=1) for f in PlantState._fields}
-    true = np.max(np.stack(list(parts.values())), 0)
-    vel = np.asarray(jax.jit(jax.vmap(lambda s, uu: plant_outputs_components(s, uu, p).velocity))(
-        states, u))
-    rev = np.any(np.sign(vel[:-1]) != np.sign(vel[1:]), axis=1)
+    true, parts, est, rev = _true_local_error(p, states, u, plain)
     worst = int(np.argmax(true))
     # two other estimates of the same tick: the second-order embedded one (h/6)(k3 - k2) of each
     # substep, and step doubling (one RK4 step of the whole tick against the two substeps, / 15)
@@ -932,21 +1043,7 @@ def drift_table(out_dir: pathlib.Path, duration: float = 10.0, modulus: float = 
               + ", ".join(f"{f} {parts[f].max():.1e}" for f in parts) + "."]
 
     # (c) the default with the reversal ticks at 32 substeps
-    def hybrid(s0):
-        def tick(carry, inp):
-            st, ctrl = carry
-            rf, nd, na, _ = inp
-            ctrl, uu = pid.step(ctrl, R._measure_components(p, st, rf.t, nd, na, sc), rf, g)
-            uu = jnp.asarray(uu)
-            new, _ = R.integrate_tick(p, st, uu, None, plain)
-            v0 = plant_outputs_components(st, uu, p).velocity
-            v1 = plant_outputs_components(new, uu, p).velocity
-            need = jnp.any(jnp.sign(v0) != jnp.sign(v1))
-            new = jax.lax.cond(need, lambda: R.integrate_tick(p, st, uu, None, fine)[0],
-                               lambda: new)
-            return (new, ctrl), (jnp.stack(st.q, -1), need)
-        return jax.lax.scan(tick, carry0, inputs)[1]
-    qh, need = (np.asarray(x) for x in jax.jit(hybrid)(s0))
+    qh, need = _reversals_refined(p, pid, g, carry0, inputs, sc, plain, fine)
     lines += ["", "| variant | mean z_c rel | largest dev per second vs 32 substeps (rad) |",
               "|---|---:|---|",
               f"| default | {abs(mean_zc(q['plain']) / z_radau - 1):.1e} | "
@@ -1019,7 +1116,7 @@ def main(argv=None):
     ap.add_argument("--radau-duration", type=float, default=2.0)
     ap.add_argument("--parts", default="sweeps,radau",
                     help="comma list of sweeps, conditioning, sharper, tuner, robust-tol, radau, "
-                    "drift")
+                    "drift, reversal")
     ap.add_argument("--configs", default="fine,plain,refined")
     ap.add_argument("--radau-configs", default="plain,rk4,etd,fine")
     ap.add_argument("--radau-moduli", default="1e8,2e8,7e8,1.4e9",
@@ -1066,6 +1163,10 @@ def main(argv=None):
     if "conditioning" in parts:
         text = conditioning_table(out, a.n_samples, a.duration)
         (HERE / "results" / "accuracy_conditioning.md").write_text(text)
+        print(text, flush=True)
+    if "reversal" in parts:
+        text = reversal_table(n=a.n_samples, duration=a.duration)
+        (HERE / "results" / "accuracy_reversal.md").write_text(text)
         print(text, flush=True)
     if "drift" in parts:
         modulus = float(a.radau_moduli.split(",")[0])
