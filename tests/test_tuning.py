@@ -185,13 +185,20 @@ def test_diverged_rollout_gives_nan_loss_not_an_average():
     assert np.isnan(loss_d) and bool(terms_d.diverged)
     # in a batch of plant samples one diverged sample makes the aggregate NaN (mean and CVaR)
     both = jax.tree.map(lambda a, b: jnp.stack([a, b]), terms, terms_d)
-    for risk in ("mean", "cvar"):
+    for risk in ("mean", "cvar", "geomean"):
         agg, t_agg = aggregate_terms(jnp.stack([loss, loss_d]), both, risk)
         assert np.isnan(agg) and bool(t_agg.diverged)
     # CVaR of finite samples: the mean of the worst ceil(alpha n)
     ok = jax.tree.map(lambda a: jnp.stack([a] * 4), terms)
     agg, _ = aggregate_terms(jnp.array([1.0, 4.0, 2.0, 3.0]), ok, "cvar", 0.5)
     assert float(agg) == 3.5
+    # geometric mean: exp of the mean log loss, in the loss's units; its gradient weighs each
+    # sample by 1 / its loss (d agg / d l_i = agg / (n l_i))
+    x = jnp.array([1.0, 4.0, 2.0, 8.0])
+    agg, _ = aggregate_terms(x, ok, "geomean")
+    assert float(agg) == pytest.approx(64.0 ** 0.25)
+    g = jax.grad(lambda v: aggregate_terms(v, ok, "geomean")[0])(x)
+    np.testing.assert_allclose(np.asarray(g), float(agg) / (4 * np.asarray(x)), rtol=1e-12)
 
 
 def _yaw_trajectory(yaw_error, dt=1e-3):

@@ -8,6 +8,7 @@ in all on the 2-core development machine); the constraint test runs on an analyt
 (no rollout).
 """
 
+import dataclasses
 import json
 import math
 import re
@@ -49,6 +50,18 @@ def test_methods_are_hashable_values():
         tune(None, "lbfgs")                         # a string is not a method value
     with pytest.raises(ValueError, match="tol.rtol"):
         Tolerance(rtol=-1.0)
+
+
+def test_default_method_is_the_measured_best_per_kind_of_problem(problem):
+    # docs/tuning.md "Which method": Gauss-Newton on a deterministic problem; on a robust one
+    # (fresh plant samples) Adam for the batch mean, CMA-ES for a risk (no gradient of it needed)
+    from tuning.methods import default_method
+
+    assert default_method(problem) == GaussNewton()
+    robust = dataclasses.replace(problem, n_plant_samples=2)
+    assert default_method(robust) == Adam()
+    assert default_method(dataclasses.replace(robust, risk="cvar")) == CMAES()
+    assert default_method(dataclasses.replace(problem, risk="cvar")) == LBFGS()
 
 
 @pytest.mark.parametrize("method", METHODS, ids=lambda m: m.name)
@@ -351,11 +364,14 @@ def test_benchmark_problems_bound_positive_gains_so_every_result_is_a_gains_file
         th1 = perturbed_start(p.space, 1)
         assert np.all(np.isfinite(th1)) and not np.allclose(th1, p.space.theta0)
     assert all(e.lo is None for e in method_problem("pid", horizon=0.31).space.entries)
-    # the tail-trained robust variant differs from "robust" only in its batch aggregation
-    r, c = (method_problem(n, horizon=0.31) for n in ("robust", "robust-cvar"))
-    assert (r.risk, c.risk, c.cvar_alpha) == ("mean", "cvar", 0.25)
-    assert c.n_plant_samples == r.n_plant_samples == 16 and _bounds_of(c.space) == _bounds_of(
-        r.space)
+    # the tail-trained and geometric-mean robust variants differ from "robust" only in their
+    # batch aggregation
+    r, c, gm = (method_problem(n, horizon=0.31)
+                for n in ("robust", "robust-cvar", "robust-geomean"))
+    assert (r.risk, c.risk, c.cvar_alpha, gm.risk) == ("mean", "cvar", 0.25, "geomean")
+    for v in (c, gm):
+        assert v.n_plant_samples == r.n_plant_samples == 16
+        assert _bounds_of(v.space) == _bounds_of(r.space)
     results = pathlib.Path(__file__).parents[1] / "benchmarks" / "results"
     for pname in METHOD_PROBLEMS:
         path = results / f"tuning_methods_{pname}_gains.json"

@@ -4,6 +4,8 @@
     python -m tuning.compare robust [--controller compound] [--horizon 2] [--steps 12]
                                     [--samples 4] [--validation 16]
     python -m tuning.compare robust-diagnosis [STUDY_JSON] [--plants 48] [--toward LABEL]
+    python -m tuning.compare robust-line [STUDY_JSON] [--start P:LABEL] [--end P:LABEL]
+                                         [--horizons 2,4,10]
     python -m tuning.compare methods [--problems compound,pid,rich,robust] [--budget 120]
                                      [--seeds 3] [--budgets rich=90] [--starts 3]
                                      [--robust-samples 16] [--out benchmarks/results]
@@ -12,7 +14,8 @@ methods: every method of tuning/methods.py (adam, lbfgs, gauss-newton, nelder-me
 equal wall time per run (compile excluded and reported) on (i) the 7-gain compound problem, (ii)
 PID, (iii) the 50+-parameter controller, (iv) robust compound (a batch of ROBUST_SAMPLES = 16
 plant samples, scored on the fixed held-out plants over 10 s; "robust-cvar": the same trained on
-each batch's worst quarter); positive gains bounded to hand-set /10..x10 on (i), (iii), (iv)
+each batch's worst quarter; "robust-geomean": on each batch's geometric mean; "robust-4s",
+"robust-3s": over 4 s, 3 s); positive gains bounded to hand-set /10..x10 on (i), (iii), (iv)
 (METHOD_PROBLEMS); stochastic runs over 3 seeds (median,
 spread); ``--starts K``: every method also from K - 1 perturbed starts. Writes
 tuning_methods.md / .json / .png (best loss against wall time) and each problem's tuned gains
@@ -46,7 +49,7 @@ from ups3s_jax.rollout import RolloutConfig
 from .params import BOUND_FACTOR
 
 __all__ = ["gradient_free_study", "nominal_vs_robust", "methods_study", "yaw_study", "main",
-           "METHOD_PROBLEMS", "robust_diagnosis"]
+           "METHOD_PROBLEMS", "robust_diagnosis", "robust_line"]
 
 
 def gradient_free_study(controllers=("compound", "pid"), horizon: float = 2.0, steps: int = 20,
@@ -286,12 +289,32 @@ METHOD_PROBLEMS = {
     # bounds, batch and held-out scoring as "robust" (Gauss-Newton needs risk "mean")
     "robust-cvar": dict(controller="compound", sensors="ideal", n_plant_samples=ROBUST_SAMPLES,
                         bound_factor=BOUND_FACTOR, risk="cvar", cvar_alpha=ROBUST_CVAR_ALPHA),
+    # ... and on the geometric mean of each batch (risk "geomean"): the per-plant loss is
+    # heavy-tailed (48 plants at the hand-set gains: mean 193, median 66), and on the straight
+    # line from batch-mean Adam's point to tail-trained CMA-ES's the 48-plant mean rises
+    # (33.6 -> 56.5) while the geometric mean, the median and the plants' 95th percentile of
+    # mean z_c fall (docs/tuning.md, "(iv) robust")
+    "robust-geomean": dict(controller="compound", sensors="ideal",
+                           n_plant_samples=ROBUST_SAMPLES, bound_factor=BOUND_FACTOR,
+                           risk="geomean"),
+    # ... and over a 4 s horizon (twice the study's 2 s; "horizon" overrides the study's):
+    # on the 48-plant third set, the straight line from batch-mean Adam's point to
+    # tail-trained CMA-ES's is almost flat in the 2 s batch-mean loss (33.6 -> 34.0 -> 30.2)
+    # but falls 6x over 4 s (479 -> 80) and 4x over 10 s (2019 -> 515): what separates them
+    # builds up after 2 s, where the 2 s loss cannot see it (docs/tuning.md, "(iv) robust")
+    "robust-4s": dict(controller="compound", sensors="ideal", n_plant_samples=ROBUST_SAMPLES,
+                      bound_factor=BOUND_FACTOR, horizon=4.0),
+    # ... and over 3 s: more steps in the budget than over 4 s (Adam: 35 steps over 4 s, ~65
+    # over 2 s), seeing part of what builds up after 2 s
+    "robust-3s": dict(controller="compound", sensors="ideal", n_plant_samples=ROBUST_SAMPLES,
+                      bound_factor=BOUND_FACTOR, horizon=3.0),
 }
 
 
 def method_problem(pname: str, horizon: float = 2.0, n_plant_samples: int | None = None):
-    """The TuningProblem ``pname`` of :data:`METHOD_PROBLEMS` over ``horizon`` s (the bounds
-    of its ``bound_factor``; ``n_plant_samples`` overrides the robust problem's batch)."""
+    """The TuningProblem ``pname`` of :data:`METHOD_PROBLEMS` over ``horizon`` s (or its own
+    ``horizon`` where it has one; the bounds of its ``bound_factor``; ``n_plant_samples``
+    overrides the robust problem's batch)."""
     from ups3s_jax.control import get_controller
 
     from .params import GainSpace, hand_set_bounds
@@ -300,6 +323,7 @@ def method_problem(pname: str, horizon: float = 2.0, n_plant_samples: int | None
     spec = dict(METHOD_PROBLEMS[pname])
     spec.setdefault("grad_mode", "auto")
     factor = spec.pop("bound_factor", None)
+    horizon = spec.pop("horizon", horizon)
     if n_plant_samples is not None and spec.get("n_plant_samples"):
         spec["n_plant_samples"] = int(n_plant_samples)
     if factor:
@@ -549,6 +573,7 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
         entry = {"budget_s": budget, "free": problem.space.names,
                  "n_free": problem.space.size, "bounds": _bounds_of(problem.space),
                  "n_plant_samples": problem.n_plant_samples, "start_draws": draws,
+                 "horizon_s": problem.horizon,
                  "grad_mode": problem.effective_grad_mode, "best_any": best_any,
                  "compile_s": {k: v[2] for k, v in programs.items()}, "rows": rows,
                  "runs": [r for r, _ in runs]}
@@ -792,7 +817,9 @@ def format_methods_table(problems: dict, rich_vs_compound: dict | None = None,
     for pname, e in problems.items():
         lines.append(f"### {pname}: {e['n_free']} free parameters, {e['budget_s']:g} "
                      f"wall s per run (compile excluded), "
-                     f"{e['grad_mode']}-mode gradients; best loss any run reached "
+                     f"{e['grad_mode']}-mode gradients"
+                     + (f", {e['horizon_s']:g} s horizon" if e.get("horizon_s") else "")
+                     + "; best loss any run reached "
                      f"{e['best_any']:.5g}")
         lines.append("")
         held = any("held_out_p95_median" in r for r in e["rows"])
@@ -942,6 +969,66 @@ def robust_diagnosis(study_path="benchmarks/results/tuning_methods.json", n_plan
     return res
 
 
+def robust_line(study_path="benchmarks/results/tuning_methods.json",
+                start="robust:adam seed 2", end="robust-cvar:cma-es seed 0",
+                horizons=(2.0, 4.0, 10.0), n_plants: int = 48, seed: int = 777,
+                points: int = 5, out="benchmarks/results", log=print) -> dict:
+    """The training loss (batch mean, median, mean of the worst quarter, unresolved count) and
+    the plants' 95th percentile of mean z_c on ``n_plants`` plants from PRNGKey(``seed``) (the
+    third set of :func:`robust_diagnosis`), at ``points`` points of the straight line (theta)
+    from the run ``start`` to the run ``end`` ("PROBLEM:LABEL" of the study), over each of
+    ``horizons`` s of the paper motion: does what separates two tuned sets show within the
+    training horizon? Writes ``tuning_methods_robust_line.json`` / ``.md`` in ``out``."""
+    import numpy as np
+    import jax.numpy as jnp
+
+    from .report import write_json
+    from .robust import sample_plants
+
+    study = json.loads(pathlib.Path(study_path).read_text())
+    ends = []
+    for ref in (start, end):
+        pname, label = ref.split(":", 1)
+        e = study["problems"][pname]
+        run = [r for r in e["runs"] if _run_label(r) == label]
+        if not run:
+            raise ValueError(f"run {ref!r} is not in {study_path}: problem {pname!r} has "
+                             f"{[_run_label(r) for r in e['runs']]}")
+        ends.append((run[0], e.get("held_out", {}).get(label, {}).get("p95")))
+    res = {"start": start, "end": end, "n_plants": n_plants, "seed": seed,
+           "held_out_p95": [h for _, h in ends], "rows": {}}
+    lines = [f"Straight line (theta) from {start} (held-out p95 {ends[0][1]:.3e}) to {end} "
+             f"({ends[1][1]:.3e}); {n_plants} plants (PRNGKey({seed})), training loss per "
+             "plant", "", "| horizon s | point | mean | median | worst-quarter mean | "
+             "unresolved | plants' p95 of mean z_c |", "|---:|---:|---:|---:|---:|---:|---:|"]
+    for h in horizons:
+        prob = method_problem("robust", float(h), 16)
+        a, b = (np.asarray(_theta_from_described(prob.space, r["gains"]), float)
+                for r, _ in ends)
+        plants = sample_plants(jax.random.PRNGKey(seed), n_plants, prob.nominal)
+        keys = jax.random.split(jax.random.PRNGKey(seed + 1), n_plants)
+        one = jax.jit(lambda th: jax.vmap(lambda p, k: prob.plant_loss(th, p, k))(plants, keys))
+        for i in range(points):
+            f = i / (points - 1)
+            li, terms = jax.tree.map(np.asarray, one(jnp.asarray(a + f * (b - a))))
+            ok = ~terms.unresolved & np.isfinite(li)
+            srt = np.sort(li[ok])
+            row = {"mean": float(srt.mean()), "median": float(np.median(srt)),
+                   "worst_quarter_mean": float(srt[-max(1, int(np.ceil(0.25 * srt.size))):]
+                                               .mean()),
+                   "unresolved": int((~ok).sum()),
+                   "zc_mean_p95": float(np.percentile(terms.zc_mean[ok], 95))}
+            res["rows"][f"{h:g} s, {f:g}"] = row
+            lines.append(f"| {h:g} | {f:g} | {row['mean']:.2f} | {row['median']:.2f} | "
+                         f"{row['worst_quarter_mean']:.1f} | {row['unresolved']} | "
+                         f"{row['zc_mean_p95']:.3e} |")
+    write_json(pathlib.Path(out) / "tuning_methods_robust_line.json", res)
+    table = "\n".join(lines)
+    atomic_write_text(pathlib.Path(out) / "tuning_methods_robust_line.md", table + "\n")
+    log(table)
+    return res
+
+
 def main(argv=None):
     import jax
 
@@ -1003,6 +1090,14 @@ def main(argv=None):
     rd.add_argument("--plants", type=int, default=48)
     rd.add_argument("--toward", default="cma-es seed 2")
     rd.add_argument("--out", default="benchmarks/results")
+    rl = sub.add_parser("robust-line", help="the loss along the line between two tuned robust "
+                                            "sets, over several horizons")
+    rl.add_argument("study", nargs="?", default="benchmarks/results/tuning_methods.json")
+    rl.add_argument("--start", default="robust:adam seed 2")
+    rl.add_argument("--end", default="robust-cvar:cma-es seed 0")
+    rl.add_argument("--horizons", default="2,4,10")
+    rl.add_argument("--plants", type=int, default=48)
+    rl.add_argument("--out", default="benchmarks/results")
     mr = sub.add_parser("methods-report", help="merge methods-study JSONs, add the rich vs "
                                                "compound evaluation, write the table and plot")
     mr.add_argument("paths", nargs="+")
@@ -1021,6 +1116,10 @@ def main(argv=None):
         return
     if a.what == "robust-diagnosis":
         robust_diagnosis(a.study, a.plants, toward=a.toward, out=a.out)
+        return
+    if a.what == "robust-line":
+        robust_line(a.study, a.start, a.end, [float(x) for x in a.horizons.split(",")],
+                    a.plants, out=a.out)
         return
     if a.what == "methods-report":
         repl = []

@@ -38,8 +38,9 @@ A TOML file holds any of these keys (all optional; the values shown are the defa
     [optimizer]                   # learning_rate, warmup_steps, schedule, final_fraction,
                                   # clip_norm, b1, b2 (tuning.optimize.OptimizerConfig)
     [loss]                        # tuning.loss.LossConfig fields
-    [robust]                      # samples (0 = nominal plant), risk (mean | cvar), cvar_alpha,
-                                  # validation_samples, and the PlantSampler ranges
+    [robust]                      # samples (0 = nominal plant), risk (mean | cvar |
+                                  # geomean), cvar_alpha, validation_samples, and the
+                                  # PlantSampler ranges
     [constraints]                 # hard limits (augmented Lagrangian, tuning/constraints.py);
                                   # absent = off: force_max (N), p_min (Pa absolute),
                                   # saturation_max (s), yaw_damping_min (damping ratio of
@@ -71,9 +72,9 @@ CONTROLLER_NAMES = ("pid", "joint", "compound", "compound_ff")
 
 @dataclasses.dataclass(frozen=True)
 class RobustConfig:
-    """samples: plant samples per step (0: nominal plant only); risk: "mean" or "cvar";
-    cvar_alpha; validation_samples: size of the fixed held-out set reported after a robust run;
-    sampler: PlantSampler ranges."""
+    """samples: plant samples per step (0: nominal plant only); risk: "mean", "cvar" or
+    "geomean" (tuning/problem.py ``aggregate_terms``); cvar_alpha; validation_samples: size of
+    the fixed held-out set reported after a robust run; sampler: PlantSampler ranges."""
 
     samples: int = 0
     risk: str = "mean"

@@ -1319,18 +1319,24 @@ class AugmentedLagrangian(Method):
 METHODS = {m.name: m for m in (Adam, LBFGS, GaussNewton, NelderMead, CMAES)}
 
 # The measured best default (docs/tuning.md, "Which method"): Gauss-Newton on the deterministic
-# problems (7 and 65 gains, bounded); on robust ones it runs on one fixed batch of plant samples
-# (a sample average), where the rerun with bounds and 16 samples measured CMA-ES better on the
-# held-out 95th percentile (docs/tuning.md), also better than Gauss-Newton with sample averaging
-# across iterations (GaussNewton(resample=True, aggregate=0.95, max_step=1.0)): not changed yet,
-# `--method cma-es` there.
+# problems (7 and 65 gains, bounded). Robust problems (fresh plant samples every evaluation)
+# measured otherwise on the held-out 95th percentile (16 plants, 10 s; 3 seeds, 120 s each):
+# Gauss-Newton was the worst method there (8.77e-3 on the 2 s batch mean, with or without
+# sample averaging), and over a 4 s horizon, the horizon ``ups3s tune`` tunes over, Adam on the
+# batch mean had the lowest median (5.06e-3 against CMA-ES's 5.91e-3), so the batch mean gets
+# Adam; a risk (CVaR, geometric mean) gets CMA-ES, which had the lowest median of all on the
+# 2 s CVaR (5.00e-3 against Adam's 6.35e-3) and ranks candidates, so needs no gradient of it.
 DEFAULT_METHOD = GaussNewton()
 
 
 def default_method(problem: TuningProblem) -> Method:
-    """:data:`DEFAULT_METHOD` (Gauss-Newton); a problem without a sum-of-squares form (risk
-    "cvar") gets L-BFGS."""
-    return DEFAULT_METHOD if getattr(problem, "risk", "mean") == "mean" else LBFGS()
+    """:data:`DEFAULT_METHOD` (Gauss-Newton) on a deterministic problem, L-BFGS where it has no
+    sum-of-squares form (risk other than "mean"); on a robust problem (``n_plant_samples`` > 0)
+    ``Adam()`` for risk "mean" and ``CMAES()`` for another risk (the measurements above)."""
+    mean = getattr(problem, "risk", "mean") == "mean"
+    if getattr(problem, "n_plant_samples", 0) > 0:
+        return Adam() if mean else CMAES()
+    return DEFAULT_METHOD if mean else LBFGS()
 
 
 # ----------------------------------------------------------------------------------- result

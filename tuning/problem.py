@@ -8,8 +8,11 @@ touch the geometry anyway).
 
 Nominal tuning: one rollout on ``nominal``. Robust tuning (``n_plant_samples`` > 0): the key of
 each call draws a fresh batch of plant samples (:func:`tuning.robust.sample_plants`), the rollouts
-are vmapped over it and the per-sample losses are aggregated by ``risk``: "mean", or "cvar" (the
-mean of the worst ceil(cvar_alpha n) samples). Any diverged sample makes the aggregated loss NaN
+are vmapped over it and the per-sample losses are aggregated by ``risk``: "mean", "cvar" (the
+mean of the worst ceil(cvar_alpha n) samples) or "geomean" (the geometric mean, exp of the mean
+of the per-sample log losses: each sample's gradient weighed by 1 / its loss, so that a few hard
+samples, whose loss is 10-40x the median's on the robust problem, do not set the direction alone;
+docs/tuning.md, "(iv) robust"). Any diverged sample makes the aggregated loss NaN
 (never averaged in; the optimiser skips the step and counts it).
 
 Trusted rollouts only: a rollout that its solver's own accuracy diagnostic does not resolve
@@ -66,7 +69,7 @@ __all__ = ["TuningProblem", "make_problem", "aggregate_terms", "GRAD_MODES", "RI
 
 GRAD_MODES = ("forward", "reverse", "auto")
 AUTO_FORWARD_MAX = 16
-RISKS = ("mean", "cvar")
+RISKS = ("mean", "cvar", "geomean")
 
 
 def aggregate_terms(losses, terms: LossTerms, risk: str = "mean", cvar_alpha: float = 0.25):
@@ -77,6 +80,9 @@ def aggregate_terms(losses, terms: LossTerms, risk: str = "mean", cvar_alpha: fl
     if risk == "cvar":
         k = max(1, math.ceil(cvar_alpha * losses.shape[0]))
         agg = jnp.mean(jnp.sort(losses)[-k:])
+    elif risk == "geomean":
+        tiny = jnp.finfo(losses.dtype).tiny        # a loss of exactly 0 stays finite
+        agg = jnp.exp(jnp.mean(jnp.log(jnp.maximum(losses, tiny))))
     else:
         agg = jnp.mean(losses)
     agg = jnp.where(diverged | unresolved, jnp.asarray(jnp.nan, losses.dtype), agg)
@@ -96,9 +102,9 @@ class TuningProblem:
     controller: Controller (built from nominal parameters); space: GainSpace; reference:
     Reference (N samples); nominal: Params; sensors: SensorConfig; config: RolloutConfig;
     loss_config: LossConfig; sampler: PlantSampler; n_plant_samples: 0 = nominal plant only;
-    risk: "mean" | "cvar"; cvar_alpha: fraction of worst samples for "cvar"; grad_mode:
-    "forward" | "reverse" | "auto" (forward up to ``AUTO_FORWARD_MAX`` free gains, reverse
-    above); constraints: Constraints; trust_pressure: Pa or None (module docstring).
+    risk: "mean" | "cvar" | "geomean"; cvar_alpha: fraction of worst samples for "cvar";
+    grad_mode: "forward" | "reverse" | "auto" (forward up to ``AUTO_FORWARD_MAX`` free gains,
+    reverse above); constraints: Constraints; trust_pressure: Pa or None (module docstring).
     """
 
     controller: Controller
