@@ -15,8 +15,8 @@ equal wall time per run (compile excluded and reported) on (i) the 7-gain compou
 PID, (iii) the 50+-parameter controller, (iv) robust compound (a batch of ROBUST_SAMPLES = 16
 plant samples, scored on the fixed held-out plants over 10 s; "robust-cvar": the same trained on
 each batch's worst quarter; "robust-geomean": on each batch's geometric mean; "robust-4s",
-"robust-3s": over 4 s, 3 s); positive gains bounded to hand-set /10..x10 on (i), (iii), (iv)
-(METHOD_PROBLEMS); stochastic runs over 3 seeds (median,
+"robust-3s": over 4 s, 3 s; "robust-3s-cvar": the tail over 3 s); positive gains bounded to
+hand-set /10..x10 on (i), (iii), (iv) (METHOD_PROBLEMS); stochastic runs over 3 seeds (median,
 spread); ``--starts K``: every method also from K - 1 perturbed starts. Writes
 tuning_methods.md / .json / .png (best loss against wall time) and each problem's tuned gains
 as a gains file (tuning_methods_<problem>_gains.json).
@@ -308,6 +308,11 @@ METHOD_PROBLEMS = {
     # over 2 s), seeing part of what builds up after 2 s
     "robust-3s": dict(controller="compound", sensors="ideal", n_plant_samples=ROBUST_SAMPLES,
                       bound_factor=BOUND_FACTOR, horizon=3.0),
+    # ... and on the tail over 3 s: CMA-ES's best objective over 2 s (the CVaR) at the horizon
+    # where Adam did best, so that CMA-ES has its best settings there too
+    "robust-3s-cvar": dict(controller="compound", sensors="ideal",
+                           n_plant_samples=ROBUST_SAMPLES, bound_factor=BOUND_FACTOR,
+                           horizon=3.0, risk="cvar", cvar_alpha=ROBUST_CVAR_ALPHA),
 }
 
 

@@ -1323,8 +1323,9 @@ METHODS = {m.name: m for m in (Adam, LBFGS, GaussNewton, NelderMead, CMAES)}
 # measured otherwise on the held-out 95th percentile (16 plants, 10 s; 3 seeds, 120 s each):
 # Gauss-Newton was the worst method there (8.77e-3 on the 2 s batch mean, with or without
 # sample averaging), and over a 4 s horizon, the horizon ``ups3s tune`` tunes over, Adam on the
-# batch mean had the lowest median (5.06e-3 against CMA-ES's 5.91e-3), so the batch mean gets
-# Adam; a risk (CVaR, geometric mean) gets CMA-ES, which had the lowest median of all on the
+# batch mean had the lowest median (5.06e-3 against CMA-ES's 5.91e-3; over 3 s Adam at learning
+# rate 0.2 4.36e-3 against CMA-ES's 4.48e-3 and, on the CVaR, 5.60e-3), so the batch mean gets
+# Adam; a risk (CVaR, geometric mean) gets CMA-ES, which had the lower median on the
 # 2 s CVaR (5.00e-3 against Adam's 6.35e-3) and ranks candidates, so needs no gradient of it.
 DEFAULT_METHOD = GaussNewton()
 
