@@ -15,7 +15,8 @@ equal wall time per run (compile excluded and reported) on (i) the 7-gain compou
 PID, (iii) the 50+-parameter controller, (iv) robust compound (a batch of ROBUST_SAMPLES = 16
 plant samples, scored on the fixed held-out plants over 10 s; "robust-cvar": the same trained on
 each batch's worst quarter; "robust-geomean": on each batch's geometric mean; "robust-4s",
-"robust-3s": over 4 s, 3 s; "robust-3s-cvar": the tail over 3 s); positive gains bounded to
+"robust-3s": over 4 s, 3 s; "robust-3s-cvar": the tail over 3 s; "robust-3s-reverse": over
+3 s with reverse-mode gradients); positive gains bounded to
 hand-set /10..x10 on (i), (iii), (iv) (METHOD_PROBLEMS); stochastic runs over 3 seeds (median,
 spread); ``--starts K``: every method also from K - 1 perturbed starts. Writes
 tuning_methods.md / .json / .png (best loss against wall time) and each problem's tuned gains
@@ -313,6 +314,13 @@ METHOD_PROBLEMS = {
     "robust-3s-cvar": dict(controller="compound", sensors="ideal",
                            n_plant_samples=ROBUST_SAMPLES, bound_factor=BOUND_FACTOR,
                            horizon=3.0, risk="cvar", cvar_alpha=ROBUST_CVAR_ALPHA),
+    # ... and over 3 s with reverse-mode gradients: since the tick checkpoint saves the stage
+    # states (docs/performance.md), value_and_grad of this batch of 16 costs 1.16 s against
+    # jacfwd's 2.43 s over the 7 gains (same loss, gradients 4e-11 apart), so Adam gets about
+    # twice the steps in the same wall time; "auto" would pick forward mode for 7 gains
+    "robust-3s-reverse": dict(controller="compound", sensors="ideal",
+                              n_plant_samples=ROBUST_SAMPLES, bound_factor=BOUND_FACTOR,
+                              horizon=3.0, grad_mode="reverse"),
 }
 
 
