@@ -6,6 +6,7 @@
     python -m tuning.compare robust-diagnosis [STUDY_JSON] [--plants 48] [--toward LABEL]
     python -m tuning.compare robust-line [STUDY_JSON] [--start P:LABEL] [--end P:LABEL]
                                          [--horizons 2,4,10]
+    python -m tuning.compare rescore [STUDY_JSON] [--problems robust-3s,...] [--validation 256]
     python -m tuning.compare methods [--problems compound,pid,rich,robust] [--budget 120]
                                      [--seeds 3] [--budgets rich=90] [--starts 3]
                                      [--robust-samples 16] [--out benchmarks/results]
@@ -50,7 +51,7 @@ from ups3s_jax.rollout import RolloutConfig
 from .params import BOUND_FACTOR
 
 __all__ = ["gradient_free_study", "nominal_vs_robust", "methods_study", "yaw_study", "main",
-           "METHOD_PROBLEMS", "robust_diagnosis", "robust_line"]
+           "METHOD_PROBLEMS", "robust_diagnosis", "robust_line", "rescore_held_out"]
 
 
 def gradient_free_study(controllers=("compound", "pid"), horizon: float = 2.0, steps: int = 20,
@@ -726,6 +727,121 @@ def merge_studies(paths, out="benchmarks/results", eval_duration: float = 10.0,
     return {"table": table, "study": study}
 
 
+def rescore_held_out(study_path="benchmarks/results/tuning_methods.json", problems=None,
+                     validation: int = 256, eval_duration: float = 10.0,
+                     out="benchmarks/results", log=print) -> dict:
+    """Score every stored run of the study's stochastic (robust) problems on a larger held-out
+    set: the same fixed draw as :func:`methods_study`'s scoring (``validation_plants``), with
+    ``validation`` plants over ``eval_duration`` s, and the same statistics
+    (``robust_comparison``: per-plant mean z_c from 1 s, 95th percentile, refinement of the
+    samples the step may not resolve).
+
+    Why: the methods benchmark scores on 16 plants by default, where the 95th percentile is
+    (by linear interpolation, index 0.95 x 15 = 14.25) the second-worst plant plus a quarter of
+    the gap to the worst, so one plant moves a row. Writes (and resumes from)
+    ``tuning_methods_rescore_<validation>.json`` in ``out``: each run's statistics under
+    "problem: label", written as each is done, so an interrupted rescore keeps what it scored;
+    a label already there is not scored again. Also writes the markdown table (per problem and
+    method: median [min, max] over seeds of the held-out p95 and mean z_c).
+    Returns {"table", "scores"}."""
+    from ups3s_jax.control import get_controller
+
+    from .problem import make_problem
+    from .report import robust_comparison, write_json
+    from .robust import validation_plants
+
+    study = json.loads(pathlib.Path(study_path).read_text())
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"tuning_methods_rescore_{validation}.json"
+    store = (json.loads(path.read_text()) if path.exists()
+             else {"study": str(study_path), "validation": validation,
+                   "eval_duration_s": eval_duration, "scores": {}})
+    if store["validation"] != validation or store["eval_duration_s"] != eval_duration:
+        raise ValueError(f"{path} holds validation={store['validation']}, eval_duration_s="
+                         f"{store['eval_duration_s']}; asked validation={validation}, "
+                         f"eval_duration={eval_duration}")
+    names = [p for p, e in study["problems"].items()
+             if e.get("n_plant_samples") and (problems is None or p in problems)]
+    if problems is not None:
+        unknown = sorted(set(problems) - set(names))
+        if unknown:
+            raise ValueError(f"problems {unknown}: not stochastic problems of {study_path} "
+                             f"(allowed: {[p for p, e in study['problems'].items() if e.get('n_plant_samples')]})")
+    by_controller: dict = {}
+    for pname in names:
+        problem = method_problem(pname, study.get("horizon_s", 2.0),
+                                 study["problems"][pname].get("n_plant_samples"))
+        ctrl = problem.controller
+        group = by_controller.setdefault(ctrl.name, {"space": problem.space, "cands": {}})
+        group["cands"][f"{ctrl.name}: hand-set"] = ctrl.default_gains()
+        for r in study["problems"][pname]["runs"]:
+            if r["status"] == "ok" and r.get("gains"):
+                theta = _theta_from_described(problem.space, r["gains"])
+                group["cands"][f"{pname}: {_run_label(r)}"] = problem.space.to_gains(theta)
+    scores = store["scores"]
+    for cname, group in by_controller.items():
+        pending = {k: v for k, v in group["cands"].items() if k not in scores}
+        if not pending:
+            continue
+        ev = make_problem(get_controller(cname), horizon=eval_duration, space=group["space"],
+                          sensors="ideal")
+        plants = validation_plants(validation, ev.nominal)
+
+        def keep(label, st):
+            st = dict(st)
+            st.pop("per_sample", None)
+            scores[label] = st
+            write_json(path, store)
+            log(f"{label}: p95 {st['p95']:.3e}, mean {st['mean']:.3e}, "
+                f"diverged {st['n_diverged']}/{st['n']}, refined {st['n_refined']}")
+
+        robust_comparison(ev, pending, plants, on_result=keep)
+    table = format_rescore_table(study, store, names)
+    (out / f"tuning_methods_rescore_{validation}.md").write_text(table + "\n")
+    return {"table": table, "scores": scores}
+
+
+def format_rescore_table(study: dict, store: dict, names) -> str:
+    """Markdown: per problem and method row, median [min, max] over the stored runs of the
+    held-out p95 and mean z_c on the rescore's plants, beside the 16-plant figures."""
+    import numpy as np
+
+    scores, n = store["scores"], store["validation"]
+    lines = [f"Held-out scores on {n} plants over {store['eval_duration_s']:g} s (per-plant mean "
+             "z_c from 1 s; median [min, max] over each row's runs); the 16-plant p95 is the "
+             "methods benchmark's own scoring.\n",
+             f"| problem | method | runs | p95 ({n} plants) | mean z_c ({n} plants) | "
+             "p95 (16 plants) | diverged |",
+             "|---|---|---:|---|---|---:|---:|"]
+
+    def span(v):
+        return f"{np.median(v):.3e} [{np.min(v):.3e}, {np.max(v):.3e}]" if v else "-"
+
+    hands = {k: v for k, v in scores.items() if k.endswith(": hand-set")}
+    for k, v in hands.items():
+        lines.append(f"| {k.split(':')[0]} | hand-set | 1 | {v['p95']:.3e} | {v['mean']:.3e} "
+                     f"| - | {v['n_diverged']} |")
+    for pname in names:
+        e = study["problems"][pname]
+        held = e.get("held_out", {})
+        for key in _row_keys(e["runs"]):
+            mine = [r for r in e["runs"] if _row_key(r) == key]
+            st = [scores[f"{pname}: {_run_label(r)}"] for r in mine
+                  if f"{pname}: {_run_label(r)}" in scores]
+            if not st:
+                continue
+            old = [held[_run_label(r)]["p95"] for r in mine if _run_label(r) in held]
+            lines.append(f"| {pname} | {key} | {len(st)} | {span([s['p95'] for s in st])} | "
+                         f"{span([s['mean'] for s in st])} | "
+                         f"{np.median(old):.3e} | {sum(s['n_diverged'] for s in st)} |"
+                         if old else
+                         f"| {pname} | {key} | {len(st)} | {span([s['p95'] for s in st])} | "
+                         f"{span([s['mean'] for s in st])} | - | "
+                         f"{sum(s['n_diverged'] for s in st)} |")
+    return "\n".join(lines)
+
+
 def _rows_from_runs(entry: dict, methods) -> list:
     """The table rows of a study entry recomputed from its stored runs (the time to within 1 %
     of the best from each run's stored, downsampled curve)."""
@@ -1121,6 +1237,14 @@ def main(argv=None):
     mr.add_argument("--note", default="", help="a paragraph above the tables (what was "
                                                "rerun, when, at what load)")
     mr.add_argument("--out", default="benchmarks/results")
+    rs = sub.add_parser("rescore", help="score every stored robust run's gains on a larger "
+                                         "held-out set (checkpointed, resumes)")
+    rs.add_argument("study", nargs="?", default="benchmarks/results/tuning_methods.json")
+    rs.add_argument("--problems", default="", help="comma-separated; default: every "
+                                                   "stochastic problem of the study")
+    rs.add_argument("--validation", type=int, default=256, help="held-out plants")
+    rs.add_argument("--eval-duration", dest="eval_duration", type=float, default=10.0)
+    rs.add_argument("--out", default="benchmarks/results")
     a = ap.parse_args(argv)
     if a.what == "yaw":
         print(yaw_study(a.zeta_min, a.horizon, a.max_evals, a.eval_duration, a.out,
@@ -1142,6 +1266,10 @@ def main(argv=None):
             repl.append((prob, meth, path))
         print(merge_studies(a.paths, a.out, a.eval_duration, replace=repl,
                             note=a.note)["table"])
+        return
+    if a.what == "rescore":
+        print(rescore_held_out(a.study, [p for p in a.problems.split(",") if p] or None,
+                               a.validation, a.eval_duration, a.out)["table"])
         return
     if a.what == "methods":
         budgets = {k: float(v) for k, v in (x.split("=") for x in a.budgets.split(",") if x)}

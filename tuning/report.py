@@ -160,7 +160,7 @@ def write_gains(path, controller_name: str, gains, extra: dict | None = None) ->
 
 def robust_comparison(problem, gains_by_label: dict, plants, key=None,
                       t_start: float = 1.0, refine_substeps: int | None = 8,
-                      unresolved_pressure: float | None = None) -> dict:
+                      unresolved_pressure: float | None = None, on_result=None) -> dict:
     """Compare gains on a fixed batch of plants (the held-out set).
 
     For each {label: gains}, the problem's rollout (its horizon, sensors, controller built from
@@ -179,7 +179,8 @@ def robust_comparison(problem, gains_by_label: dict, plants, key=None,
     chamber can make the held-out figures of one set of gains an integration artefact
     (docs/tuning.md). ``refine_substeps`` None or 0, or not above the problem's substeps: off.
     ``problem`` needs ``rollout_gains(gains, plant, key)``, and for refinement ``config`` and
-    ``with_config(config)``.
+    ``with_config(config)``. ``on_result(label, stats)``, if given, is called as each label's
+    statistics are done (one compiled program serves every label: a caller checkpoints there).
     """
     from ups3s_jax.metrics import comprehensive_error
     from ups3s_jax.rollout import UNRESOLVED_PRESSURE_PA
@@ -230,6 +231,8 @@ def robust_comparison(problem, gains_by_label: dict, plants, key=None,
                       "n_refined": int(refined.size), "refined": refined.tolist(),
                       "refine_substeps": int(refine_substeps) if fine is not None else 0,
                       "unresolved_pressure_pa": float(threshold), "per_sample": mean.tolist()}
+        if on_result is not None:
+            on_result(label, out[label])
     return out
 
 
