@@ -439,3 +439,68 @@ def test_sample_averaged_gauss_newton_finds_the_population_optimum_and_keeps_the
                 assert res.best_theta[1] <= 2.3
         errs[label] = float(np.median(e))
     assert errs["aggregated"] < 0.5 * errs["fixed"], errs
+
+
+class _ToySpace:
+    """The two-parameter unbounded space the Tuner (Adam) needs: start 0, no projection."""
+
+    theta0 = np.zeros(2)
+    size = 2
+
+    @staticmethod
+    def to_gains(theta):
+        return theta
+
+    @staticmethod
+    def project(theta):
+        return theta
+
+    @staticmethod
+    def perturb(key, n, sigma=0.3, include_center=True, center=None):
+        return jnp.zeros((n, 2))
+
+
+class AdamToyProblem(NoisyToyProblem):
+    """NoisyToyProblem with the space Adam's Tuner needs (its al_value_and_grad is ToyProblem's,
+    on the noisy objective)."""
+
+    def __init__(self):
+        super().__init__()
+        self.space = _ToySpace()
+
+    def fingerprint(self):
+        return {"toy": "adam"}
+
+
+def test_adam_retreats_from_failed_batches_and_averages_its_tail():
+    # Adam at lr 0.2 overshoots theta1 = 2 into the failure region theta1 > 2.3: with "skip"
+    # (redraw where it failed) every later batch fails there; "retreat" goes back to the last
+    # resolved point with half the step, so only the random one-in-ten failures remain
+    prob = AdamToyProblem()
+    programs = {}            # one compiled step serves every Adam here (Adam._step_key)
+    runs = {}
+    for rule in ("skip", "retreat"):
+        runs[rule] = [tune(prob, Adam(learning_rate=0.2, on_failure=rule), max_evals=120,
+                           seed=seed, programs=programs) for seed in range(3)]
+    failed = {k: np.median([r.n_failed for r in v]) for k, v in runs.items()}
+    assert failed["retreat"] < 0.3 * failed["skip"], failed
+    for r in runs["retreat"]:
+        assert r.ok and r.best_theta[1] <= 2.3
+        np.testing.assert_array_equal(r.best_theta, r.alternatives["final"])
+    # at a constant learning rate (final_fraction 1) the iterates keep moving by ~lr around the
+    # optimum a = (1, 2); the mean of the last quarter's resolved iterates (tail averaging)
+    # lands several times closer to it than the final iterate
+    const = Adam(learning_rate=0.2, on_failure="retreat", final_fraction=1.0)
+    res = [tune(prob, const, max_evals=120, seed=seed, programs=programs) for seed in range(3)]
+
+    def err(label):
+        return np.median([np.linalg.norm(r.alternatives[label] - prob.a) for r in res])
+
+    assert err("tail-average 0.25") < 0.5 * err("final"), (err("tail-average 0.25"),
+                                                            err("final"))
+    # average=0.25 returns that tail average (the same run otherwise: same key stream)
+    avg = tune(prob, dataclasses.replace(const, average=0.25), max_evals=120, seed=0,
+               programs=programs)
+    np.testing.assert_array_equal(avg.best_theta, res[0].alternatives["tail-average 0.25"])
+    with pytest.raises(ValueError, match="on_failure"):
+        Adam(on_failure="drop")

@@ -393,7 +393,15 @@ def _method_values():
             # aggregated, each trial judged on a batch of its own (GaussNewton.aggregate)
             "gauss-newton-avg": GaussNewton(resample=True, aggregate=0.95, max_step=1.0),
             # 4 damping values per Jacobian as one batch of trial rollouts
-            "gauss-newton-4": GaussNewton(trials=4)}
+            "gauss-newton-4": GaussNewton(trials=4),
+            # a failed batch (an unresolved sample) sends Adam back to the last resolved point
+            # with half the step instead of redrawing where it failed (Adam.on_failure; at lr
+            # 0.2 over 3 s with reverse mode two seeds spent 36 and 57 of 103 steps failing)
+            "adam-retreat": Adam(on_failure="retreat"),
+            "adam-lr0.2-retreat": Adam(learning_rate=0.2, on_failure="retreat"),
+            "adam-lr0.3-retreat": Adam(learning_rate=0.3, on_failure="retreat"),
+            # CMA-ES with a larger population (cma's default for 7 parameters is 9)
+            "cma-es-pop16": CMAES(popsize=16)}
 
 
 def _row_key(run: dict) -> str:
@@ -493,8 +501,10 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
     start losses are stored in the study's ``start_draws``). ``robust_samples``: the robust problem's batch (default ``ROBUST_SAMPLES``).
     Each problem's tuned gains (every run, the best one recommended) are written as a gains
     file, ``tuning_methods_<problem>_gains.json`` (which validates them)."""
+    import dataclasses
     import math
 
+    import jax.numpy as jnp
     import numpy as np
 
     from .methods import CMAES, Evaluator, tune
@@ -533,8 +543,12 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
                     f"start loss {v:.4g}, {j} draws rejected")
         for mname in methods:
             method = values[mname]
-            if mname == "cma-es" and pname in (cma_sigma0 or {}):
-                method = CMAES(sigma0=float(cma_sigma0[pname]))
+            if isinstance(method, CMAES) and pname in (cma_sigma0 or {}):
+                # a step other than the default is part of the row's name, so that rows of
+                # a settings search stay apart when studies are merged
+                method = dataclasses.replace(method, sigma0=float(cma_sigma0[pname]))
+                if method.sigma0 != CMAES().sigma0:
+                    mname = f"{mname} sigma0 {method.sigma0:g}"
             if stochastic_problem and mname in ("lbfgs", "nelder-mead"):
                 continue        # their fixed-batch (SAA) runs are left out to fit the time
             n_seeds = seeds if (method.stochastic or stochastic_problem) else 1
@@ -563,6 +577,18 @@ def methods_study(problems=("compound", "pid", "rich", "robust"), methods=None,
                        "gains": problem.space.describe(res.best_theta), "curve": [t, b],
                        "terms": res.terms}
                 runs.append((run, res))
+                # the other points the run offers (Adam on a stochastic problem: its final
+                # theta and tail averages of its iterates) as rows of their own, "METHOD
+                # [LABEL]", same run, same budget: a paired comparison of what to return
+                for alt, th in res.alternatives.items():
+                    if np.array_equal(np.asarray(th, float), res.best_theta):
+                        continue
+                    alt_res = dataclasses.replace(
+                        res, best_theta=np.asarray(th, float),
+                        best_gains=problem.space.to_gains(jnp.asarray(th)))
+                    runs.append(({**run, "method": f"{mname} [{alt}]", "derived_from": label,
+                                  "gains": problem.space.describe(alt_res.best_theta)},
+                                 alt_res))
                 log(f"{time.strftime('%H:%M:%S')} load {_load():.2f} {pname:9s} {label}: "
                     f"best {res.best_loss:.5g} "
                     f"(start {res.start_loss:.4g}), {res.n_evals} evals, {res.n_failed} "
@@ -917,7 +943,12 @@ def replace_method_runs(study: dict, other: dict, problem: str, method: str,
 
 
 def _program_of(method: str, program: str) -> bool:
-    return {"adam": program.startswith("adam"), "adam-lr0.2": program.startswith("adam"),
+    method = method.split(" [")[0]          # a derived row ("adam [tail-average 0.5]")
+    if method.startswith("adam"):
+        return program.startswith("adam")
+    if method.startswith("cma-es"):
+        return program.startswith("f_batch") or program == "f"
+    return {
             "lbfgs": program in ("fg", "gn"),
             "gauss-newton": program in ("gn", "f", "r"),
             "gauss-newton-plain": program in ("gn", "f"),
@@ -925,8 +956,8 @@ def _program_of(method: str, program: str) -> bool:
             "gauss-newton-b20": program in ("gn", "f", "r"),
             "gauss-newton-resample": program in ("gn", "f"),
             "gauss-newton-avg": program in ("gn", "f"),
-            "gauss-newton-4": program in ("gn", "f", "f_batch4"), "nelder-mead": program == "f",
-            "cma-es": program.startswith("f_batch") or program == "f"}[method]
+            "gauss-newton-4": program in ("gn", "f", "f_batch4"),
+            "nelder-mead": program == "f"}[method]
 
 
 def format_methods_table(problems: dict, rich_vs_compound: dict | None = None,

@@ -165,6 +165,9 @@ class Evaluator:
         self.best_theta = None
         self.best_info: dict = {}
         self.first_theta = None
+        # other points a method offers besides its result ({label: theta}; Adam on a
+        # stochastic problem: its final theta and tail averages), scored by the benchmark
+        self.alternatives: dict = {}
         self.sub_best = (math.inf, None)       # best objective of the current subproblem
         # compiled programs by name; a dict shared between tune() calls on the same problem
         # reuses them (the compile time is then counted by the first call only)
@@ -565,7 +568,20 @@ class Adam(Method):
     decay over the *budget* (fraction of max_time_s or max_evals spent; ``steps`` when neither is
     given), multi-start (``n_starts`` vmapped, ``start_sigma`` spread, start 0 the hand-set
     gains), skip / backtrack of failed steps. Stochastic problems: a fresh key every step and the
-    final theta (Tuner's ``select="final"``)."""
+    final theta (Tuner's ``select="final"``), or with ``average`` = f > 0 the mean of the
+    resolved iterates of the last fraction f of the budget (Polyak-Ruppert tail averaging:
+    each iterate moves by ~lr around the optimum of the expected loss, their mean sits closer
+    to it).
+
+    on_failure (stochastic problems; a failed step is a batch with an unresolved or diverged
+    sample, which gives no loss and no gradient): "skip" keeps theta and draws a fresh batch
+    there (the Tuner's "skip"); "retreat" rejects the point as a trust region rejects a step:
+    theta goes back to the last point whose batch resolved (after consecutive failures, one
+    resolved point further back along the path each time, the point that failed twice being
+    dropped) and the step-size multiplier is halved (``retreat_shrink``), recovering by a
+    factor 1 / shrink every ``recover_steps`` resolved steps (up to 1). The failed rollouts
+    never become loss values and are never dropped from a batch: a point where a batch fails
+    is only a point the run does not stay at."""
 
     learning_rate: float = 0.1
     warmup_steps: int = 3
@@ -576,8 +592,33 @@ class Adam(Method):
     n_starts: int = 1
     start_sigma: float = 0.3
     steps: int = 100
+    average: float = 0.0
+    on_failure: str = "skip"
+    retreat_shrink: float = 0.5
+    recover_steps: int = 4
     name: ClassVar[str] = "adam"
     gradient: ClassVar[bool] = True
+
+    def __post_init__(self):
+        if not (isinstance(self.average, (int, float)) and 0.0 <= self.average <= 1.0):
+            raise ValueError(f"Adam.average = {self.average!r} is not allowed: must be a "
+                             "fraction of the budget in [0, 1] (0: the final theta)")
+        if self.on_failure not in ("skip", "retreat"):
+            raise ValueError(f"Adam.on_failure = {self.on_failure!r} is not allowed: must be "
+                             "'skip' or 'retreat'")
+        if not (isinstance(self.retreat_shrink, (int, float))
+                and 0.0 < self.retreat_shrink <= 1.0):
+            raise ValueError(f"Adam.retreat_shrink = {self.retreat_shrink!r} is not allowed: "
+                             "must be in (0, 1]")
+        if not (isinstance(self.recover_steps, int) and self.recover_steps >= 1):
+            raise ValueError(f"Adam.recover_steps = {self.recover_steps!r} is not allowed: "
+                             "must be an integer >= 1")
+
+    def _step_key(self) -> int:
+        """What the compiled step depends on (the learning rate is injected per step; the
+        averaging and the failure rule run on the host): one program for every Adam that
+        differs only in those."""
+        return hash((self.clip_norm, self.b1, self.b2, self.n_starts, self.start_sigma))
 
     def run(self, ev: Evaluator, theta0, tol: Tolerance):
         import optax
@@ -606,6 +647,9 @@ class Adam(Method):
         step = 0
         reason = "budget"
         budgeted = ev.max_time_s is not None or ev.max_evals is not None
+        iterates = [[] for _ in range(m)]       # (fraction spent, theta) of resolved points
+        paths = [[] for _ in range(m)]          # the resolved points a retreat goes back along
+        good = np.zeros(m, int)                 # resolved steps since the last halving
         try:
             while True:
                 if not budgeted and step >= self.steps:
@@ -616,11 +660,19 @@ class Adam(Method):
                                     self.final_fraction)
                 state = state._replace(opt_state=_set_lr(state.opt_state, lr, m, ev.dtype))
                 lam, mu = ev._lm()
-                state, info = ev.call(f"adam-{m}-{hash(self) % 10**8}", tuner._step,
+                state, info = ev.call(f"adam-{m}-{self._step_key() % 10**8}", tuner._step,
                                       (state, lam, mu), m, rows)
                 state = jax.tree.map(jnp.asarray, state)
                 losses.append(np.asarray(info.loss))
                 step += 1
+                if stochastic:
+                    fin = np.asarray(info.finite, bool)
+                    th_eval = np.asarray(info.theta, float)
+                    for i in range(m):
+                        if fin[i]:
+                            iterates[i].append((frac, th_eval[i]))
+                    if self.on_failure == "retreat":
+                        state = self._retreat(state, fin, th_eval, paths, good)
                 # a failed step (no finite loss / gradient: its grad_norm is not a measurement)
                 # never counts as converged (measured: on the robust problem a first batch that
                 # failed stopped Adam after 1 evaluation, "converged (gradient norm)")
@@ -638,8 +690,49 @@ class Adam(Method):
             reason = f"budget ({e})"
         if stochastic and losses:
             res = tuner._result(state, {"loss": losses}, 0.0)
-            return np.asarray(res.best_theta, float), reason
+            final = np.asarray(res.best_theta, float)
+            alts = {"final": final}
+            for f in sorted({0.25, 0.5, float(self.average)} - {0.0}):
+                avg = _tail_average(iterates[res.best_start], f)
+                if avg is not None:
+                    alts[f"tail-average {f:g}"] = avg
+            ev.alternatives = alts
+            if self.average > 0:
+                return alts.get(f"tail-average {float(self.average):g}", final), reason
+            return final, reason
         return None, reason
+
+    def _retreat(self, state, fin, th_eval, paths, good):
+        """The "retreat" rule (class docstring) after one step, per start."""
+        theta = np.array(state.theta)
+        scale = np.array(state.lr_scale)
+        for i in range(theta.shape[0]):
+            path = paths[i]
+            if fin[i]:
+                if not path or not np.array_equal(path[-1], th_eval[i]):
+                    path.append(th_eval[i])
+                good[i] += 1
+                if good[i] >= self.recover_steps:
+                    scale[i] = min(1.0, scale[i] / self.retreat_shrink)
+                    good[i] = 0
+            else:
+                while len(path) > 1 and np.array_equal(path[-1], th_eval[i]):
+                    path.pop()          # a resolved point that failed on a later batch
+                if path:
+                    theta[i] = path[-1]
+                scale[i] *= self.retreat_shrink
+                good[i] = 0
+        return state._replace(theta=jnp.asarray(theta, state.theta.dtype),
+                              lr_scale=jnp.asarray(scale, state.lr_scale.dtype))
+
+
+def _tail_average(iterates, fraction: float):
+    """Mean theta of the (fraction spent, theta) iterates of the last ``fraction`` of the
+    budget (None if there are none)."""
+    # fractions of the budget; a run that stopped early averages the tail of what it spent
+    cut = (1.0 - fraction) * min(1.0, iterates[-1][0]) if iterates else 0.0
+    tail = [th for f, th in iterates if f >= cut]
+    return np.mean(tail, axis=0) if tail else None
 
 
 def _warmup_cosine(step, frac, peak, warmup, final_fraction):
@@ -1355,7 +1448,9 @@ class TuneResult:
     entry per objective evaluation; compile_s: {program: s} (total: ``compile_total_s``);
     wall_s: the whole call (compile included); n_evals, n_failed; n_replayed (answered from a
     checkpoint); feasibility: constraint report at best_theta (tuning/constraints.py) or None;
-    terms: the LossTerms figures at best_theta as floats (zc_mean, zc_peak, ...).
+    terms: the LossTerms figures at best_theta as floats (zc_mean, zc_peak, ...);
+    alternatives: {label: theta} other points the method offers (Adam on a stochastic
+    problem: "final" and "tail-average F"), for a benchmark to score beside best_theta.
     """
 
     method: Method
@@ -1374,6 +1469,7 @@ class TuneResult:
     n_replayed: int
     feasibility: dict | None
     terms: dict
+    alternatives: dict = dataclasses.field(default_factory=dict)
 
     @property
     def compile_total_s(self) -> float:
@@ -1496,7 +1592,8 @@ def tune(problem: TuningProblem, method: Method | None = None, max_time_s: float
     return TuneResult(method, status, message, reason, float(best), np.asarray(theta, float),
                       problem.space.to_gains(jnp.asarray(theta)), float(start_loss), hist,
                       dict(ev.compile_s), time.perf_counter() - t_wall, ev.n_evals,
-                      ev.n_failed, ev.n_replayed, feas, terms_out)
+                      ev.n_failed, ev.n_replayed, feas, terms_out,
+                      {k: np.asarray(v, float) for k, v in ev.alternatives.items()})
 
 
 TERM_NAMES = ("zc_mean", "zc_peak", "yaw_peak", "yaw_rate_rms", "force_peak", "min_pressure")
