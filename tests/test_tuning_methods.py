@@ -504,3 +504,50 @@ def test_adam_retreats_from_failed_batches_and_averages_its_tail():
     np.testing.assert_array_equal(avg.best_theta, res[0].alternatives["tail-average 0.25"])
     with pytest.raises(ValueError, match="on_failure"):
         Adam(on_failure="drop")
+
+
+class StepToyProblem(AdamToyProblem):
+    """AdamToyProblem whose random one-in-three failures are the step's (they happen at the
+    RolloutConfig's default 2 substeps, not at 8 or more): what Adam's refine_substeps
+    recomputes."""
+
+    def __init__(self, config=None):
+        super().__init__()
+        from ups3s_jax.rollout import RolloutConfig
+        self.config = config or RolloutConfig()
+
+    def with_config(self, config):
+        return StepToyProblem(config)
+
+    def _parts(self, theta, key=None):
+        kz, kb = jax.random.split(key)
+        z = 0.5 * jax.random.normal(kz, (4, 2), theta.dtype)
+        r = ((theta[None, :] - jnp.asarray(self.a) - z) / 2.0).reshape(-1)
+        bad = (jax.random.uniform(kb) < 1 / 3) & (self.config.substeps < 8)
+        r = jnp.where(bad, jnp.nan, r)
+        zz = jnp.zeros(())
+        terms = LossTerms(jnp.sum(r**2), *([zz] * 12), jnp.zeros((), bool), zz, bad)
+        return r, terms, jnp.zeros(0), jnp.zeros(0)
+
+
+def test_adam_recomputes_a_failed_batch_at_a_finer_step():
+    prob = StepToyProblem()
+    programs = {}
+    plain = tune(prob, Adam(), max_evals=60, seed=0, programs=programs)
+    assert plain.n_failed > 10                      # one batch in three fails and is skipped
+    res = tune(prob, Adam(refine_substeps=8), max_evals=60, seed=0, programs=programs)
+    kinds = np.asarray(res.history["kind"])
+    failed = np.asarray(res.history["failed"], bool)
+    fine = np.char.startswith(kinds.astype(str), "adam-fine8")
+    # every failed batch (and only those; but for one at the very end of the budget) was
+    # computed again at 8 substeps, right after, and resolved there
+    after = np.flatnonzero(failed) + 1
+    assert np.array_equal(np.flatnonzero(fine), after[after < failed.size])
+    assert fine.sum() > 5 and not failed[fine].any()
+    # the same key stream: the coarse evaluations agree with the plain run's up to the first
+    # failure, where the plain run skipped a step and this one took it
+    first = int(np.flatnonzero(failed)[0])
+    np.testing.assert_array_equal(np.asarray(res.history["loss"])[:first + 1],
+                                  np.asarray(plain.history["loss"])[:first + 1])
+    with pytest.raises(ValueError, match="refine_substeps"):
+        Adam(refine_substeps=-1)

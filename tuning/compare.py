@@ -400,6 +400,11 @@ def _method_values():
             "adam-retreat": Adam(on_failure="retreat"),
             "adam-lr0.2-retreat": Adam(learning_rate=0.2, on_failure="retreat"),
             "adam-lr0.3-retreat": Adam(learning_rate=0.3, on_failure="retreat"),
+            # a failed batch computed again at 8 RK4 substeps (same plants), the held-out
+            # scoring's refinement: skipping it would keep only the batches whose plants all
+            # resolved, i.e. drop the hard plants where they stop resolving (Adam.refine_substeps)
+            "adam-refine": Adam(refine_substeps=8),
+            "adam-lr0.2-refine": Adam(learning_rate=0.2, refine_substeps=8),
             # CMA-ES with a larger population (cma's default for 7 parameters is 9)
             "cma-es-pop16": CMAES(popsize=16)}
 

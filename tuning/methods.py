@@ -581,7 +581,16 @@ class Adam(Method):
     dropped) and the step-size multiplier is halved (``retreat_shrink``), recovering by a
     factor 1 / shrink every ``recover_steps`` resolved steps (up to 1). The failed rollouts
     never become loss values and are never dropped from a batch: a point where a batch fails
-    is only a point the run does not stay at."""
+    is only a point the run does not stay at.
+
+    refine_substeps (stochastic problems; 0: off): a failed batch is computed again, same
+    plants and noise (the same key), with this many RK4 substeps per tick, and the step is taken
+    from that batch when all its rollouts are resolved (trusted at their own, finer step: the
+    held-out scoring's refinement, tuning/report.py); if it fails too, ``on_failure`` applies.
+    Both evaluations count. Why: skipping a failed batch keeps only the batches whose plants all
+    resolved, so in a region where the hard (soft-oil) plants stop resolving at the default step
+    the gradient comes from the easy plants alone - the batch-level form of dropping a failed
+    sample from the mean, which steers away from the plants that set a 95th percentile."""
 
     learning_rate: float = 0.1
     warmup_steps: int = 3
@@ -596,6 +605,7 @@ class Adam(Method):
     on_failure: str = "skip"
     retreat_shrink: float = 0.5
     recover_steps: int = 4
+    refine_substeps: int = 0
     name: ClassVar[str] = "adam"
     gradient: ClassVar[bool] = True
 
@@ -610,6 +620,9 @@ class Adam(Method):
                 and 0.0 < self.retreat_shrink <= 1.0):
             raise ValueError(f"Adam.retreat_shrink = {self.retreat_shrink!r} is not allowed: "
                              "must be in (0, 1]")
+        if not (isinstance(self.refine_substeps, int) and self.refine_substeps >= 0):
+            raise ValueError(f"Adam.refine_substeps = {self.refine_substeps!r} is not allowed: "
+                             "must be an integer >= 0 (0: off)")
         if not (isinstance(self.recover_steps, int) and self.recover_steps >= 1):
             raise ValueError(f"Adam.recover_steps = {self.recover_steps!r} is not allowed: "
                              "must be an integer >= 1")
@@ -633,6 +646,12 @@ class Adam(Method):
                       start_sigma=self.start_sigma, seed=ev.seed)
         state = tuner.init_state()
         stochastic = _is_stochastic(problem)
+        fine = None
+        if (stochastic and self.refine_substeps
+                and self.refine_substeps > problem.config.substeps):
+            fine = Tuner(problem.with_config(problem.config._replace(
+                substeps=self.refine_substeps)), max(self.steps, 1), opt,
+                n_starts=self.n_starts, start_sigma=self.start_sigma, seed=ev.seed)
         # Adam's best loss moves in bursts (its steps are ~lr per coordinate whatever the
         # gradient's size): it is judged over 4x the patience, and only after the warm-up
         stall = _Stall(dataclasses.replace(tol, patience=4 * tol.patience))
@@ -660,9 +679,12 @@ class Adam(Method):
                                     self.final_fraction)
                 state = state._replace(opt_state=_set_lr(state.opt_state, lr, m, ev.dtype))
                 lam, mu = ev._lm()
+                prev = state
                 state, info = ev.call(f"adam-{m}-{self._step_key() % 10**8}", tuner._step,
                                       (state, lam, mu), m, rows)
                 state = jax.tree.map(jnp.asarray, state)
+                if fine is not None and not np.all(np.asarray(info.finite)):
+                    state, info = self._refined(ev, fine, prev, state, info, lam, mu, rows)
                 losses.append(np.asarray(info.loss))
                 step += 1
                 if stochastic:
@@ -701,6 +723,24 @@ class Adam(Method):
                 return alts.get(f"tail-average {float(self.average):g}", final), reason
             return final, reason
         return None, reason
+
+    def _refined(self, ev, fine, prev, state, info, lam, mu, rows):
+        """The step from ``prev`` again with the finer-step Tuner ``fine`` (same key: same
+        plants); for each start whose coarse batch failed, its state and info from there."""
+        m = np.asarray(info.finite).shape[0]
+        state_f, info_f = ev.call(f"adam-fine{self.refine_substeps}-{m}-"
+                                  f"{self._step_key() % 10**8}", fine._step, (prev, lam, mu),
+                                  m, rows)
+        take = ~np.asarray(info.finite, bool)
+
+        def pick(a, b):
+            a, b = np.asarray(a), np.asarray(b)
+            if a.ndim and a.shape[0] == m:
+                return np.where(take.reshape((m,) + (1,) * (a.ndim - 1)), b, a)
+            return b                    # step count and key: the same from the same state
+        state = jax.tree.map(lambda a, b: jnp.asarray(pick(a, b)), state, state_f)
+        info = jax.tree.map(pick, info, info_f)
+        return state, info
 
     def _retreat(self, state, fin, th_eval, paths, good):
         """The "retreat" rule (class docstring) after one step, per start."""
