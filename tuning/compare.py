@@ -405,6 +405,10 @@ def _method_values():
             # resolved, i.e. drop the hard plants where they stop resolving (Adam.refine_substeps)
             "adam-refine": Adam(refine_substeps=8),
             "adam-lr0.2-refine": Adam(learning_rate=0.2, refine_substeps=8),
+            # ... returning the mean of the last half's resolved iterates (Adam.average): on
+            # 256 held-out plants the tail average of the 5 final runs above had a third of the
+            # final iterates' spread; this row measures it as a configuration chosen beforehand
+            "adam-lr0.2-refine-avg0.5": Adam(learning_rate=0.2, refine_substeps=8, average=0.5),
             # CMA-ES with a larger population (cma's default for 7 parameters is 9)
             "cma-es-pop16": CMAES(popsize=16)}
 
