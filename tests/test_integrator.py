@@ -184,17 +184,70 @@ def test_rollout_diagnostic_pid_kp3000_warns_and_refinement_improves_it():
     assert "refined" in accuracy_line(traj) and "NOT RESOLVED" in accuracy_line(traj)
     dev = lambda tr: float(jnp.max(jnp.abs(tr.q - fine.q)))  # noqa: E731
     assert dev(traj) < 0.5 * dev(plain), (dev(traj), dev(plain))
-    # the old RK4 path: the states of the unrefined run, no estimate, no warning
+    # the old RK4 path: the states of the unrefined run, no estimate, no warning (to 1 ulp:
+    # with the friction switching estimate in the tick XLA fuses the program differently; with
+    # RolloutConfig(switch_estimate=False) they are equal bit for bit)
     with warnings.catch_warnings():
         warnings.simplefilter("error", UnresolvedStepWarning)
         rk4 = ups.simulate(P, pid, hot, duration=0.3,
                            config=RolloutConfig(solver=RK4(), refine_substeps=0))
-    np.testing.assert_array_equal(np.asarray(rk4.q), np.asarray(plain.q))
+    np.testing.assert_allclose(np.asarray(rk4.q), np.asarray(plain.q), rtol=1e-12, atol=1e-15)
     assert accuracy_summary(rk4)["resolved"] is None
     # the hand-set gains on the nominal plant are resolved, far inside the tolerance
     nominal = ups.simulate(P, pid, duration=0.3)
     assert bool(nominal.resolved) and int(nominal.refined_ticks) == 0
     assert float(jnp.max(nominal.local_error)) < 1e-2 * RESOLVED_ERROR
+
+
+def test_estimate_bounds_the_local_error_at_a_coulomb_friction_reversal():
+    # docs/model.md section 6, "The estimate at friction reversals": one default tick in which
+    # the legs' velocities reverse (leg 0 from -30 mm/s, driven back by +3 MPa in its cap
+    # chamber; legs 1 and 2 from rest), E' = 4.66e8 Pa as sweep sample 228. The Coulomb term
+    # F_c tanh(x2 / v_c) switches within a fraction of a substep; the embedded estimate compares
+    # two rates at the step's end and misses it (measured: 140x too small), the friction
+    # quadrature estimate bounds it (1.15x the true error)
+    from ups3s_jax.dynamics import mechanism_terms
+    from ups3s_jax.plant import friction_switch_error_components, initial_state, state_components
+    from ups3s_jax.rollout import error_scale, integrate_tick
+    p = P.replace(bulk_modulus=jnp.asarray(4.66e8))
+    home = state_components(initial_state(ups.home_attitude(p), p))
+    jac = np.stack([np.asarray(j) for j in mechanism_terms(home.q, p).jacobian], -1)  # J[leg, r]
+    u = jnp.zeros(3)
+
+    def start(x2, dp):
+        w = np.linalg.solve(jac, np.asarray(x2))
+        return home._replace(omega=tuple(jnp.asarray(x) for x in w),
+                             pressure_a=home.pressure_a + jnp.asarray(dp))
+
+    tick = jax.jit(lambda s, cfg: integrate_tick(p, s, u, None, cfg), static_argnums=1)
+    fine_cfg = RolloutConfig(substeps=32)
+
+    def true_and_estimates(s):
+        """(true scaled local error, the tick's estimate, its friction switching part)"""
+        (ours, (est, _)), (fine, _) = tick(s, RolloutConfig()), tick(s, fine_cfg)
+        scale = error_scale(s, p)
+        true = max(float(jnp.max(jnp.abs(a - b) / c)) for a, b, c in
+                   zip(jax.tree.leaves(ours), jax.tree.leaves(fine), jax.tree.leaves(scale)))
+        switch = max(float(x) for x in friction_switch_error_components(s, ours, p, 1e-3, 2))
+        return true, float(est), switch
+
+    reversal = start([-0.03, 0.0, 0.0], [3e6, 0.0, 0.0])
+    true, est, switch = true_and_estimates(reversal)
+    assert true > 1e-4                       # a local error the diagnostic must see
+    # the estimate is the switching part (the embedded one alone: 3.0e-6, 140x too small) and
+    # bounds the true error (to the envelope's margin)
+    assert est == switch and est >= 0.8 * true, (est, true)
+    # refinement: the tick over a tolerance below the estimate is integrated at 16 substeps,
+    # which leaves it much nearer the 32-substep tick, with its own estimate below the tolerance
+    cfg = RolloutConfig(refine_substeps=16, error_tolerance=0.5 * est)
+    refined, (est_fine, was_refined) = tick(reversal, cfg)
+    fine = tick(reversal, fine_cfg)[0]
+    dev = float(jnp.max(jnp.abs(jnp.stack(refined.omega) - jnp.stack(fine.omega))))
+    assert bool(was_refined) and float(est_fine) < 0.5 * est and dev < 0.1 * true, dev
+    # no leg near zero velocity: the friction is flat over the tick, the switching part
+    # vanishes and the estimate is the embedded one
+    _, est, switch = true_and_estimates(start([-0.05, 0.04, 0.06], [3e5, 0.0, 0.0]))
+    assert switch < 1e-6 * est, (switch, est)
 
 
 def test_quantised_loop_amplifies_a_perturbation_the_smooth_loop_keeps():

@@ -228,8 +228,9 @@ def active_force_components(t: MechanismTerms, p: Params, wrench=None):
     return vadd(out, tuple(leg_sum(v) for v in legs))
 
 
-def _solve_spd(h, b):
-    """H x = b by the adjugate (one division)."""
+def solve_spd_components(h, b):
+    """H x = b for a symmetric 3x3 H (tuple of rows, components) by the adjugate (one
+    division); entries broadcast."""
     (a, b_, c), (_, e, f), (_, _, i) = h          # symmetric: lower triangle = upper
     c00, c01, c02 = e * i - f * f, c * f - b_ * i, b_ * f - c * e
     c11, c12, c22 = a * i - c * c, c * b_ - a * f, a * e - b_ * b_
@@ -256,7 +257,7 @@ def forward_dynamics_components(t: MechanismTerms, omega, actuator_forces, p: Pa
     upper = (h[0][0], h[0][1], h[0][2], h[1][1], h[1][2], h[2][2])
     upper_rhs = materialize(upper + rhs, omega[0])
     (h00, h01, h02, h11, h12, h22), rhs = upper_rhs[:6], upper_rhs[6:]
-    return _solve_spd(((h00, h01, h02), (h01, h11, h12), (h02, h12, h22)), rhs)
+    return solve_spd_components(((h00, h01, h02), (h01, h11, h12), (h02, h12, h22)), rhs)
 
 
 def _wrench_components(wrench):

@@ -52,6 +52,7 @@ __all__ = [
     "effective_bulk_modulus",
     "pressure_rates",
     "friction_force",
+    "coulomb_quadrature_error",
     "end_stop_force",
     "actuator_force",
     "saturate_valve_input",
@@ -220,6 +221,61 @@ def friction_force(velocity, p: Params):
     Opposes motion (it is subtracted in :func:`actuator_force`); zero at rest, smooth."""
     v = jnp.asarray(velocity)
     return p.viscous_friction * v + p.coulomb_friction * jnp.tanh(v / p.coulomb_velocity)
+
+
+# the envelope of coulomb_quadrature_error: the leg velocity's line shifted in time by up to this
+# fraction of a substep either way, at COULOMB_ENVELOPE_SHIFTS points (docs/model.md section 6,
+# "The estimate at friction reversals": measured on the six samples of --parts reversal)
+COULOMB_ENVELOPE = 1.0 / 12.0
+COULOMB_ENVELOPE_SHIFTS = 5
+
+
+def _log_cosh(x):
+    """log(2 cosh x), without overflow: |x| + log1p(exp(-2 |x|))."""
+    ax = jnp.abs(x)
+    return ax + jnp.log1p(jnp.exp(-2.0 * ax))
+
+
+def coulomb_quadrature_error(v0, v1, p: Params, interval, substeps: int):
+    """Estimate (N s, per leg, >= 0) of the error that classical RK4 with ``substeps`` equal
+    steps makes in the Coulomb friction impulse ``int F_c tanh(x2 / v_c) dt`` over ``interval``
+    seconds in which the leg velocity goes from ``v0`` to ``v1`` (m/s; shapes broadcast).
+
+    Near a velocity reversal the friction switches by 2 F_c within a few v_c of x2 (v_c = 2
+    mm/s; x2 changes by 10-110 mm/s per 1 ms tick there), i.e. within a fraction of a substep:
+    the rate is smooth only on a scale the step does not resolve, and the embedded estimate, which
+    compares two rates at the step's end, does not see the switch (docs/model.md section 6).
+    This models x2 as linear in time over the interval, where RK4 integrates the friction as
+    Simpson's rule (nodes at each substep's ends and middle), and compares that rule with the
+    exact integral of the model, F_c v_c (L(x2_1) - L(x2_0)) / (x2_1 - x2_0), L = log cosh(x /
+    v_c). The switch's position within a substep decides the rule's error (a sawtooth, with zeros
+    where the rule happens to be exact), and the true crossing lies near but not at the model's,
+    so the estimate is the largest |error| over the line shifted in time by up to
+    ``COULOMB_ENVELOPE`` of a substep. Zero to round-off away from a reversal (tanh constant) and
+    small for a slow crossing (tanh smooth on the substep's scale). Not differentiable (used only
+    under ``stop_gradient``); no branch on values, so vmap-friendly."""
+    v0 = jnp.asarray(v0)
+    v1 = jnp.asarray(v1)
+    dtype = jnp.result_type(v0, v1)
+    vc = p.coulomb_velocity
+    n = 2 * substeps + 1
+    nodes = jnp.linspace(0.0, 1.0, n, dtype=dtype)
+    w = [1.0] + [4.0 if k % 2 else 2.0 for k in range(1, n - 1)] + [1.0]
+    weights = jnp.asarray(w, dtype) * (interval / (6.0 * substeps))
+    dv = v1 - v0
+    slow = jnp.abs(dv) < 1e-6 * vc
+    dv_safe = jnp.where(slow, 1.0, dv)
+    worst = jnp.zeros(jnp.broadcast_shapes(v0.shape, v1.shape), dtype)
+    shifts = [COULOMB_ENVELOPE * (2.0 * k / (COULOMB_ENVELOPE_SHIFTS - 1) - 1.0) / substeps
+              for k in range(COULOMB_ENVELOPE_SHIFTS)]
+    for s in shifts:
+        a = v0 + s * dv
+        b = v1 + s * dv
+        rule = jnp.sum(weights * jnp.tanh((a[..., None] + (b - a)[..., None] * nodes) / vc), -1)
+        exact = jnp.where(slow, interval * jnp.tanh(0.5 * (a + b) / vc),
+                          interval * vc * (_log_cosh(b / vc) - _log_cosh(a / vc)) / dv_safe)
+        worst = jnp.maximum(worst, jnp.abs(exact - rule))
+    return p.coulomb_friction * worst
 
 
 def end_stop_force(displacement, velocity, p: Params):

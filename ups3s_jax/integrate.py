@@ -177,26 +177,35 @@ class Solver:
 
     def integrate_checked(self, rhs, state, interval, substeps: int, error_norm,
                           refine_substeps: int = 0, tolerance=jnp.inf, unroll: int = 1,
-                          stage_loop: bool = True, linear=None):
+                          stage_loop: bool = True, linear=None, switch_error=None):
         """One control period with the accuracy check: (state, error, refined). ``error`` is
         ``error_norm`` (a function of an error pytree -> scalar, (B,) under vmap) of the largest
         local error estimate, NaN for a scheme without one; where it exceeds ``tolerance`` and
         ``refine_substeps`` > ``substeps`` the period is integrated again with
         ``refine_substeps`` steps (``refined`` True; ``error`` is then the fine pass's). Under
-        vmap the batch runs the fine pass where any sample needs it (:func:`batch_any`)."""
+        vmap the batch runs the fine pass where any sample needs it (:func:`batch_any`).
+
+        ``switch_error`` (optional): ``(start, end, substeps) -> scalar``, an estimate (scaled
+        as ``error_norm``'s) of the error of a pass of ``substeps`` steps from ``start`` to
+        ``end`` in a term that switches faster than a step resolves, which the embedded
+        estimate does not see (the rollout's: Coulomb friction reversals,
+        ``plant.friction_switch_error_components``); ``error`` is then the larger of the two,
+        for the check and the refinement alike."""
         new, err = self.integrate(rhs, state, interval, substeps, unroll, stage_loop)
         if err is None:
             e = jnp.full(jnp.shape(error_norm(jax.tree.map(jnp.zeros_like, state))), jnp.nan)
             return new, e, jnp.zeros(jnp.shape(e), bool)
-        e = error_norm(err)
+        e = _with_switch(error_norm(err), switch_error, state, new, substeps)
         if refine_substeps <= substeps:
             return new, e, jnp.zeros(jnp.shape(e), bool)
         over = e > tolerance
-        fine, e_fine = jax.lax.cond(
-            batch_any(over),
-            lambda: tuple(map(lambda x: x, _norm_pair(self.integrate(
-                rhs, state, interval, refine_substeps, unroll, stage_loop), error_norm))),
-            lambda: (new, e))
+
+        def fine_pass():
+            f, ef = _norm_pair(self.integrate(rhs, state, interval, refine_substeps, unroll,
+                                              stage_loop), error_norm)
+            return f, _with_switch(ef, switch_error, state, f, refine_substeps)
+
+        fine, e_fine = jax.lax.cond(batch_any(over), fine_pass, lambda: (new, e))
         return (jax.tree.map(lambda a, b: jnp.where(over, a, b), fine, new),
                 jnp.where(over, e_fine, e), over)
 
@@ -245,7 +254,7 @@ class RK4Embedded(Solver):
 
     def integrate_checked(self, rhs, state, interval, substeps: int, error_norm,
                           refine_substeps: int = 0, tolerance=jnp.inf, unroll: int = 1,
-                          stage_loop: bool = True, linear=None):
+                          stage_loop: bool = True, linear=None, switch_error=None):
         if substeps < 1:
             raise ValueError(f"substeps = {substeps} is not allowed: must be an integer >= 1")
         if stage_loop:
@@ -254,18 +263,21 @@ class RK4Embedded(Solver):
             def fsal(rhs, y0, h, n, norm, k1=None):
                 return _fsal_rk4_unrolled(rhs, y0, h, n, norm, k1, unroll)
         new, err, k1 = fsal(rhs, state, interval / substeps, substeps, error_norm)
+        err = _with_switch(err, switch_error, state, new, substeps)
         refined = jnp.zeros(jnp.shape(err), bool)
         if refine_substeps <= substeps:
             return new, err, refined
         over = err > tolerance
+
+        def fine_pass():
+            f, ef, _ = fsal(rhs, state, interval / refine_substeps, refine_substeps, error_norm,
+                            k1)
+            return f, _with_switch(ef, switch_error, state, f, refine_substeps)
+
         # the fine pass is a second loop (a second copy of the right-hand side in the program)
         # behind a cond that the batch takes only where some sample needs it; a skipped branch
         # costs nothing, unlike skipped iterations of one long loop (each copies the carry)
-        fine, fine_err, _ = jax.lax.cond(
-            batch_any(over),
-            lambda: fsal(rhs, state, interval / refine_substeps, refine_substeps, error_norm,
-                         k1),
-            lambda: (new, err, k1))
+        fine, fine_err = jax.lax.cond(batch_any(over), fine_pass, lambda: (new, err))
         return (jax.tree.map(lambda f, c: jnp.where(over, f, c), fine, new),
                 jnp.where(over, fine_err, err), over)
 
@@ -527,25 +539,36 @@ class ETDRK4(Solver):
 
     def integrate_checked(self, rhs, state, interval, substeps: int, error_norm,
                           refine_substeps: int = 0, tolerance=jnp.inf, unroll: int = 1,
-                          stage_loop: bool = True, linear=None):
+                          stage_loop: bool = True, linear=None, switch_error=None):
         if substeps < 1:
             raise ValueError(f"substeps = {substeps} is not allowed: must be an integer >= 1")
         new, err = self._pass(rhs, state, interval / substeps, substeps, error_norm, linear,
                               unroll)
+        err = _with_switch(err, switch_error, state, new, substeps)
         refined = jnp.zeros(jnp.shape(err), bool)
         if refine_substeps <= substeps:
             return new, err, refined
         over = err > tolerance
-        fine, fine_err = jax.lax.cond(
-            batch_any(over),
-            lambda: self._pass(rhs, state, interval / refine_substeps, refine_substeps,
-                               error_norm, linear, unroll),
-            lambda: (new, err))
+
+        def fine_pass():
+            f, ef = self._pass(rhs, state, interval / refine_substeps, refine_substeps,
+                               error_norm, linear, unroll)
+            return f, _with_switch(ef, switch_error, state, f, refine_substeps)
+
+        fine, fine_err = jax.lax.cond(batch_any(over), fine_pass, lambda: (new, err))
         return (jax.tree.map(lambda f, c: jnp.where(over, f, c), fine, new),
                 jnp.where(over, fine_err, err), over)
 
 
 SOLVERS = {"rk4": RK4, "rk4_embedded": RK4Embedded, "etdrk4": ETDRK4}
+
+
+def _with_switch(err, switch_error, start, end, substeps: int):
+    """The pass's error estimate with the switching-term estimate (``integrate_checked``): the
+    larger of the two, or ``err`` without one."""
+    if switch_error is None:
+        return err
+    return jnp.maximum(err, switch_error(start, end, substeps))
 
 
 def _norm_pair(result, error_norm):

@@ -23,7 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import hydraulics as hyd
-from .dynamics import forward_dynamics_components, inverse_dynamics, mechanism_terms
+from .dynamics import (forward_dynamics_components, inverse_dynamics, mass_matrix_components,
+                       mechanism_terms, solve_spd_components)
 from .kinematics import attitude_rate_components, leg_geometry_components, min_leg_length
 from .linalg import as_vec, broadcast_last, materialize, stack_vec, vdot
 from .params import Params, piston_areas
@@ -32,7 +33,8 @@ __all__ = ["PlantState", "PlantConfig", "PlantOutputs", "plant_rhs", "plant_outp
            "initial_state", "finalize_state", "MODELS", "state_components", "state_arrays",
            "plant_rhs_components", "plant_rhs_and_pressure_diagonal_components",
            "finalize_state_components", "plant_outputs_components",
-           "actuator_displacement_components", "static_force_range", "check_equilibrium"]
+           "actuator_displacement_components", "friction_switch_error_components",
+           "static_force_range", "check_equilibrium"]
 
 MODELS = ("full", "reduced")
 
@@ -159,6 +161,26 @@ def plant_rhs_and_pressure_diagonal_components(state: PlantState, valve_input, p
     rates, tangent = jax.jvp(of_pressures, (pa, pb), (jnp.ones_like(pa), jnp.ones_like(pb)))
     zero = jax.tree.map(lambda _: 0.0, state)
     return rates, zero._replace(pressure_a=tangent.pressure_a, pressure_b=tangent.pressure_b)
+
+
+def friction_switch_error_components(start: PlantState, end: PlantState, p: Params, interval,
+                                     substeps: int):
+    """Estimate of the error in omega (rad/s, components, >= 0) that RK4 with ``substeps`` steps
+    over ``interval`` s from ``start`` to ``end`` (component form) makes at a Coulomb friction
+    reversal, which its embedded estimate does not see (docs/model.md section 6, "The estimate at
+    friction reversals"): each leg's impulse error bound ``hyd.coulomb_quadrature_error`` from its
+    velocities x2 = J omega at the two ends, mapped to omega by |H^-1 J^T| (H, J at the start; the
+    absolute values, because the bound has no sign). Not differentiable: call it on
+    stop_gradient states."""
+    terms0 = mechanism_terms(start.q, p)
+    v0 = _leg_rates(terms0, start.omega)
+    v1 = _leg_rates(mechanism_terms(end.q, p), end.omega)
+    impulse = hyd.coulomb_quadrature_error(v0, v1, p, interval, substeps)
+    # column j of H^-1 J^T: omega's response to a unit impulse along leg j (jacobian[r][..., j]
+    # is J[j, r]); H's entries per sample, broadcast over the legs
+    h = tuple(tuple(broadcast_last(x) for x in row) for row in mass_matrix_components(terms0, p))
+    cols = solve_spd_components(h, terms0.jacobian)
+    return tuple(jnp.sum(jnp.abs(c) * impulse, -1) for c in cols)
 
 
 def finalize_state_components(state: PlantState, valve_input, p: Params,

@@ -27,7 +27,8 @@ from .integrate import STAGE_STATE, RK4Embedded, Solver
 from .linalg import as_vec, stack_vec
 from .params import Params
 from .plant import (PlantConfig, PlantState, actuator_displacement_components,
-                    finalize_state_components, initial_state, plant_outputs,
+                    finalize_state_components, friction_switch_error_components,
+                    initial_state, plant_outputs,
                     plant_rhs_and_pressure_diagonal_components, plant_rhs_components,
                     state_arrays, state_components)
 from .references import Reference, leg_reference
@@ -75,6 +76,11 @@ class RolloutConfig(NamedTuple):
     refinement makes it more accurate, it does not certify it. Under vmap the whole batch takes
     the refined branch at such a tick and each sample keeps its own result. A fixed finer step
     for checks: ``RolloutConfig(substeps=N, refine_substeps=0)``.
+    switch_estimate (default True): the tick's estimate also bounds the error at a Coulomb
+    friction reversal, which the solver's embedded estimate does not see
+    (``plant.friction_switch_error_components``; docs/model.md section 6, "The estimate at
+    friction reversals"); False: the embedded estimate alone (the diagnostic before
+    2026-12-24; the states are the same either way unless refinement is on).
     """
 
     dt: float = 1e-3
@@ -87,6 +93,7 @@ class RolloutConfig(NamedTuple):
     solver: Solver = RK4Embedded()
     refine_substeps: int = 0
     error_tolerance: float = RESOLVED_ERROR
+    switch_estimate: bool = True
 
 
 class Trajectory(NamedTuple):
@@ -269,10 +276,17 @@ def integrate_tick(p: Params, state_c: PlantState, u_c, wrench_c, config: Rollou
     # their rates are zero, so they add nothing to the estimate
     scale = error_scale(state_c, jax.lax.stop_gradient(p))
     norm = lambda err: scaled_error(jax.lax.stop_gradient(err), scale)  # noqa: E731
+    switch = None
+    if config.switch_estimate:
+        def switch(start, end, n):
+            # only the angular velocity takes the friction's impulse error (scaled as omega's)
+            start, end, pp = jax.lax.stop_gradient((start, end, p))
+            dw = friction_switch_error_components(start, end, pp, config.dt, n)
+            return jnp.max(jnp.stack([d / s for d, s in zip(dw, scale.omega)]), 0)
     new, tick_error, refined = config.solver.integrate_checked(
         rhs, state_c, config.dt, config.substeps, norm, config.refine_substeps,
         config.error_tolerance,
-        config.substep_unroll, config.stage_loop, linear=linear)
+        config.substep_unroll, config.stage_loop, linear=linear, switch_error=switch)
     return finalize_state_components(new, u_c, p, config.plant), (tick_error, refined)
 
 
