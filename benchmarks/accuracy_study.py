@@ -6,6 +6,8 @@ standard distributions (``sweeps.standard``) and on wider ones (bulk modulus log
 1e8 Pa, payload log-uniform up to 3x), each run in several configs on the same plants and noise
 (``configs()``; ``--configs``):
   * plain     the default RolloutConfig (RK4Embedded, 2 substeps, the diagnostic flags),
+  * noswitch  the same without the friction switching estimate (the default's diagnostic
+              before 2026-12-24: the embedded estimate alone; the same states),
   * etd       ETDRK4 at one step per tick,
   * refined / tight   in-scan refinement of flagged ticks at 16 substeps, tolerance 1e-3 / 1e-4,
   * fine      16x finer fixed step (32 RK4 substeps, no refinement): the reference.
@@ -42,9 +44,14 @@ error (the tick again at twice the substeps); table benchmarks/results/accuracy_
 Part 1e, the tolerance and the tuner (``--parts tuner``): the methods benchmark's compound
 problem tuned at tolerance 1e-3 and 8e-4; table benchmarks/results/accuracy_tuner.md.
 Part 1f, friction reversals (``--parts reversal``): on a few sweep samples and the nominal plants,
-the default tick's true local error at the ticks where a leg's velocity reverses against its
-estimate, and the default with those ticks at 32 substeps; table
+the default tick's true local error at the ticks where a leg's velocity reverses against the
+embedded estimate alone and against the default's estimate (with the friction switching
+estimate), and the default with those ticks at 32 substeps; table
 benchmarks/results/accuracy_reversal.md.
+
+Part 1g, the refinement branch under vmap (``--parts switch-batch``, run with ``--duration 2``):
+how often a 256-sample batch takes the refinement branch with RolloutConfig(refine_substeps=16)
+with and without the friction switching estimate; table benchmarks/results/accuracy_switch_batch.md.
 
 Part 2, stiff reference: open loop (the zero-mean valve sine of ``validation``) and closed loop
 (PID, paper motion, ideal sensors) against scipy Radau at rtol 1e-9, at E' = 1e8, 2e8, 7e8 and
@@ -59,8 +66,9 @@ and perturbed starts of the 32-substep run, and the yaw time shift (``drift_tabl
 benchmarks/results/accuracy_drift_<T>s_<E'>.md.
 
     python benchmarks/accuracy_study.py [--n-samples 256] [--duration 10] [--radau-duration 2]
-        [--out-dir /tmp/accuracy_study] [--parts sweeps,conditioning,sharper,tuner,radau,drift,reversal]
-        [--configs fine,plain,etd] [--sweeps compound_tuned:standard[:unquantised],...]
+        [--out-dir /tmp/accuracy_study] [--parts sweeps,conditioning,sharper,tuner,radau,drift,reversal,switch-batch]
+        [--configs fine,plain,noswitch,etd] [--sweeps compound_tuned:standard[:unquantised],...]
+        [--sweeps-table accuracy_sweeps.md]
         [--radau-configs plain,etd,fine] [--table-only]
 
 Sweep folders under OUT_DIR resume (a rerun recomputes nothing finished, chunk by chunk). Tables
@@ -104,6 +112,9 @@ def configs():
     from ups3s_jax.integrate import ETDRK4, RK4, RK4Embedded
     from ups3s_jax.rollout import RolloutConfig
     return {"plain": RolloutConfig(),                       # the default: flag, no refinement
+            # the default's diagnostic before the friction switching estimate (2026-12-24):
+            # the same states (to round-off), the embedded estimate alone
+            "noswitch": RolloutConfig(switch_estimate=False),
             "refined": RolloutConfig(refine_substeps=16),  # refine flagged ticks in the scan
             # the reference: RK4 (with its estimate) at 32 substeps, whatever the default solver
             "fine": RolloutConfig(substeps=32, solver=RK4Embedded(), refine_substeps=0),
@@ -214,13 +225,13 @@ def _flagged(a, tol=None):
     return (le > tol) | a["metric/diverged"].astype(bool)
 
 
-TABLE_TOLS = {"plain": (1e-3, 8e-4, 1e-4), "etd": (1e-3, 1e-4)}
+TABLE_TOLS = {"plain": (1e-3, 8e-4, 1e-4), "noswitch": (1e-3, 8e-4), "etd": (1e-3, 1e-4)}
 
 
 def sweep_table(out_dir: pathlib.Path, n: int, duration: float, ensemble: dict | None = None) -> str:
     ensemble = {} if ensemble is None else ensemble
     runs = [(g, d, se) for se in SENSORS for d in DISTRIBUTIONS for g in GAINS]
-    labels = [lb for lb in ("plain", "etd", "refined", "tight")
+    labels = [lb for lb in ("plain", "noswitch", "etd", "refined", "tight")
               if any(load_samples(out_dir / folder_name(g, d, se, lb)) is not None
                      for g, d, se in runs)]
     cols = []
@@ -234,7 +245,9 @@ def sweep_table(out_dir: pathlib.Path, n: int, duration: float, ensemble: dict |
             "perturbed fine-reference ensemble spreads beyond 1 %, is wrong only outside the "
             "ensemble's range widened by 1 %; module docstring, part 1c) / largest relative "
             "error among the unflagged. plain: the default "
-            "RolloutConfig() (RK4 + estimate, 2 substeps, no refinement); etd: "
+            "RolloutConfig() (RK4 + estimate, 2 substeps, no refinement; since 2026-12-24 the "
+            "estimate includes the friction switching estimate); noswitch: the same with "
+            "switch_estimate=False (the embedded estimate alone, the default before); etd: "
             "RolloutConfig(solver=ETDRK4(), substeps=1); each judged at its tolerance 1e-3 and, "
             "re-thresholding its local_error metric, at 8e-4 and 1e-4; refined / tight: in-scan "
             "refinement at 16 substeps, tolerance 1e-3 / 1e-4 (refined: samples (ticks)); fine: "
@@ -383,6 +396,16 @@ def sample_setup(gname: str, dist: str, i: int, n: int, duration: float,
                  sensors: str = "prototype"):
     """One sweep sample on its own: (controller, params, sensors, noise key, reference samples,
     gains), exactly as the sweep's chunk program builds its row."""
+    c, pb, sb, keys, refs, g = batch_setup(gname, dist, n, duration, sensors, [i])
+    row = lambda tree: jax.tree.map(lambda a: a[0], tree)  # noqa: E731
+    return c, row(pb), row(sb), keys[0], refs, g
+
+
+def batch_setup(gname: str, dist: str, n: int, duration: float, sensors: str = "prototype",
+                indices=None):
+    """Samples ``indices`` (default all ``n``) of a sweep as one batch, as the sweep's chunk
+    program builds them: (controller, batched params, batched sensors, noise keys (m, 2),
+    reference samples, gains)."""
     from ups3s_jax.rollout import RolloutConfig, reference_samples
     from ups3s_jax.sweeps.runner import resolve_inputs
     from ups3s_jax.sweeps.spec import apply_values, sample_points
@@ -390,11 +413,11 @@ def sample_setup(gname: str, dist: str, i: int, n: int, duration: float,
     inp = resolve_inputs(spec_for(dist, n), controller, gains, duration=duration,
                          reference=None, t_start=1.0, sensors=sensors_for(sensors),
                          config=RolloutConfig(), nominal=None, chunk_size=64)
-    pts = sample_points(inp.spec, np.array([i]), inp.nominal, inp.sensors, inp.dtype)
-    pb, sb = apply_values(pts["values"], inp.nominal, inp.sensors, 1)
-    row = lambda tree: jax.tree.map(lambda a: jnp.asarray(a[0]), tree)  # noqa: E731
-    return (inp.controller, row(pb), row(sb), jnp.asarray(pts["noise_keys"][0]),
-            reference_samples(inp.reference, inp.nominal),
+    idx = np.arange(n) if indices is None else np.asarray(indices)
+    pts = sample_points(inp.spec, idx, inp.nominal, inp.sensors, inp.dtype)
+    pb, sb = apply_values(pts["values"], inp.nominal, inp.sensors, len(idx))
+    return (inp.controller, jax.tree.map(jnp.asarray, pb), jax.tree.map(jnp.asarray, sb),
+            jnp.asarray(pts["noise_keys"]), reference_samples(inp.reference, inp.nominal),
             jax.tree.map(lambda a: jnp.asarray(a, inp.dtype), inp.gains))
 
 
@@ -482,7 +505,8 @@ def _tag(gname, dist, sens, i, n, duration) -> str:
     return f"{gname}|{dist}|{sens}|{i}|{n}|{duration:g}"
 
 
-def ensemble_check(out_dir: pathlib.Path, n: int, duration: float, labels=("plain", "etd"),
+def ensemble_check(out_dir: pathlib.Path, n: int, duration: float,
+                   labels=("plain", "noswitch", "etd"),
                    compute: bool = True, extra=()) -> dict:
     """Part 1c (module docstring): the perturbed fine-reference ensemble of every sample that a
     config of ``labels`` gets wrong by the plain rule at its tolerance (unflagged, > 1 % off),
@@ -857,7 +881,9 @@ REVERSAL_SAMPLES = ("compound tuned:wider:228:unquantised", "pid hand-set:wider:
 def reversal_table(samples=REVERSAL_SAMPLES, n: int = 256, duration: float = 10.0) -> str:
     """Part 1f (``--parts reversal``): per sample, the default tick's true local error along its
     32-substep run (``_true_local_error``) at the ticks where a leg's velocity reverses and
-    elsewhere, and the default's mean z_c error with those ticks integrated at 32 substeps
+    elsewhere, against the embedded estimate alone (``switch_estimate=False``, the diagnostic
+    before 2026-12-24) and against the default's estimate with the friction switching estimate;
+    and the default's mean z_c error with the reversal ticks integrated at 32 substeps
     (``_reversals_refined``)."""
     import ups3s_jax as ups
     from ups3s_jax import rollout as R
@@ -866,18 +892,27 @@ def reversal_table(samples=REVERSAL_SAMPLES, n: int = 256, duration: float = 10.
     from ups3s_jax.references import paper_motion
     from ups3s_jax.sensors import SensorConfig
     from ups3s_jax.simulation import control_times
-    plain, fine = configs()["plain"], configs()["fine"]
+    cfgs = configs()
+    plain, fine, embedded = cfgs["plain"], cfgs["fine"], cfgs["noswitch"]
     rows = ["# The estimate at friction reversals (benchmarks/accuracy_study.py --parts reversal)",
             "", f"Samples of the {n} x {duration:g} s sweeps (gains:distribution:sample:sensors; "
             "nominal: the nominal plant, prototype sensors, key 0). true: the default tick's "
             "local error from each state of the 32-substep run against that run's next state, "
-            "scaled as the diagnostic scales; estimate: the tick's own (the diagnostic's); "
-            "reversal ticks: a leg's velocity changes sign over the tick. rel: |mean z_c from 1 "
-            "s - the 32-substep run's| / it.", "",
+            "scaled as the diagnostic scales; embedded: the tick's embedded estimate alone "
+            "(RolloutConfig(switch_estimate=False), the diagnostic before 2026-12-24); "
+            "estimate: the default's (the larger of the embedded and the friction switching "
+            "estimate, plant.friction_switch_error_components), both from the same states; "
+            "reversal ticks: a leg's velocity changes sign over the tick. Default run: its "
+            "largest estimate, embedded alone / with the switching estimate, whether it is "
+            "flagged (resolved False) with and without, and rel: |mean z_c from 1 s - the "
+            "32-substep run's| / it.", "",
             "| sample | E' (Pa) | reversal ticks | largest true: reversal / other | largest "
-            "true / estimate: reversal / other | ticks true > 1e-3 (at a reversal; estimate <= "
-            "1e-3) | default: largest estimate, rel | reversal ticks at 32 substeps: rel |",
-            "|---|---:|---:|---|---|---|---|---:|"]
+            "true / embedded: reversal / other | largest true / estimate: reversal / other "
+            "(where true > 3e-4) | "
+            "ticks true > 1e-3 (at a reversal; embedded <= 1e-3; estimate <= 1e-3) | default: "
+            "largest embedded / estimate; flagged without / with; rel | reversal ticks at 32 "
+            "substeps: rel |",
+            "|---|---:|---:|---|---|---|---|---|---:|"]
     for spec in samples:
         gname, dist, i, sens = spec.split(":")
         if dist == "nominal":
@@ -898,7 +933,10 @@ def reversal_table(samples=REVERSAL_SAMPLES, n: int = 256, duration: float = 10.
                         static_argnums=0)
         states, u, _ = ticks(fine)
         sp, _, (le, _) = ticks(plain)
-        true, _, est, rev = _true_local_error(p, states, u, plain)
+        _, _, (le_emb, _) = ticks(embedded)
+        true, _, emb, rev = _true_local_error(p, states, u, embedded)
+        est = np.asarray(jax.jit(jax.vmap(
+            lambda st, uu: R.integrate_tick(p, st, uu, None, plain)[1][0]))(states, u))[:-1]
         qh, need = _reversals_refined(p, c, g, carry0, inputs, se, plain, fine)
 
         def mz(q):
@@ -907,14 +945,79 @@ def reversal_table(samples=REVERSAL_SAMPLES, n: int = 256, duration: float = 10.
         stack = lambda st: np.stack([np.asarray(x) for x in st.q], -1)  # noqa: E731
         zf = mz(stack(states))
         big = true > 1e-3
-        ratio = true / est
+        r_emb, r_est = true / emb, true / est
+        le, le_emb = np.asarray(le), np.asarray(le_emb)
         rows.append(
             f"| {spec} | {float(p.bulk_modulus):.2e} | {int(rev.sum())} | "
             f"{true[rev].max(initial=0):.1e} / {true[~rev].max():.1e} | "
-            f"{ratio[rev].max(initial=0):.0f} / {ratio[~rev].max():.0f} | {int(big.sum())} "
-            f"({int((big & rev).sum())}; {int((big & (est <= 1e-3)).sum())}) | "
-            f"{float(np.max(le)):.1e}, {abs(mz(stack(sp)) / zf - 1):.1e} | "
-            f"{abs(mz(qh) / zf - 1):.1e} |")
+            f"{r_emb[rev].max(initial=0):.0f} / {r_emb[~rev].max():.0f} | "
+            f"{r_est[rev].max(initial=0):.2f} / {r_est[~rev].max():.2f} "
+            f"({r_est[true > 3e-4].max(initial=0):.2f}) | {int(big.sum())} "
+            f"({int((big & rev).sum())}; {int((big & (emb <= 1e-3)).sum())}; "
+            f"{int((big & (est <= 1e-3)).sum())}) | "
+            f"{float(np.max(le_emb)):.1e} / {float(np.max(le)):.1e}; "
+            f"{bool(np.max(le_emb) > 1e-3)} / {bool(np.max(le) > 1e-3)}; "
+            f"{abs(mz(stack(sp)) / zf - 1):.1e} | {abs(mz(qh) / zf - 1):.1e} |")
+        print(rows[-1], flush=True)
+    return "\n".join(rows) + "\n"
+
+
+# the sweeps of the batch-refinement count (``--parts switch-batch``)
+SWITCH_BATCH_SWEEPS = ("compound tuned:wider:unquantised", "compound hand-set:standard:prototype")
+
+
+def switch_batch_table(n: int = 256, duration: float = 2.0, sweeps=SWITCH_BATCH_SWEEPS) -> str:
+    """How often the batch takes the refinement branch under vmap (``integrate.batch_any``: at a
+    tick where any sample's estimate exceeds the tolerance), with refinement on
+    (``RolloutConfig(refine_substeps=16)``), with and without the friction switching estimate,
+    and how often the switching estimate alone would flag a tick (refinement off)."""
+    from ups3s_jax import rollout as R
+    from ups3s_jax.plant import initial_state
+    rows = [f"# The refinement branch under vmap, {n}-sample batches, {duration:g} s "
+            "(benchmarks/accuracy_study.py --parts switch-batch)", "",
+            "Per batch (one vmapped rollout loop of all samples of the sweep, the sweeps' plants, "
+            "noise and gains), with RolloutConfig(refine_substeps=16): the ticks at which the "
+            "batch takes the refinement branch (some sample's estimate over 1e-3), the samples "
+            "with a refined tick, and the refined ticks summed over the samples; with the "
+            "friction switching estimate (the default's estimate since 2026-12-24) and without "
+            "(switch_estimate=False). Last column: refinement off, the ticks at which some "
+            "sample's switching-inclusive estimate exceeds 1e-3 but no sample's embedded one "
+            "does (the ticks the switching estimate adds to the branch). Wall: niced, on a "
+            "shared machine, not a timing.", "",
+            "| sweep | ticks | batch takes the branch: with / without the switching estimate | "
+            "samples refined: with / without | refined ticks (sum): with / without | ticks "
+            "added by the switching estimate (refinement off) | wall with / without (s) |",
+            "|---|---:|---|---|---|---:|---|"]
+    for sweep in sweeps:
+        gname, dist, sens = sweep.split(":")
+        c, pb, sb, keys, refs, g = batch_setup(gname, dist, n, duration, sens)
+
+        def run(cfg):
+            def one(p, se, key):
+                s0 = initial_state(refs.q[0], p)
+                inputs = R.loop_inputs(refs, key, se, s0.q.dtype)
+                carry = R.loop_start(p, c, g, s0, inputs, se)
+                return R.loop_ticks(p, c, g, carry, inputs, se, cfg)[1][2]
+            t0 = time.perf_counter()
+            err, refined = jax.jit(jax.vmap(one))(pb, sb, keys)
+            return np.asarray(err), np.asarray(refined), time.perf_counter() - t0
+
+        got = {}
+        for label, cfg in (("with", R.RolloutConfig(refine_substeps=16)),
+                           ("without", R.RolloutConfig(refine_substeps=16,
+                                                       switch_estimate=False))):
+            got[label] = run(cfg)
+        e_on, _, _ = run(R.RolloutConfig())
+        e_off, _, _ = run(R.RolloutConfig(switch_estimate=False))
+        added = np.any(e_on > 1e-3, 0) & ~np.any(e_off > 1e-3, 0)
+        ticks = e_on.shape[1]
+        cell = lambda f: " / ".join(f(got[k][1]) for k in ("with", "without"))  # noqa: E731
+        rows.append(
+            f"| {sweep} | {ticks} | "
+            + cell(lambda r: f"{int(np.any(r, 0).sum())} ({np.any(r, 0).mean():.1%})") + " | "
+            + cell(lambda r: str(int(np.any(r, 1).sum()))) + " | "
+            + cell(lambda r: str(int(r.sum()))) + f" | {int(added.sum())} | "
+            + " / ".join(f"{got[k][2]:.0f}" for k in ("with", "without")) + " |")
         print(rows[-1], flush=True)
     return "\n".join(rows) + "\n"
 
@@ -1116,7 +1219,7 @@ def main(argv=None):
     ap.add_argument("--radau-duration", type=float, default=2.0)
     ap.add_argument("--parts", default="sweeps,radau",
                     help="comma list of sweeps, conditioning, sharper, tuner, robust-tol, radau, "
-                    "drift, reversal")
+                    "drift, reversal, switch-batch")
     ap.add_argument("--configs", default="fine,plain,refined")
     ap.add_argument("--radau-configs", default="plain,rk4,etd,fine")
     ap.add_argument("--radau-moduli", default="1e8,2e8,7e8,1.4e9",
@@ -1130,6 +1233,9 @@ def main(argv=None):
     ap.add_argument("--sharper-budget", type=float, default=None,
                     help="s: the sharper part starts no sample after this long")
     ap.add_argument("--table-only", action="store_true")
+    ap.add_argument("--sweeps-table", default="accuracy_sweeps.md",
+                    help="file name (in benchmarks/results) of the sweeps' table; the "
+                    "ensembles' goes to the same name with 'sweeps' replaced by 'ensemble'")
     a = ap.parse_args(argv)
     out = pathlib.Path(a.out_dir)
     parts = a.parts.split(",")
@@ -1139,8 +1245,9 @@ def main(argv=None):
                        sweep_order(a.sweeps))
         ens = ensemble_check(out, a.n_samples, a.duration, compute=not a.table_only)
         text = sweep_table(out, a.n_samples, a.duration, ens)
-        (HERE / "results" / "accuracy_sweeps.md").write_text(text)
-        (HERE / "results" / "accuracy_ensemble.md").write_text(ensemble_table(ens))
+        (HERE / "results" / a.sweeps_table).write_text(text)
+        (HERE / "results" / a.sweeps_table.replace("sweeps", "ensemble")).write_text(
+            ensemble_table(ens))
         print(text, flush=True)
     if "sharper" in parts:
         sharp = sharper_check(out, a.n_samples, a.duration, compute=not a.table_only,
@@ -1167,6 +1274,10 @@ def main(argv=None):
     if "reversal" in parts:
         text = reversal_table(n=a.n_samples, duration=a.duration)
         (HERE / "results" / "accuracy_reversal.md").write_text(text)
+        print(text, flush=True)
+    if "switch-batch" in parts:
+        text = switch_batch_table(n=a.n_samples, duration=a.duration)
+        (HERE / "results" / "accuracy_switch_batch.md").write_text(text)
         print(text, flush=True)
     if "drift" in parts:
         modulus = float(a.radau_moduli.split(",")[0])

@@ -238,6 +238,10 @@ class Bench:
         jax, jnp, ups = self.jax, self.jnp, self.ups
         configs = {"before (RK4, no estimate)": ups.RolloutConfig(solver=RK4()),
                    "after (default)": ups.RolloutConfig()}
+        if ups.RolloutConfig().switch_estimate:
+            # the default's estimate without the friction switching part (the default until
+            # 2026-12-24): what that part costs (docs/model.md section 6)
+            configs["default, embedded estimate only"] = ups.RolloutConfig(switch_estimate=False)
         if ups.RolloutConfig().solver != ETDRK4():
             configs["ETDRK4, 1 step per tick"] = ups.RolloutConfig(solver=ETDRK4(), substeps=1)
         # the default scheme with its stages written out (no stage loop, no substep loop): the
@@ -275,6 +279,10 @@ class Bench:
             r = out["rows"][k]
             r["single_over_before"] = r["single_median_s"] / b["single_median_s"]
             r["batch_over_before"] = r["batch_median_s"] / b["batch_median_s"]
+        if "default, embedded estimate only" in out["rows"]:
+            e = out["rows"]["default, embedded estimate only"]
+            out["switch_estimate_cost"] = {"single": a["single_median_s"] / e["single_median_s"],
+                                           "batch": a["batch_median_s"] / e["batch_median_s"]}
         out["load_average_end"] = os.getloadavg()
         return out
 
@@ -671,6 +679,10 @@ def markdown(res) -> str:
                          f"{r.get('batch_over_before', 1.0):.2f} | {r['devices']} |")
         lines += ["", f"after / before: single {sv['single_ratio_after_over_before']:.2f}x, "
                   f"batch {sv['batch_ratio_after_over_before']:.2f}x", ""]
+        if "switch_estimate_cost" in sv:
+            c = sv["switch_estimate_cost"]
+            lines += [f"default / its embedded estimate only (the friction switching estimate's "
+                      f"cost): single {c['single']:.3f}x, batch {c['batch']:.3f}x", ""]
     return "\n".join(lines) + "\n"
 
 
