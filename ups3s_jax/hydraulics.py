@@ -38,6 +38,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .params import Params, piston_areas
 
@@ -259,23 +260,22 @@ def coulomb_quadrature_error(v0, v1, p: Params, interval, substeps: int):
     dtype = jnp.result_type(v0, v1)
     vc = p.coulomb_velocity
     n = 2 * substeps + 1
-    nodes = jnp.linspace(0.0, 1.0, n, dtype=dtype)
     w = [1.0] + [4.0 if k % 2 else 2.0 for k in range(1, n - 1)] + [1.0]
     weights = jnp.asarray(w, dtype) * (interval / (6.0 * substeps))
+    # the shifts (fractions of the interval) and, per shift, the rule's nodes on the line
+    # x2(tau) = v0 + dv tau (tau in units of the interval): all in one array, so each step below
+    # is one operation over (..., shift, node) instead of one per shift (a kernel each at B = 1)
+    shifts = np.linspace(-COULOMB_ENVELOPE, COULOMB_ENVELOPE, COULOMB_ENVELOPE_SHIFTS) / substeps
+    grid = jnp.asarray(shifts[:, None] + np.linspace(0.0, 1.0, n)[None, :], dtype)
     dv = v1 - v0
+    x = (v0[..., None, None] + dv[..., None, None] * grid) / vc
+    rule = jnp.sum(weights * jnp.tanh(x), -1)
+    a, b = x[..., 0], x[..., -1]                     # the shifted line's ends, / v_c
     slow = jnp.abs(dv) < 1e-6 * vc
-    dv_safe = jnp.where(slow, 1.0, dv)
-    worst = jnp.zeros(jnp.broadcast_shapes(v0.shape, v1.shape), dtype)
-    shifts = [COULOMB_ENVELOPE * (2.0 * k / (COULOMB_ENVELOPE_SHIFTS - 1) - 1.0) / substeps
-              for k in range(COULOMB_ENVELOPE_SHIFTS)]
-    for s in shifts:
-        a = v0 + s * dv
-        b = v1 + s * dv
-        rule = jnp.sum(weights * jnp.tanh((a[..., None] + (b - a)[..., None] * nodes) / vc), -1)
-        exact = jnp.where(slow, interval * jnp.tanh(0.5 * (a + b) / vc),
-                          interval * vc * (_log_cosh(b / vc) - _log_cosh(a / vc)) / dv_safe)
-        worst = jnp.maximum(worst, jnp.abs(exact - rule))
-    return p.coulomb_friction * worst
+    dv_safe = jnp.where(slow, 1.0, dv)[..., None]
+    exact = jnp.where(slow[..., None], interval * jnp.tanh(0.5 * (a + b)),
+                      interval * vc * (_log_cosh(b) - _log_cosh(a)) / dv_safe)
+    return p.coulomb_friction * jnp.max(jnp.abs(exact - rule), -1)
 
 
 def end_stop_force(displacement, velocity, p: Params):

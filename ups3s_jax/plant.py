@@ -172,10 +172,13 @@ def friction_switch_error_components(start: PlantState, end: PlantState, p: Para
     velocities x2 = J omega at the two ends, mapped to omega by |H^-1 J^T| (H, J at the start; the
     absolute values, because the bound has no sign). Not differentiable: call it on
     stop_gradient states."""
-    terms0 = mechanism_terms(start.q, p)
-    v0 = _leg_rates(terms0, start.omega)
-    v1 = _leg_rates(mechanism_terms(end.q, p), end.omega)
-    impulse = hyd.coulomb_quadrature_error(v0, v1, p, interval, substeps)
+    # both ends in one evaluation of the mechanism terms (a leading axis of 2: one kernel per
+    # operation instead of two at B = 1)
+    both = lambda a, b: tuple(jnp.stack([x, y]) for x, y in zip(a, b))  # noqa: E731
+    terms = mechanism_terms(both(start.q, end.q), p)
+    v = _leg_rates(terms, both(start.omega, end.omega))
+    impulse = hyd.coulomb_quadrature_error(v[0], v[1], p, interval, substeps)
+    terms0 = jax.tree.map(lambda x: x[0], terms)
     # column j of H^-1 J^T: omega's response to a unit impulse along leg j (jacobian[r][..., j]
     # is J[j, r]); H's entries per sample, broadcast over the legs
     h = tuple(tuple(broadcast_last(x) for x in row) for row in mass_matrix_components(terms0, p))
