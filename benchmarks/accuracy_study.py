@@ -49,6 +49,8 @@ embedded estimate alone and against the default's estimate (with the friction sw
 estimate), and the default with those ticks at 32 substeps; table
 benchmarks/results/accuracy_reversal.md.
 
+Part 1h, flags with and without the switching estimate (``--parts flags``): per sweep of
+OUT_DIR run with both plain and noswitch; table benchmarks/results/accuracy_flags_switch.md.
 Part 1g, the refinement branch under vmap (``--parts switch-batch``, run with ``--duration 2``):
 how often a 256-sample batch takes the refinement branch with RolloutConfig(refine_substeps=16)
 with and without the friction switching estimate; table benchmarks/results/accuracy_switch_batch.md.
@@ -306,6 +308,30 @@ def sweep_table(out_dir: pathlib.Path, n: int, duration: float, ensemble: dict |
         cells.append(f"{len(ill)} of {len(failing)}")
         cells.append(str(int(np.sum(~res["fine"]["metric/resolved"].astype(bool)))))
         rows.append("| " + " | ".join(cells) + " |")
+    return "\n".join(rows) + "\n"
+
+
+def flags_table(out_dir: pathlib.Path, n: int, duration: float) -> str:
+    """``--parts flags``: per sweep of OUT_DIR with both a plain and a noswitch run, the samples
+    flagged with the friction switching estimate (plain, the default) and without it (noswitch),
+    at the tolerance 1e-3, with no fine reference needed: the states are the same (to 1 ulp)
+    and the default's estimate is the larger, so it only adds flags."""
+    rows = [f"# Flags with and without the friction switching estimate ({n} x {duration:g} s "
+            "sweeps; benchmarks/accuracy_study.py --parts flags)", "",
+            "plain: the default RolloutConfig() (the tick's estimate includes the friction "
+            "switching estimate); noswitch: RolloutConfig(switch_estimate=False), the embedded "
+            "estimate alone (the default before 2026-12-24); the same plants, noise and gains.",
+            "", "| gains | distribution | sensors | samples | flagged: noswitch / plain | "
+            "newly flagged | unflagged by plain |", "|---|---|---|---:|---|---:|---:|"]
+    for gname, dist, sens in [(g, d, se) for se in SENSORS for d in DISTRIBUTIONS for g in GAINS]:
+        runs = [load_samples(out_dir / folder_name(gname, dist, sens, lb))
+                for lb in ("plain", "noswitch")]
+        if any(r is None for r in runs):
+            continue
+        a, b = _common(*runs)
+        fa, fb = _flagged(a), _flagged(b)
+        rows.append(f"| {gname} | {dist} | {sens} | {len(fa)} | {int(fb.sum())} / "
+                    f"{int(fa.sum())} | {int((fa & ~fb).sum())} | {int((fb & ~fa).sum())} |")
     return "\n".join(rows) + "\n"
 
 
@@ -1274,6 +1300,10 @@ def main(argv=None):
     if "reversal" in parts:
         text = reversal_table(n=a.n_samples, duration=a.duration)
         (HERE / "results" / "accuracy_reversal.md").write_text(text)
+        print(text, flush=True)
+    if "flags" in parts:
+        text = flags_table(out, a.n_samples, a.duration)
+        (HERE / "results" / "accuracy_flags_switch.md").write_text(text)
         print(text, flush=True)
     if "switch-batch" in parts:
         text = switch_batch_table(n=a.n_samples, duration=a.duration)

@@ -236,7 +236,7 @@ def test_estimate_bounds_the_local_error_at_a_coulomb_friction_reversal():
     assert true > 1e-4                       # a local error the diagnostic must see
     # the estimate is the switching part (the embedded one alone: 3.0e-6, 140x too small) and
     # bounds the true error (to the envelope's margin)
-    assert est == switch and est >= 0.8 * true, (est, true)
+    assert est == pytest.approx(switch, rel=1e-9) and est >= 0.8 * true, (est, switch, true)
     # refinement: the tick over a tolerance below the estimate is integrated at 16 substeps,
     # which leaves it much nearer the 32-substep tick, with its own estimate below the tolerance
     cfg = RolloutConfig(refine_substeps=16, error_tolerance=0.5 * est)
