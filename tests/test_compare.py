@@ -37,6 +37,18 @@ def test_rescore_scores_stored_gains_and_resumes(tmp_path, monkeypatch):
     again = rescore_held_out(path, validation=2, eval_duration=1.2, out=tmp_path,
                              log=lambda m: None)
     assert again["scores"]["robust: adam seed 0"]["p95"] == run["p95"]
+    # a run whose stored gains changed (a study's runs can be replaced) is scored again, alone
+    study = json.loads(path.read_text())
+    study["problems"]["robust"]["runs"][0]["gains"]["K1"] *= 1.5
+    path.write_text(json.dumps(study))
+    asked = []
+
+    def record(problem, gains_by_label, plants, **kw):
+        asked.extend(gains_by_label)
+        return {}
+    monkeypatch.setattr(report, "robust_comparison", record)
+    rescore_held_out(path, validation=2, eval_duration=1.2, out=tmp_path, log=lambda m: None)
+    assert asked == ["robust: adam seed 0"]
     # a stored rescore over another duration is not mixed in
     with pytest.raises(ValueError, match="eval_duration=2"):
         rescore_held_out(path, validation=2, eval_duration=2.0, out=tmp_path)

@@ -816,7 +816,9 @@ def rescore_held_out(study_path="benchmarks/results/tuning_methods.json", proble
                 group["cands"][f"{pname}: {_run_label(r)}"] = problem.space.to_gains(theta)
     scores = store["scores"]
     for cname, group in by_controller.items():
-        pending = {k: v for k, v in group["cands"].items() if k not in scores}
+        # a stored score counts only for the same gains (a study's runs can be replaced)
+        pending = {k: v for k, v in group["cands"].items()
+                   if scores.get(k, {}).get("gains_digest") != _gains_digest(v)}
         if not pending:
             continue
         ev = make_problem(get_controller(cname), horizon=eval_duration, space=group["space"],
@@ -826,15 +828,30 @@ def rescore_held_out(study_path="benchmarks/results/tuning_methods.json", proble
         def keep(label, st):
             st = dict(st)
             st.pop("per_sample", None)
+            st["gains_digest"] = _gains_digest(pending[label])
             scores[label] = st
             write_json(path, store)
             log(f"{label}: p95 {st['p95']:.3e}, mean {st['mean']:.3e}, "
                 f"diverged {st['n_diverged']}/{st['n']}, refined {st['n_refined']}")
 
         robust_comparison(ev, pending, plants, on_result=keep)
-    table = format_rescore_table(study, store, names)
+    scored = [p for p, e in study["problems"].items() if e.get("n_plant_samples") and any(
+        k.startswith(f"{p}: ") for k in scores)]
+    table = format_rescore_table(study, store, scored)
     (out / f"tuning_methods_rescore_{validation}.md").write_text(table + "\n")
     return {"table": table, "scores": scores}
+
+
+def _gains_digest(gains) -> str:
+    """A short digest of a gain set's values (float64 bytes of every leaf)."""
+    import hashlib
+
+    import numpy as np
+
+    h = hashlib.sha1()
+    for leaf in jax.tree.leaves(gains):
+        h.update(np.asarray(leaf, np.float64).tobytes())
+    return h.hexdigest()[:16]
 
 
 def format_rescore_table(study: dict, store: dict, names) -> str:
