@@ -315,14 +315,22 @@ def flags_table(out_dir: pathlib.Path, n: int, duration: float) -> str:
     """``--parts flags``: per sweep of OUT_DIR with both a plain and a noswitch run, the samples
     flagged with the friction switching estimate (plain, the default) and without it (noswitch),
     at the tolerance 1e-3, with no fine reference needed: the states are the same (to 1 ulp)
-    and the default's estimate is the larger, so it only adds flags."""
+    and the default's estimate is the larger, so it only adds flags. Where the sweep has a fine
+    run too, the newly flagged samples (flagged only by the switching estimate: the embedded
+    estimate alone is within the tolerance) are judged against it: right (within 1 % in mean
+    z_c: false flags for the 1 % rule) or wrong, and their largest relative error."""
     rows = [f"# Flags with and without the friction switching estimate ({n} x {duration:g} s "
             "sweeps; benchmarks/accuracy_study.py --parts flags)", "",
             "plain: the default RolloutConfig() (the tick's estimate includes the friction "
             "switching estimate); noswitch: RolloutConfig(switch_estimate=False), the embedded "
-            "estimate alone (the default before 2026-12-24); the same plants, noise and gains.",
-            "", "| gains | distribution | sensors | samples | flagged: noswitch / plain | "
-            "newly flagged | unflagged by plain |", "|---|---|---|---:|---|---:|---:|"]
+            "estimate alone (the default before 2026-12-24); the same plants, noise and gains. "
+            "newly flagged vs fine: of the samples flagged only by the switching estimate, "
+            "those within 1 % in mean z_c of the fine run (32 RK4 substeps; false flags for the "
+            "1 % rule) / those off by more, and the largest relative error among them ('-': no "
+            "fine run).", "",
+            "| gains | distribution | sensors | samples | flagged: noswitch / plain | "
+            "newly flagged | unflagged by plain | newly flagged vs fine: right / wrong (largest "
+            "error) |", "|---|---|---|---:|---|---:|---:|---|"]
     for gname, dist, sens in [(g, d, se) for se in SENSORS for d in DISTRIBUTIONS for g in GAINS]:
         runs = [load_samples(out_dir / folder_name(gname, dist, sens, lb))
                 for lb in ("plain", "noswitch")]
@@ -330,8 +338,20 @@ def flags_table(out_dir: pathlib.Path, n: int, duration: float) -> str:
             continue
         a, b = _common(*runs)
         fa, fb = _flagged(a), _flagged(b)
+        new = fa & ~fb
+        fine = load_samples(out_dir / folder_name(gname, dist, sens, "fine"))
+        judged = "-"
+        if fine is not None:
+            a2, rel = _rel_error(a, fine)
+            keep = np.isin(a["sample_index"], a2["sample_index"])
+            new2 = new[keep]
+            r = rel[new2]
+            judged = (f"{int(np.sum(r <= WRONG))} / {int(np.sum(r > WRONG))} "
+                      f"({np.max(r):.1e})" if r.size else "0 / 0")
+            if keep.sum() < len(keep):
+                judged += f" ({int(keep.sum())} samples)"
         rows.append(f"| {gname} | {dist} | {sens} | {len(fa)} | {int(fb.sum())} / "
-                    f"{int(fa.sum())} | {int((fa & ~fb).sum())} | {int((fb & ~fa).sum())} |")
+                    f"{int(fa.sum())} | {int(new.sum())} | {int((fb & ~fa).sum())} | {judged} |")
     return "\n".join(rows) + "\n"
 
 
