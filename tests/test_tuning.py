@@ -185,13 +185,21 @@ def test_diverged_rollout_gives_nan_loss_not_an_average():
     assert np.isnan(loss_d) and bool(terms_d.diverged)
     # in a batch of plant samples one diverged sample makes the aggregate NaN (mean and CVaR)
     both = jax.tree.map(lambda a, b: jnp.stack([a, b]), terms, terms_d)
-    for risk in ("mean", "cvar", "geomean"):
+    for risk in ("mean", "cvar", "geomean", "trimmed"):
         agg, t_agg = aggregate_terms(jnp.stack([loss, loss_d]), both, risk)
         assert np.isnan(agg) and bool(t_agg.diverged)
     # CVaR of finite samples: the mean of the worst ceil(alpha n)
     ok = jax.tree.map(lambda a: jnp.stack([a] * 4), terms)
     agg, _ = aggregate_terms(jnp.array([1.0, 4.0, 2.0, 3.0]), ok, "cvar", 0.5)
     assert float(agg) == 3.5
+    # trimmed mean: the worst floor(alpha n) left out (a diverged one still fails the batch,
+    # above), at least one sample kept; the left-out sample gets no gradient
+    x4 = jnp.array([1.0, 40.0, 2.0, 3.0])
+    for alpha, want in ((0.25, 2.0), (0.3, 2.0), (0.2, 11.5), (1.0, 1.0)):
+        agg, _ = aggregate_terms(x4, ok, "trimmed", alpha)
+        assert float(agg) == pytest.approx(want), alpha
+    g = jax.grad(lambda v: aggregate_terms(v, ok, "trimmed", 0.25)[0])(x4)
+    np.testing.assert_allclose(np.asarray(g), [1 / 3, 0.0, 1 / 3, 1 / 3])
     # geometric mean: exp of the mean log loss, in the loss's units; its gradient weighs each
     # sample by 1 / its loss (d agg / d l_i = agg / (n l_i))
     x = jnp.array([1.0, 4.0, 2.0, 8.0])

@@ -372,6 +372,16 @@ def test_benchmark_problems_bound_positive_gains_so_every_result_is_a_gains_file
     for v in (c, gm):
         assert v.n_plant_samples == r.n_plant_samples == 16
         assert _bounds_of(v.space) == _bounds_of(r.space)
+    # the trimmed-mean and score-window variants of the 3 s reverse-mode problem differ from it
+    # only in the batch aggregation (one plant of 16 left out) and in the loss window
+    r3, tr, w1 = (method_problem(n) for n in ("robust-3s-reverse", "robust-3s-reverse-trim",
+                                              "robust-3s-reverse-w1"))
+    assert (tr.risk, tr.cvar_alpha * tr.n_plant_samples, w1.risk) == ("trimmed", 1.0, "mean")
+    assert (r3.loss_config.t_start, w1.loss_config.t_start) == (0.2, 1.0)
+    assert w1.loss_config._replace(t_start=0.2) == r3.loss_config
+    for v in (tr, w1):
+        assert (v.horizon, v.grad_mode, v.n_plant_samples) == (3.0, "reverse", 16)
+        assert _bounds_of(v.space) == _bounds_of(r3.space)
     results = pathlib.Path(__file__).parents[1] / "benchmarks" / "results"
     for pname in METHOD_PROBLEMS:
         path = results / f"tuning_methods_{pname}_gains.json"

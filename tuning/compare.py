@@ -48,6 +48,7 @@ from ups3s_jax.io import atomic_write_text
 from ups3s_jax.plotting import save_figure
 from ups3s_jax.rollout import RolloutConfig
 
+from .loss import LossConfig
 from .params import BOUND_FACTOR
 
 __all__ = ["gradient_free_study", "nominal_vs_robust", "methods_study", "yaw_study", "main",
@@ -322,6 +323,23 @@ METHOD_PROBLEMS = {
     "robust-3s-reverse": dict(controller="compound", sensors="ideal",
                               n_plant_samples=ROBUST_SAMPLES, bound_factor=BOUND_FACTOR,
                               horizon=3.0, grad_mode="reverse"),
+    # ... and on each batch's mean without its worst plant (risk "trimmed", 1 of 16): on the
+    # 256 held-out plants every tuned set puts a few per cent of the plants (soft oil, E' 2-3e8
+    # Pa, with a heavy payload, 1.5-2x) in a regime 2-4x worse than the rest, at 2 and at 8
+    # substeps alike; the 95th percentile is low where that group stays under 5 % and the
+    # rest is low, which the batch mean, weighing the group ~10x per plant, does not reward
+    # (docs/tuning.md, "(iv) robust")
+    "robust-3s-reverse-trim": dict(controller="compound", sensors="ideal",
+                                   n_plant_samples=ROBUST_SAMPLES, bound_factor=BOUND_FACTOR,
+                                   horizon=3.0, grad_mode="reverse", risk="trimmed",
+                                   cvar_alpha=1.0 / ROBUST_SAMPLES),
+    # ... and on the held-out score's window: the loss from t = 1 s (the scoring's window)
+    # instead of 0.2 s, so that the first second's transient (the plant starts at rest against
+    # the sample's external torque step), which the score ignores, does not weigh in
+    "robust-3s-reverse-w1": dict(controller="compound", sensors="ideal",
+                                 n_plant_samples=ROBUST_SAMPLES, bound_factor=BOUND_FACTOR,
+                                 horizon=3.0, grad_mode="reverse",
+                                 loss=LossConfig(t_start=1.0)),
 }
 
 

@@ -12,7 +12,10 @@ are vmapped over it and the per-sample losses are aggregated by ``risk``: "mean"
 mean of the worst ceil(cvar_alpha n) samples) or "geomean" (the geometric mean, exp of the mean
 of the per-sample log losses: each sample's gradient weighed by 1 / its loss, so that a few hard
 samples, whose loss is 10-40x the median's on the robust problem, do not set the direction alone;
-docs/tuning.md, "(iv) robust"). Any diverged sample makes the aggregated loss NaN
+docs/tuning.md, "(iv) robust") or "trimmed" (the mean without the worst floor(cvar_alpha n)
+samples, at least one kept: an estimate of the mean below the (1 - cvar_alpha) quantile, the
+objective whose optimum a 95th-percentile score rewards when a few per cent of the plants fall
+into a far worse regime whatever the gains; docs/tuning.md, "(iv) robust"). Any diverged sample makes the aggregated loss NaN
 (never averaged in; the optimiser skips the step and counts it).
 
 Trusted rollouts only: a rollout that its solver's own accuracy diagnostic does not resolve
@@ -69,7 +72,7 @@ __all__ = ["TuningProblem", "make_problem", "aggregate_terms", "GRAD_MODES", "RI
 
 GRAD_MODES = ("forward", "reverse", "auto")
 AUTO_FORWARD_MAX = 16
-RISKS = ("mean", "cvar", "geomean")
+RISKS = ("mean", "cvar", "geomean", "trimmed")
 
 
 def aggregate_terms(losses, terms: LossTerms, risk: str = "mean", cvar_alpha: float = 0.25):
@@ -80,6 +83,10 @@ def aggregate_terms(losses, terms: LossTerms, risk: str = "mean", cvar_alpha: fl
     if risk == "cvar":
         k = max(1, math.ceil(cvar_alpha * losses.shape[0]))
         agg = jnp.mean(jnp.sort(losses)[-k:])
+    elif risk == "trimmed":
+        n = losses.shape[0]
+        k = min(int(math.floor(cvar_alpha * n)), n - 1)
+        agg = jnp.mean(jnp.sort(losses)[:n - k])
     elif risk == "geomean":
         tiny = jnp.finfo(losses.dtype).tiny        # a loss of exactly 0 stays finite
         agg = jnp.exp(jnp.mean(jnp.log(jnp.maximum(losses, tiny))))
@@ -102,7 +109,8 @@ class TuningProblem:
     controller: Controller (built from nominal parameters); space: GainSpace; reference:
     Reference (N samples); nominal: Params; sensors: SensorConfig; config: RolloutConfig;
     loss_config: LossConfig; sampler: PlantSampler; n_plant_samples: 0 = nominal plant only;
-    risk: "mean" | "cvar" | "geomean"; cvar_alpha: fraction of worst samples for "cvar";
+    risk: "mean" | "cvar" | "geomean" | "trimmed"; cvar_alpha: fraction of worst samples that
+    "cvar" averages and "trimmed" leaves out;
     grad_mode: "forward" | "reverse" | "auto" (forward up to ``AUTO_FORWARD_MAX`` free gains,
     reverse above); constraints: Constraints; trust_pressure: Pa or None (module docstring).
     """
