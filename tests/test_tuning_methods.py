@@ -561,3 +561,18 @@ def test_adam_recomputes_a_failed_batch_at_a_finer_step():
                                   np.asarray(plain.history["loss"])[:first + 1])
     with pytest.raises(ValueError, match="refine_substeps"):
         Adam(refine_substeps=-1)
+
+
+def test_gains_files_of_the_benchmark_refuse_float32(tmp_path):
+    """Writing a study's gains files in float32 would round every gain to ~7 digits (seen when
+    a merge was run from a script without jax_enable_x64): refused by name."""
+    from tuning.compare import method_problem, save_run_gains
+
+    p = method_problem("pid", horizon=0.31)
+    runs = [{"status": "ok", "best_loss": 1.0, "method": "adam", "seed": 0,
+             "gains": p.space.describe(p.space.theta0)}]
+    with jax.enable_x64(False):
+        with pytest.raises(RuntimeError, match="save_run_gains needs float64"):
+            save_run_gains(tmp_path / "g32.json", p, runs)
+    assert not (tmp_path / "g32.json").exists()
+    assert save_run_gains(tmp_path / "g64.json", p, runs).exists()

@@ -461,12 +461,24 @@ def _load() -> float:
     return os.getloadavg()[0]
 
 
+def _require_float64(what: str):
+    """RuntimeError unless JAX runs in float64: the stored gains go through the gain space's
+    jnp transform, which in float32 would round every written gain to ~7 digits (and change
+    its digest) without a word."""
+    if not jax.config.jax_enable_x64:
+        raise RuntimeError(f"{what} needs float64: call jax.config.update('jax_enable_x64', "
+                           "True) first (in float32 every stored gain would be rounded to "
+                           "~7 digits)")
+
+
 def save_run_gains(path, problem, runs, held_out: dict | None = None) -> pathlib.Path:
     """A gains file (ups3s_jax.control.save_gains, which validates every set) holding the tuned
     gains of every ok run of one problem of the methods benchmark as candidates (labels
     :func:`_run_label`), the lowest-loss run recommended (with ``held_out`` scores: the lowest
-    held-out 95th percentile)."""
+    held-out 95th percentile). Float64 only (:func:`_require_float64`)."""
     import jax.numpy as jnp
+
+    _require_float64("save_run_gains")
 
     ok = [r for r in runs if r["status"] == "ok" and r["best_loss"] is not None]
     if not ok:
@@ -803,6 +815,7 @@ def rescore_held_out(study_path="benchmarks/results/tuning_methods.json", proble
     from .report import robust_comparison, write_json
     from .robust import validation_plants
 
+    _require_float64("rescore_held_out")
     study = json.loads(pathlib.Path(study_path).read_text())
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
