@@ -49,6 +49,11 @@ embedded estimate alone and against the default's estimate (with the friction sw
 estimate), and the default with those ticks at 32 substeps; table
 benchmarks/results/accuracy_reversal.md.
 
+Part 1i, the conditioning check (``--parts twins``): each sweep again with the default and
+``ups3s_jax.conditioning.ConditioningCheck()`` (two twins per sample, start yaw -1e-5 / +1e-5
+rad), judged against the fine run with both flags (step and conditioning); table
+benchmarks/results/accuracy_twins.md.
+
 Part 1h, flags with and without the switching estimate (``--parts flags``): per sweep of
 OUT_DIR run with both plain and noswitch; table benchmarks/results/accuracy_flags_switch.md.
 Part 1g, the refinement branch under vmap (``--parts switch-batch``, run with ``--duration 2``):
@@ -352,6 +357,70 @@ def flags_table(out_dir: pathlib.Path, n: int, duration: float) -> str:
                 judged += f" ({int(keep.sum())} samples)"
         rows.append(f"| {gname} | {dist} | {sens} | {len(fa)} | {int(fb.sum())} / "
                     f"{int(fa.sum())} | {int(new.sum())} | {int((fb & ~fa).sum())} | {judged} |")
+    return "\n".join(rows) + "\n"
+
+
+def run_twins(out_dir: pathlib.Path, n: int, duration: float, order) -> dict:
+    """``--parts twins``: each sweep of ``order`` with the default RolloutConfig() and the
+    conditioning check (``ups3s_jax.conditioning.ConditioningCheck()``: two twins per sample,
+    start yaw -1e-5 / +1e-5 rad, tolerance 5e-3) into OUT_DIR/<sweep>_twins (resumable);
+    returns {folder name: wall s} of the runs made now."""
+    from ups3s_jax.conditioning import ConditioningCheck
+    from ups3s_jax.rollout import RolloutConfig
+    from ups3s_jax.sweeps import run_sweep
+    walls = {}
+    for gname, dist, sens in order:
+        folder = out_dir / folder_name(gname, dist, sens, "twins")
+        if (folder / "results.npz").exists():
+            continue
+        controller, gains = controller_and_gains(gname)
+        t0 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            run_sweep(spec_for(dist, n), controller, gains, duration=duration,
+                      config=RolloutConfig(), out_dir=folder, refine_substeps=0,
+                      sensors=sensors_for(sens), conditioning=ConditioningCheck())
+        walls[folder.name] = time.perf_counter() - t0
+        print(f"{folder.name}: {walls[folder.name]:.0f} s", flush=True)
+    return walls
+
+
+def twins_table(out_dir: pathlib.Path, n: int, duration: float) -> str:
+    """The table of ``--parts twins``: per sweep with a twins run and a fine run, the default
+    judged with both flags, the step's (``resolved``) and the conditioning check's
+    (``well_conditioned``), by the plain 1 % rule against the fine run (32 RK4 substeps)."""
+    rows = [f"# The default with the conditioning check against a 16x finer step ({n} x "
+            f"{duration:g} s sweeps; benchmarks/accuracy_study.py --parts twins)", "",
+            "Each sample run by the default RolloutConfig() with two twins (the start's yaw "
+            "offset by -1e-5 and +1e-5 rad; ups3s_jax.conditioning.ConditioningCheck(), "
+            "tolerance 5e-3 in relative mean z_c) and judged against the fine run (32 RK4 "
+            "substeps, the same plants and noise) by the plain 1 % rule. unresolved: the step's "
+            "in-scan diagnostic flags it (resolved False); ill-cond.: the check flags it "
+            "(spread > 5e-3); flagged: either. wrong: not flagged and off by more than 1 % in "
+            "mean z_c (from 1 s). ill-cond. only: flagged by the check alone, right (within 1 "
+            "%: false flags for the 1 % rule) / wrong (caught by the check alone). Spread of "
+            "the unflagged: largest twin spread among the samples neither flag marks.", "",
+            "| gains | distribution | sensors | samples | unresolved | ill-cond. | flagged | "
+            "wrong (unflagged, > 1 %) | largest error of the unflagged | ill-cond. only: right "
+            "/ wrong | spread of the unflagged: max |", "|---|---|---|---:|---:|---:|---:|---:|"
+            "---:|---|---:|"]
+    for gname, dist, sens in [(g, d, se) for se in SENSORS for d in DISTRIBUTIONS for g in GAINS]:
+        twins = load_samples(out_dir / folder_name(gname, dist, sens, "twins"))
+        fine = load_samples(out_dir / folder_name(gname, dist, sens, "fine"))
+        if twins is None or fine is None:
+            continue
+        a, rel = _rel_error(twins, fine)
+        unresolved = _flagged(a)
+        ill = ~a["metric/well_conditioned"].astype(bool) & ~a["metric/diverged"].astype(bool)
+        flagged = unresolved | ill
+        r = rel[~flagged]
+        only = ill & ~unresolved
+        spread = a["metric/zc_mean_spread"][~flagged]
+        rows.append(f"| {gname} | {dist} | {sens} | {len(rel)} | {int(unresolved.sum())} | "
+                    f"{int(ill.sum())} | {int(flagged.sum())} | {int(np.sum(r > WRONG))} | "
+                    f"{np.max(r) if r.size else float('nan'):.1e} | "
+                    f"{int(np.sum(only & (rel <= WRONG)))} / {int(np.sum(only & (rel > WRONG)))}"
+                    f" | {np.nanmax(spread) if spread.size else float('nan'):.1e} |")
     return "\n".join(rows) + "\n"
 
 
@@ -1320,6 +1389,12 @@ def main(argv=None):
     if "reversal" in parts:
         text = reversal_table(n=a.n_samples, duration=a.duration)
         (HERE / "results" / "accuracy_reversal.md").write_text(text)
+        print(text, flush=True)
+    if "twins" in parts:
+        if not a.table_only:
+            run_twins(out, a.n_samples, a.duration, sweep_order(a.sweeps))
+        text = twins_table(out, a.n_samples, a.duration)
+        (HERE / "results" / "accuracy_twins.md").write_text(text)
         print(text, flush=True)
     if "flags" in parts:
         text = flags_table(out, a.n_samples, a.duration)

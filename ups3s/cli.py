@@ -173,6 +173,16 @@ def cmd_simulate(args) -> int:
     finally:
         bar.finish()                     # an error or Ctrl-C starts on a line of its own
     print_summary(controller.name, traj)
+    if args.conditioning and not bool(traj.diverged):
+        from ups3s_jax.conditioning import check_conditioning, conditioning_line
+
+        print("checking conditioning (the rollout again with two twins, start yaw -1e-5 and "
+              "+1e-5 rad) ...", flush=True)
+        with warnings.catch_warnings():      # the step's warning was said above
+            warnings.simplefilter("ignore")
+            cond = check_conditioning(p, controller, gains, args.duration, sensors=sensors,
+                                      config=config, key=jax.random.PRNGKey(args.seed))
+        print(conditioning_line(cond))
     record = provenance(params=p, sensors=sensors, controller=controller,
                         gains=controller.default_gains() if gains is None else gains,
                         seed=args.seed, config=config, duration_s=args.duration,
@@ -234,6 +244,7 @@ def cmd_sweep(args) -> int:
     from ups3s_jax.plotting import save_figure
     from ups3s_jax.sweeps.plots import plot_distribution, plot_failure_map, plot_heatmap
     from ups3s_jax.sweeps.progress import ProgressBar
+    from ups3s_jax.conditioning import ConditioningCheck
     from ups3s_jax.sweeps.runner import run_sweep
     from ups3s_jax.sweeps.spec import describe
 
@@ -259,6 +270,7 @@ def cmd_sweep(args) -> int:
                            sensors=sensors, config=config, chunk_size=args.chunk_size,
                            out_dir=out, resume=not args.restart, max_chunks=args.max_chunks,
                            progress=bar, refine_substeps=args.refine_substeps,
+                           conditioning=ConditioningCheck() if args.conditioning else None,
                            on_ready=(lambda: _compiling_notice("the sweep's chunk program"))
                            if rank == 0 else None)
     finally:
@@ -405,8 +417,14 @@ def _add_sweep_arguments(sw, controllers, models) -> None:
     sw.add_argument("--ideal-valve", action="store_true", help="spool follows u instantly")
     sw.add_argument("--substeps", type=int, default=None, help="RK4 steps per control period")
     sw.add_argument("--refine-substeps", dest="refine_substeps", type=int, default=8,
-                    help="rerun diverged samples and samples with a chamber below -10 kPa with "
-                         "this many substeps once the sweep is done (default 8; 0: off)")
+                    help="rerun diverged samples and samples the step's accuracy diagnostic "
+                         "flags with this many substeps once the sweep is done (default 8; 0: "
+                         "off)")
+    sw.add_argument("--conditioning", action="store_true",
+                    help="run every sample with two twins (start yaw -1e-5, +1e-5 rad; 3x the "
+                         "cost) and count the samples whose mean z_c they move by more than "
+                         "0.5 %%: ill-conditioned, not determined by any step "
+                         "(ups3s_jax/conditioning.py)")
     sw.add_argument("--chunk-size", type=int, default=64, help="samples per compiled call")
     sw.add_argument("--max-chunks", type=int, default=None,
                     help="stop after this many new chunks (a rerun resumes)")
@@ -507,6 +525,9 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict]:
                      help="override a plant or sensor parameter (repeatable), e.g. "
                           "bulk_modulus=2e8, platform_com[2]=0.15, external_torque=0,0,20, "
                           "sensors.displacement_noise_std=0")
+    sim.add_argument("--conditioning", action="store_true",
+                     help="also run two twins (start yaw -1e-5, +1e-5 rad) and say whether mean "
+                          "z_c is determined to 0.5 %% (3x the cost; ups3s_jax/conditioning.py)")
     sim.add_argument("--csv", action="store_true",
                      help="also write the trajectory as CSV (one row per control sample)")
     sim.add_argument("--out", default="out/simulate", help="output folder")

@@ -23,6 +23,11 @@ For a trajectory of N samples at the control period dt (s):
                              (True when the solver gives no estimate)
   worst_error_time           s, the tick with the largest estimate
   refined_ticks              -, ticks integrated again with RolloutConfig.refine_substeps
+  zc_mean_spread             -, with a conditioning check (``ups3s_jax.conditioning``): the
+                             largest relative deviation of a twin's zc_mean from the sample's
+                             (NaN without the check, or when the sample diverged)
+  well_conditioned           bool, zc_mean_spread <= the check's tolerance (True without the
+                             check)
 
 A diverged run gives NaN for every z_c, yaw, force and pressure statistic (nothing is averaged
 over garbage); its saturation and end-stop times count the samples before it diverged.
@@ -40,8 +45,8 @@ METRICS = ("zc_mean", "zc_peak", "zc_rms", "zc_mean_whole", "zc_peak_whole", "zc
            "yaw_error_peak", "yaw_error_rms", "peak_leg_force", "peak_pressure", "min_pressure",
            "saturation_time", "end_stop_time", "max_overtravel", "end_stop", "diverged",
            "first_bad_time", "local_error", "resolved", "worst_error_time",
-           "refined_ticks")
-BOOL_METRICS = ("end_stop", "diverged", "resolved")
+           "refined_ticks", "zc_mean_spread", "well_conditioned")
+BOOL_METRICS = ("end_stop", "diverged", "resolved", "well_conditioned")
 
 
 def sample_metrics(traj, stroke, t_start, dt) -> dict:
@@ -87,6 +92,9 @@ def sample_metrics(traj, stroke, t_start, dt) -> dict:
         "diverged": div,
         "first_bad_time": jnp.asarray(traj.first_bad_time, dtype),
         **_accuracy(traj, dtype),
+        # filled in by the sweep's conditioning check when it runs (runner._one_sample)
+        "zc_mean_spread": nan,
+        "well_conditioned": jnp.asarray(True),
     }
 
 

@@ -145,6 +145,13 @@ def print_summary(result, stream=None) -> None:
         p(f"  {s['n_unresolved']} sample(s) NOT RESOLVED by the step (local error estimate over "
           f"its tolerance; excluded from the statistics; rerun them with more --substeps, "
           f"docs/model.md section 6): {shown}" + (" ..." if s["n_unresolved"] > 10 else ""))
+    if s.get("conditioning_checked"):
+        shown = s["ill_conditioned_samples"][:10]
+        p(f"  conditioning check: {s['n_ill_conditioned']} sample(s) ILL-CONDITIONED (a twin "
+          f"with the start's yaw offset by a few 1e-5 rad moves mean z_c by more than the "
+          f"check's tolerance: their value is one draw of a sensitive loop, kept in the "
+          f"statistics; docs/model.md section 6)" + (f": {shown}" if shown else "")
+          + (" ..." if s["n_ill_conditioned"] > 10 else ""))
     if isinstance(result.timing.get("refinement"), str):
         p(f"  refinement {result.timing['refinement']}")
     if s["diverged_samples"]:

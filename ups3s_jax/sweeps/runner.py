@@ -66,6 +66,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from ..control import (Controller, gains_from_dict, gains_to_dict, get_controller,
                        validate_gains)
 from ..params import Params, default_params, validate_params
+from ..conditioning import ConditioningCheck, relative_spread, run_with_twins
 from ..io import atomic_open, atomic_savez, atomic_write_text, npz_damage
 from ..provenance import code_version
 from ..references import Reference, check_reference, paper_motion
@@ -112,19 +113,33 @@ def initialize_distributed(coordinator_address: str | None = None, num_processes
 # ---------------------------------------------------------------------------------------------
 # the compiled chunk program
 
-def _one_sample(p, s, k, t_start, gains, refs, controller, config):
-    traj = run_from_rest(p, controller, gains, refs, k, s, config)
-    return sample_metrics(traj, p.stroke, t_start, config.dt)
+def _one_sample(p, s, k, t_start, gains, refs, controller, config, conditioning=None):
+    """The METRICS of one sample; with a :class:`ConditioningCheck` the rollout runs with its
+    twins (``conditioning.run_with_twins``) and ``zc_mean_spread`` / ``well_conditioned`` say
+    whether its mean z_c is determined (NaN / True without the check)."""
+    if conditioning is None:
+        traj = run_from_rest(p, controller, gains, refs, k, s, config)
+        return sample_metrics(traj, p.stroke, t_start, config.dt)
+    trajs = run_with_twins(p, controller, gains, refs, k, s, config, conditioning)
+    every = jax.vmap(sample_metrics, in_axes=(0, None, None, None))(trajs, p.stroke, t_start,
+                                                                    config.dt)
+    out = {k: v[0] for k, v in every.items()}
+    zc = every["zc_mean"]
+    spread = relative_spread(zc[0], zc[1:])
+    out["zc_mean_spread"] = spread
+    out["well_conditioned"] = ~(spread > conditioning.tolerance)  # NaN (diverged): no verdict
+    return out
 
 
-@functools.partial(jax.jit, static_argnames=("controller", "config", "mesh"))
+@functools.partial(jax.jit, static_argnames=("controller", "config", "mesh", "conditioning"))
 def _chunk(params_b, sensors_b, keys_b, t_start, gains, refs, *, controller: Controller,
-           config: RolloutConfig, mesh: Mesh):
+           config: RolloutConfig, mesh: Mesh, conditioning: ConditioningCheck | None = None):
     """One chunk: the vmapped rollout of a batch, shard_mapped over ``mesh``'s sample axis.
-    Compiled once per (controller, config, mesh, shapes): controllers and configs are hashable
-    values, so equal ones reuse jit's cache."""
+    Compiled once per (controller, config, mesh, conditioning check, shapes): controllers,
+    configs and checks are hashable values, so equal ones reuse jit's cache."""
     def sweep_chunk(params_b, sensors_b, keys_b, t_start, gains, refs):
-        one = functools.partial(_one_sample, controller=controller, config=config)
+        one = functools.partial(_one_sample, controller=controller, config=config,
+                                conditioning=conditioning)
         return jax.vmap(one, in_axes=(0, 0, 0, None, None, None))(
             params_b, sensors_b, keys_b, t_start, gains, refs)
 
@@ -142,17 +157,21 @@ class ChunkProgram(NamedTuple):
     controller: Controller
     config: RolloutConfig
     mesh: Mesh
+    conditioning: ConditioningCheck | None = None
 
     def __call__(self, params_b, sensors_b, keys_b, t_start, gains, refs):
         return _chunk(params_b, sensors_b, keys_b, t_start, gains, refs,
-                      controller=self.controller, config=self.config, mesh=self.mesh)
+                      controller=self.controller, config=self.config, mesh=self.mesh,
+                      conditioning=self.conditioning)
 
 
-def chunk_program(controller: Controller, config: RolloutConfig, devices) -> ChunkProgram:
-    """The chunk program of ``controller`` and ``config`` sharded over ``devices``; every chunk
-    (and every sweep with an equal controller, config and horizon) reuses one compiled
-    program (jit's own cache: no global cache here)."""
-    return ChunkProgram(controller, config, Mesh(np.array(tuple(devices)), ("samples",)))
+def chunk_program(controller: Controller, config: RolloutConfig, devices,
+                  conditioning: ConditioningCheck | None = None) -> ChunkProgram:
+    """The chunk program of ``controller``, ``config`` (and the conditioning check, if any)
+    sharded over ``devices``; every chunk (and every sweep with an equal controller, config,
+    check and horizon) reuses one compiled program (jit's own cache: no global cache here)."""
+    return ChunkProgram(controller, config, Mesh(np.array(tuple(devices)), ("samples",)),
+                        conditioning)
 
 
 def _place(tree, mesh, spec):
@@ -335,6 +354,10 @@ def summarize(result: SweepResult, list_limit: int = 1000) -> dict:
     end = done & m["end_stop"].astype(bool)
     sat = done & (m["saturation_time"] > 0)
     unresolved = ok & _unresolved(m)
+    # results saved before the conditioning check have neither metric
+    ill = ok & ~np.asarray(m.get("well_conditioned", np.ones(result.n, bool))).astype(bool)
+    spread = np.asarray(m.get("zc_mean_spread", np.full(result.n, np.nan)), float)
+    checked = bool(np.any(done & np.isfinite(spread)))
     trusted = result.trusted()
     refined = done & (np.asarray(m.get("refined_substeps", np.zeros(result.n))) > 0)
     out = {
@@ -353,16 +376,25 @@ def summarize(result: SweepResult, list_limit: int = 1000) -> dict:
         "unresolved_definition": "the rollout's local error estimate above "
                                  "rollout.RESOLVED_ERROR at some tick (refined or not; "
                                  "docs/model.md section 6)",
+        "conditioning_checked": checked,
+        "n_ill_conditioned": int(ill.sum()) if checked else None,
+        "ill_conditioned_samples": np.flatnonzero(ill)[:list_limit].tolist() if checked
+        else None,
+        "ill_conditioned_definition": "mean z_c moved by more than the conditioning check's "
+                                      "tolerance by a twin whose start yaw is offset by a few "
+                                      "1e-5 rad (ups3s_jax.conditioning; kept in the "
+                                      "statistics as one draw of a sensitive loop)",
         "failure_definition": "diverged or end-stop contact (displacement outside [0, S])",
         "statistics_exclude": "diverged and unresolved samples (and samples not yet done)",
         "diverged_samples": np.flatnonzero(div)[:list_limit].tolist(),
         "end_stop_samples": np.flatnonzero(end)[:list_limit].tolist(),
         "metrics": {k: _stats(np.where(trusted, np.asarray(m[k], float), np.nan))
-                    for k in METRICS if k not in BOOL_METRICS + ("first_bad_time",)},
+                    for k in METRICS if k not in BOOL_METRICS + ("first_bad_time",) and k in m},
     }
     if unresolved.any():
         out["metrics_all"] = {k: _stats(np.where(ok, np.asarray(m[k], float), np.nan))
-                              for k in METRICS if k not in BOOL_METRICS + ("first_bad_time",)}
+                              for k in METRICS
+                              if k not in BOOL_METRICS + ("first_bad_time",) and k in m}
     if div.any():
         out["first_bad_time_of_diverged"] = _stats(np.where(div, m["first_bad_time"], np.nan))
         out["diverged_values"] = {k: v[div][:20].tolist() for k, v in result.values.items()}
@@ -442,12 +474,14 @@ class SweepInputs(NamedTuple):
     t_start: float
     chunk_size: int
     dtype: Any
+    conditioning: ConditioningCheck | None = None
 
 
 def resolve_inputs(spec: SweepSpec, controller, gains, *, duration: float,
                    reference: Reference | None, t_start: float, sensors: SensorConfig | None,
                    config: RolloutConfig, nominal: Params | None, chunk_size,
-                   max_chunks=None) -> SweepInputs:
+                   max_chunks=None, conditioning: ConditioningCheck | None = None
+                   ) -> SweepInputs:
     """Defaults filled in and every input checked, every sample included (block by block, so
     memory stays bounded): ``ValueError`` naming the field, value and sample."""
     nominal = default_params() if nominal is None else nominal
@@ -462,6 +496,11 @@ def resolve_inputs(spec: SweepSpec, controller, gains, *, duration: float,
                                    or max_chunks < 0):
         raise ValueError(f"max_chunks = {max_chunks!r} is not allowed: must be an integer >= 0")
     config.plant.check()
+    if conditioning is not None:
+        if not isinstance(conditioning, ConditioningCheck):
+            raise ValueError(f"conditioning = {conditioning!r} is not allowed: must be None or "
+                             "a ups3s_jax.conditioning.ConditioningCheck")
+        conditioning.check()
     if isinstance(controller, str):
         controller = get_controller(controller, config.dt)
     gains, gains_source = _resolve_gains(controller, gains)
@@ -481,7 +520,7 @@ def resolve_inputs(spec: SweepSpec, controller, gains, *, duration: float,
         pts = sample_points(spec, idx, nominal, sensors, dtype)
         validate_points(pts["values"], nominal, sensors, idx)
     return SweepInputs(spec, controller, gains, gains_source, nominal, sensors, config,
-                       reference, paper, float(t_start), chunk_size, dtype)
+                       reference, paper, float(t_start), chunk_size, dtype, conditioning)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -528,6 +567,9 @@ def plan_sweep(inputs: SweepInputs, devices=None) -> SweepPlan:
         "reference_planned_with": "nominal parameters",
         "xla": result_settings(),     # changes results at ~1e-14 (ups3s_jax/runtime.py)
     }
+    if inputs.conditioning is not None:   # absent without the check: earlier folders resume
+        definition["conditioning"] = {"yaw_offsets_rad": list(inputs.conditioning.yaw_offsets),
+                                      "tolerance": inputs.conditioning.tolerance}
     fingerprint = _fingerprint(definition)
     meta = {**definition, "fingerprint": fingerprint, "code_version": code_version(),
             "seed": spec.seed}
@@ -536,8 +578,11 @@ def plan_sweep(inputs: SweepInputs, devices=None) -> SweepPlan:
     n_proc, rank = jax.process_count(), jax.process_index()
     devices = tuple(jax.local_devices() if devices is None else devices)
     batch = math.ceil(inputs.chunk_size / len(devices)) * len(devices)
-    # a chunk holds `batch` rollouts at once: refuse one that cannot fit before anything runs
-    check_rollout_memory(int(inputs.reference.t.shape[0]), config.dt, inputs.dtype, batch)
+    # a chunk holds `batch` rollouts (each with its twins) at once: refuse one that cannot fit
+    # before anything runs
+    twins = 0 if inputs.conditioning is None else len(inputs.conditioning.yaw_offsets)
+    check_rollout_memory(int(inputs.reference.t.shape[0]), config.dt, inputs.dtype,
+                         batch * (1 + twins))
     mine = tuple(c for c in range(n_chunks) if c % n_proc == rank)
     return SweepPlan(definition, fingerprint, meta, n, n_chunks, mine, rank, n_proc, devices,
                      batch)
@@ -736,7 +781,8 @@ class ChunkRunner:
 
     def __init__(self, inputs: SweepInputs, plan: SweepPlan):
         self.inputs, self.plan = inputs, plan
-        self.program = chunk_program(inputs.controller, inputs.config, plan.devices)
+        self.program = chunk_program(inputs.controller, inputs.config, plan.devices,
+                                     inputs.conditioning)
         mesh = self.program.mesh
         self.mesh = mesh
         self.t_start = _place(jnp.asarray(inputs.t_start, inputs.dtype), mesh, P())
@@ -968,7 +1014,7 @@ def refine_results(metrics: dict, runner: ChunkRunner, store: SweepStore | None,
     if todo:
         inputs = runner.inputs
         program = chunk_program(inputs.controller, inputs.config._replace(substeps=substeps),
-                                runner.plan.devices)
+                                runner.plan.devices, inputs.conditioning)
         for start in range(0, len(todo), size):
             idx = np.asarray(todo[start:start + size], np.int64)
             _, res = runner.compute(idx, program, size)
@@ -998,7 +1044,8 @@ def run_sweep(spec: SweepSpec, controller: str | Controller = "pid", gains=None,
               progress: Callable[[dict], Any] | None = None, devices=None,
               gather: bool = True, refine_substeps: int | None = 8,
               log: Callable[[str], Any] | None = None,
-              on_ready: Callable[[], Any] | None = None) -> SweepResult:
+              on_ready: Callable[[], Any] | None = None,
+              conditioning: ConditioningCheck | None = None) -> SweepResult:
     """Run every sample of ``spec`` with ``controller`` and return a :class:`SweepResult`.
 
     Args:
@@ -1033,6 +1080,12 @@ def run_sweep(spec: SweepSpec, controller: str | Controller = "pid", gains=None,
         ``refined_substeps`` metric (0: not rerun). None or 0, or no more substeps than
         ``config``: no refinement. Single-process runs only (a multi-process run reports the
         samples and leaves them). Saved in ``out_dir/refined.npz``, loaded again on resume.
+      conditioning: a :class:`ups3s_jax.conditioning.ConditioningCheck` runs every sample with
+        its twins (the start's yaw offset by a few 1e-5 rad; M extra rollouts per sample, in the
+        same program) and fills the metrics ``zc_mean_spread`` and ``well_conditioned``: an
+        ill-conditioned sample's mean z_c is not determined to the check's tolerance by any
+        step (counted and listed in the summary, kept in the statistics as one draw of its
+        loop). None (default): not checked (spread NaN, well_conditioned True).
     Raises: ValueError for a bad spec, an invalid sample (naming field and sample) or a
       different sweep already in ``out_dir``; :class:`SweepInterrupted` (a KeyboardInterrupt)
       on Ctrl-C, saying how many chunks are saved.
@@ -1045,7 +1098,8 @@ def run_sweep(spec: SweepSpec, controller: str | Controller = "pid", gains=None,
     log = _default_log if log is None else log
     inputs = resolve_inputs(spec, controller, gains, duration=duration, reference=reference,
                             t_start=t_start, sensors=sensors, config=config, nominal=nominal,
-                            chunk_size=chunk_size, max_chunks=max_chunks)
+                            chunk_size=chunk_size, max_chunks=max_chunks,
+                            conditioning=conditioning)
     plan = plan_sweep(inputs, devices)
     store = open_store(out_dir, plan, resume, log)
     if on_ready is not None:
@@ -1111,7 +1165,8 @@ def load_sweep(out_dir) -> SweepResult:
             done[idx] = True
             proc[idx] = z["process_index"]
             for k in METRICS:
-                metrics[k][idx] = z[f"metric/{k}"]
+                if f"metric/{k}" in z.files:   # chunks written before a metric existed
+                    metrics[k][idx] = z[f"metric/{k}"]
             for k in spec.targets:
                 values[k][idx] = z[f"value/{k}"]
     return SweepResult(spec, metrics, values, np.arange(n) // spec.n_samples,
