@@ -21,8 +21,12 @@ runs. Sections (default: all):
             in-scan error estimate) against the former path (``RolloutConfig(solver=RK4())``,
             the same states without the estimate): a 10 s compound rollout, and a batch of 256 2 s rollouts sharded over the
             host devices (bulk modulus 2e8 .. 1.4e9 Pa), in ms per simulated second; ratios.
-            Also rows for ETDRK4 at one step per tick and for the default with its stages
-            written out (``stage_loop=False``, no substep loop).
+            Also rows for ETDRK4 at one step per tick, for the default with its stages
+            written out (``stage_loop=False``, no substep loop), and a cost floor: one plant
+            right-hand side per tick (explicit Euler, not a usable scheme).
+  conditioning  a 64-sample x 10 s sweep (standard distributions) with and without the
+            conditioning check (ups3s_jax/conditioning.py: two twins per sample), same process,
+            alternating: wall time and ratio.
   gradient  gradient of a tuning loss (mean smooth z_c^2, w.r.t. the controller gains) through
             the rollout: time as a multiple of the forward loss, XLA memory analysis, and the
             process RSS from /proc (fresh subprocess; peak reset at its start, since a child
@@ -49,6 +53,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import functools
 import importlib.util
 import json
 import math
@@ -65,8 +70,36 @@ HERE = pathlib.Path(__file__).resolve().parent
 ROOT = HERE.parent
 RECOMMENDED_XLA_FLAGS = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000"
 ALL_SECTIONS = ("peer", "compile", "single", "substeps", "batch", "horizon", "solvers",
-                "gradient", "float32")
+                "conditioning", "gradient", "float32")
 QUICK_SECTIONS = ("peer", "compile", "single", "batch", "gradient", "float32")
+
+
+@functools.lru_cache(maxsize=None)
+def _euler_floor_class():
+    """The solvers section's cost floor (defined on first use: this script sets XLA's flags
+    before it imports jax)."""
+    import dataclasses
+
+    import jax
+
+    from ups3s_jax.integrate import Solver
+
+    @dataclasses.dataclass(frozen=True)
+    class EulerFloor(Solver):
+        """Explicit Euler without an estimate: one right-hand side per step."""
+
+        name = "euler-floor"
+        evaluations_in_loop = False
+
+        def step(self, rhs, state, solver_state, h, stage_loop: bool = True):
+            rate = rhs(state)
+            return jax.tree.map(lambda s, r: s + h * r, state, rate), None, None
+
+    return EulerFloor
+
+
+def _EulerFloor():
+    return _euler_floor_class()()
 
 
 def _set_xla_flags(mode: str):
@@ -249,6 +282,12 @@ class Bench:
         n = ups.RolloutConfig().substeps
         configs["default, stages written out"] = ups.RolloutConfig(stage_loop=False,
                                                                    substep_unroll=n)
+        # a cost floor, not a scheme: one right-hand side per tick (explicit Euler at
+        # h = 1 ms, inaccurate and unstable on stiff plants): what any scheme with at least
+        # one plant evaluation per tick costs at least, with the same sensors, controller and
+        # record around it (the bound of docs/performance.md on the speed target)
+        configs["floor: 1 RHS per tick (explicit Euler, not usable)"] = ups.RolloutConfig(
+            solver=_EulerFloor(), substeps=1)
         out = {"duration_s": duration, "batch_duration_s": batch_duration, "batch": size,
                "controller": self.controller_name, "rows": {}}
         devices = jax.local_devices()
@@ -310,6 +349,44 @@ class Bench:
         spec = PartitionSpec("samples")
         return jax.jit(jax.shard_map(batch, mesh=mesh, in_specs=(spec, spec), out_specs=spec,
                                      check_vma=False))
+
+    def section_conditioning(self, duration, size, repeats):
+        """A sweep (``run_sweep``, in memory, the standard distributions, the default step)
+        with and without the conditioning check, alternating, after one warm-up call each
+        (which compiles): wall s per call, medians, and their ratio."""
+        import warnings
+
+        from ups3s_jax.conditioning import ConditioningCheck
+        from ups3s_jax.sweeps import run_sweep
+        from ups3s_jax.sweeps.spec import SweepSpec
+        from ups3s_jax.sweeps.standard import standard_distributions
+        spec = SweepSpec(distributions=dict(standard_distributions()), n_samples=size, seed=0)
+        kinds = {"without the check": None, "with the check (2 twins)": ConditioningCheck()}
+
+        def call(check):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                t0 = time.perf_counter()
+                r = run_sweep(spec, self.controller_name, duration=duration, chunk_size=size,
+                              t_start=min(1.0, duration / 2),
+                              refine_substeps=0, conditioning=check)
+                return time.perf_counter() - t0, r
+
+        times = {k: [] for k in kinds}
+        first = {k: call(c)[0] for k, c in kinds.items()}
+        for _ in range(repeats):
+            for k, c in kinds.items():
+                times[k].append(call(c)[0])
+        _, with_check = call(kinds["with the check (2 twins)"])
+        out = {"duration_s": duration, "samples": size, "controller": self.controller_name,
+               "rows": {k: {"first_call_s": first[k], "runs_s": times[k],
+                            "median_s": _median(times[k]),
+                            "ms_per_sim_s_per_sample": _median(times[k]) / duration / size * 1e3}
+                        for k in kinds},
+               "n_ill_conditioned": with_check.summary()["n_ill_conditioned"]}
+        a, b = (out["rows"][k]["median_s"] for k in kinds)
+        out["ratio_with_over_without"] = b / a
+        return out
 
     def section_batch(self, duration, sizes, repeats):
         jax, jnp = self.jax, self.jnp
@@ -664,6 +741,18 @@ def markdown(res) -> str:
                          f"| {_fmt(r['per_rollout_s'])} "
                          f"| {_fmt(r['compile_s'])} | {r['diverged']} |")
         lines.append("")
+    cd = res.get("conditioning")
+    if cd:
+        lines += [f"## The conditioning check's cost (same run; {cd['controller']}, sweep of "
+                  f"{cd['samples']} samples x {cd['duration_s']:g} s, standard distributions, "
+                  "in memory)", "",
+                  "| sweep | median wall s | ms per simulated s per sample | first call (compile) |",
+                  "|---|---:|---:|---:|"]
+        for label, r in cd["rows"].items():
+            lines.append(f"| {label} | {r['median_s']:.2f} | {r['ms_per_sim_s_per_sample']:.2f}"
+                         f" | {r['first_call_s']:.1f} s |")
+        lines += ["", f"with / without: {cd['ratio_with_over_without']:.2f}x; "
+                  f"ill-conditioned samples: {cd['n_ill_conditioned']}", ""]
     sv = res.get("solvers")
     if sv:
         lines += [f"## Solvers, before / after (same run; {sv['controller']}, single "
@@ -763,6 +852,10 @@ def main(argv=None):
         log("solvers ...")
         res["solvers"] = bench.section_solvers(horizon, 0.5 if quick else 2.0,
                                                64 if quick else 256, reps)
+    if "conditioning" in sections:
+        log("conditioning ...")
+        res["conditioning"] = bench.section_conditioning(1.0 if quick else 10.0,
+                                                         16 if quick else 64, 3)
     if "gradient" in sections:
         log("gradient (subprocess) ...")
         res["gradient"] = _run_worker("gradient", {"duration": horizon, "repeats": 3,

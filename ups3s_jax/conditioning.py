@@ -18,11 +18,12 @@ conditioned loop moves in proportion to the offset (1e-5 rad moves a nominal rol
 by ~1e-5 relative), so the check separates the two kinds by orders of magnitude
 (docs/model.md section 6, "The conditioning check").
 
-It costs ``M`` extra rollouts (3x a plain run by default; the twins run in the same vmapped
+It costs ``M`` extra rollouts (a 64 x 10 s sweep: 3.7x the plain one, docs/performance.md; the
+twins run in the same vmapped
 program), so it is opt-in: ``run_sweep(..., conditioning=ConditioningCheck())`` (CLI
 ``ups3s sweep --conditioning``) adds the per-sample metrics ``zc_mean_spread`` and
-``well_conditioned``; :func:`check_conditioning` (CLI ``ups3s simulate --conditioning``) checks
-one simulation.
+``well_conditioned``; ``simulation.check_conditioning`` (CLI ``ups3s simulate --conditioning``)
+checks one simulation.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ from .plant import PlantState, initial_state
 from .rollout import RolloutConfig, Trajectory, run_closed_loop
 
 __all__ = ["ConditioningCheck", "perturbed_starts", "run_with_twins", "relative_spread",
-           "twin_mean_zc", "check_conditioning", "conditioning_line", "MAX_YAW_OFFSET"]
+           "twin_mean_zc", "conditioning_line", "MAX_YAW_OFFSET"]
 
 # rad: the largest start offset the check accepts (a check, not a different start: the
 # inclinometer's noise is 5.6e-4 rad)
@@ -123,46 +124,8 @@ def twin_mean_zc(p: Params, controller, gains, refs: ReferenceSample, key, senso
     return jnp.where(tr.diverged, jnp.nan, zc), tr.diverged
 
 
-def check_conditioning(p: Params, controller="compound", gains=None, duration: float = 10.0,
-                       *, t_start: float = 1.0, key=None, sensors=None,
-                       config: RolloutConfig = RolloutConfig(),
-                       check: ConditioningCheck = ConditioningCheck()) -> dict:
-    """Run one simulation (as ``simulation.simulate``: paper motion from rest, noise key
-    default PRNGKey(0)) with its twins and say whether its mean z_c (from ``t_start`` s) is
-    determined to ``check.tolerance``.
-
-    Returns {"zc_mean": rad (the rollout's), "twins": [rad, ...], "yaw_offsets": [rad, ...],
-    "spread": relative, "tolerance", "well_conditioned": bool (False also when a twin diverged),
-    "diverged": bool (the rollout itself)}. Raises ValueError for a bad check, ``t_start``
-    or input (``simulation.check_inputs``)."""
-    import numpy as np
-
-    from .rollout import reference_samples
-    from .simulation import _strong, check_inputs
-
-    check.check()
-    controller, gains, reference, sensors = check_inputs(p, controller, gains, duration,
-                                                         sensors=sensors, config=config)
-    t_last = float(np.asarray(reference.t)[-1])
-    if not (isinstance(t_start, (int, float)) and 0.0 <= t_start < t_last):
-        raise ValueError(f"t_start = {t_start!r} s is not allowed: the metric window must "
-                         f"start within the run (0 .. {t_last:g} s)")
-    key = jax.random.PRNGKey(0) if key is None else key
-    refs = reference_samples(reference, p)
-    zc, diverged = twin_mean_zc(_strong(p), controller, _strong(gains), refs, key,
-                                _strong(sensors), jnp.asarray(t_start, p.stroke.dtype),
-                                config, check)
-    zc, diverged = np.asarray(zc), np.asarray(diverged)
-    spread = float(relative_spread(zc[0], zc[1:]))
-    return {"zc_mean": float(zc[0]), "twins": [float(v) for v in zc[1:]],
-            "yaw_offsets": list(check.yaw_offsets), "spread": spread,
-            "tolerance": check.tolerance,
-            "well_conditioned": bool(np.isfinite(spread) and spread <= check.tolerance),
-            "diverged": bool(diverged[0])}
-
-
 def conditioning_line(result: dict) -> str:
-    """One summary line for :func:`check_conditioning`'s result."""
+    """One summary line for ``simulation.check_conditioning``'s result."""
     offs = ", ".join(f"{d:+.0e}" for d in result["yaw_offsets"])
     if result["diverged"]:
         return "conditioning: not checked (the rollout diverged)"

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .conditioning import ConditioningCheck, relative_spread, twin_mean_zc
 from .control import Controller, get_controller, validate_gains
 from .fields import field_infos
 from .params import Params, validate_params
@@ -24,7 +25,8 @@ from .rollout import (RolloutConfig, Trajectory, accuracy_summary, loop_inputs, 
                       loop_ticks, loop_trajectory, reference_samples, run_from_rest)
 from .sensors import SensorConfig, validate_sensors
 
-__all__ = ["simulate", "check_inputs", "control_times", "compiled_rollout", "rollout_in_parts",
+__all__ = ["simulate", "check_inputs", "check_conditioning", "control_times", "compiled_rollout",
+           "rollout_in_parts",
            "rollout_memory", "check_rollout_memory", "UnresolvedStepWarning", "unresolved_message"]
 
 # Memory of one rollout per control step, as a multiple of the Trajectory it returns: the compiled
@@ -277,3 +279,38 @@ def simulate(p: Params, controller: str | Controller = "pid", gains=None, durati
     if message is not None:
         warnings.warn(message, UnresolvedStepWarning, stacklevel=2)
     return traj
+
+
+def check_conditioning(p: Params, controller="compound", gains=None, duration: float = 10.0,
+                       *, t_start: float = 1.0, key=None, sensors=None,
+                       config: RolloutConfig = RolloutConfig(),
+                       check: ConditioningCheck | None = None) -> dict:
+    """Run one simulation (as :func:`simulate`: paper motion from rest, noise key default
+    PRNGKey(0)) with its twins (``conditioning.ConditioningCheck``, default two twins at
+    -1e-5 / +1e-5 rad, tolerance 5e-3) and say whether its mean z_c (from ``t_start`` s) is
+    determined to ``check.tolerance``.
+
+    Returns {"zc_mean": rad (the rollout's), "twins": [rad, ...], "yaw_offsets": [rad, ...],
+    "spread": relative, "tolerance", "well_conditioned": bool (False also when a twin diverged),
+    "diverged": bool (the rollout itself)}. Raises ValueError for a bad check, ``t_start``
+    or input (:func:`check_inputs`)."""
+    check = ConditioningCheck() if check is None else check
+    check.check()
+    controller, gains, reference, sensors = check_inputs(p, controller, gains, duration,
+                                                         sensors=sensors, config=config)
+    t_last = float(np.asarray(reference.t)[-1])
+    if not (isinstance(t_start, (int, float)) and 0.0 <= t_start < t_last):
+        raise ValueError(f"t_start = {t_start!r} s is not allowed: the metric window must "
+                         f"start within the run (0 .. {t_last:g} s)")
+    key = jax.random.PRNGKey(0) if key is None else key
+    refs = reference_samples(reference, p)
+    zc, diverged = twin_mean_zc(_strong(p), controller, _strong(gains), refs, key,
+                                _strong(sensors), jnp.asarray(t_start, p.stroke.dtype),
+                                config, check)
+    zc, diverged = np.asarray(zc), np.asarray(diverged)
+    spread = float(relative_spread(zc[0], zc[1:]))
+    return {"zc_mean": float(zc[0]), "twins": [float(v) for v in zc[1:]],
+            "yaw_offsets": list(check.yaw_offsets), "spread": spread,
+            "tolerance": check.tolerance,
+            "well_conditioned": bool(np.isfinite(spread) and spread <= check.tolerance),
+            "diverged": bool(diverged[0])}

@@ -152,6 +152,9 @@ def print_summary(result, stream=None) -> None:
           f"check's tolerance: their value is one draw of a sensitive loop, kept in the "
           f"statistics; docs/model.md section 6)" + (f": {shown}" if shown else "")
           + (" ..." if s["n_ill_conditioned"] > 10 else ""))
+    else:
+        p("  conditioning: not checked (--conditioning, run_sweep(conditioning=...): two twins "
+          "per sample flag the samples whose mean z_c no step determines; 3-4x the cost)")
     if isinstance(result.timing.get("refinement"), str):
         p(f"  refinement {result.timing['refinement']}")
     if s["diverged_samples"]:
