@@ -119,6 +119,8 @@ def configs():
     from ups3s_jax.integrate import ETDRK4, RK4, RK4Embedded
     from ups3s_jax.rollout import RolloutConfig
     return {"plain": RolloutConfig(),                       # the default: flag, no refinement
+            # the default with the conditioning check (two twins per sample; part 1i)
+            "twins": RolloutConfig(),
             # the default's diagnostic before the friction switching estimate (2026-12-24):
             # the same states (to round-off), the embedded estimate alone
             "noswitch": RolloutConfig(switch_estimate=False),
@@ -180,6 +182,10 @@ def sweep_order(text: str | None):
 
 def run_sweeps(out_dir: pathlib.Path, n: int, duration: float, which=("fine", "plain", "refined"),
                order=None):
+    """Each config of ``which`` on each sweep of ``order`` into OUT_DIR/<sweep>_<config>
+    (resumable; a finished folder is skipped); "twins" is the default with the conditioning
+    check (``ups3s_jax.conditioning.ConditioningCheck()``, part 1i)."""
+    from ups3s_jax.conditioning import ConditioningCheck
     from ups3s_jax.sweeps import run_sweep
     cfgs = configs()
     for label in which:
@@ -193,7 +199,8 @@ def run_sweeps(out_dir: pathlib.Path, n: int, duration: float, which=("fine", "p
                 warnings.simplefilter("ignore")
                 run_sweep(spec_for(dist, n), controller, gains, duration=duration,
                           config=cfgs[label], out_dir=folder, refine_substeps=0,
-                          sensors=sensors_for(sens))
+                          sensors=sensors_for(sens),
+                          conditioning=ConditioningCheck() if label == "twins" else None)
             print(f"{folder.name}: {time.perf_counter() - t0:.0f} s", flush=True)
 
 
@@ -358,31 +365,6 @@ def flags_table(out_dir: pathlib.Path, n: int, duration: float) -> str:
         rows.append(f"| {gname} | {dist} | {sens} | {len(fa)} | {int(fb.sum())} / "
                     f"{int(fa.sum())} | {int(new.sum())} | {int((fb & ~fa).sum())} | {judged} |")
     return "\n".join(rows) + "\n"
-
-
-def run_twins(out_dir: pathlib.Path, n: int, duration: float, order) -> dict:
-    """``--parts twins``: each sweep of ``order`` with the default RolloutConfig() and the
-    conditioning check (``ups3s_jax.conditioning.ConditioningCheck()``: two twins per sample,
-    start yaw -1e-5 / +1e-5 rad, tolerance 5e-3) into OUT_DIR/<sweep>_twins (resumable);
-    returns {folder name: wall s} of the runs made now."""
-    from ups3s_jax.conditioning import ConditioningCheck
-    from ups3s_jax.rollout import RolloutConfig
-    from ups3s_jax.sweeps import run_sweep
-    walls = {}
-    for gname, dist, sens in order:
-        folder = out_dir / folder_name(gname, dist, sens, "twins")
-        if (folder / "results.npz").exists():
-            continue
-        controller, gains = controller_and_gains(gname)
-        t0 = time.perf_counter()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            run_sweep(spec_for(dist, n), controller, gains, duration=duration,
-                      config=RolloutConfig(), out_dir=folder, refine_substeps=0,
-                      sensors=sensors_for(sens), conditioning=ConditioningCheck())
-        walls[folder.name] = time.perf_counter() - t0
-        print(f"{folder.name}: {walls[folder.name]:.0f} s", flush=True)
-    return walls
 
 
 def twins_table(out_dir: pathlib.Path, n: int, duration: float) -> str:
@@ -1392,7 +1374,7 @@ def main(argv=None):
         print(text, flush=True)
     if "twins" in parts:
         if not a.table_only:
-            run_twins(out, a.n_samples, a.duration, sweep_order(a.sweeps))
+            run_sweeps(out, a.n_samples, a.duration, ("twins",), sweep_order(a.sweeps))
         text = twins_table(out, a.n_samples, a.duration)
         (HERE / "results" / "accuracy_twins.md").write_text(text)
         print(text, flush=True)
