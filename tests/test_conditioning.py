@@ -105,7 +105,8 @@ def test_a_sweep_reports_the_same_spread_as_the_check(tmp_path):
     p = ups.default_params().replace(bulk_modulus=np.float64(res.values["bulk_modulus"][1]))
     single = check_conditioning(p, "pid", duration=0.6, t_start=0.3,
                                 sensors=ups.SensorConfig.ideal())
-    # the same rollouts, batched differently: equal to round-off
+    # the same rollouts, batched differently (a sweep's chunk against one sample): equal to
+    # round-off
     assert res.metrics["zc_mean_spread"][1] == pytest.approx(single["spread"], rel=1e-6)
     assert res.metrics["zc_mean"][1] == pytest.approx(single["zc_mean"], rel=1e-12)
     from ups3s_jax.sweeps.options import print_summary
@@ -120,7 +121,10 @@ def test_a_sweep_reports_the_same_spread_as_the_check(tmp_path):
     assert np.all(np.isnan(plain.metrics["zc_mean_spread"]))
     assert plain.metrics["well_conditioned"].all()
     assert plain.summary()["n_ill_conditioned"] is None
-    np.testing.assert_allclose(plain.metrics["zc_mean"], res.metrics["zc_mean"], rtol=1e-12)
+    # the checked sweep runs each rollout as the unchecked one does: its metrics, bit for bit
+    for k in plain.metrics:
+        if k not in ("zc_mean_spread", "well_conditioned"):
+            np.testing.assert_array_equal(plain.metrics[k], res.metrics[k], err_msg=k)
 
 
 def test_cli_simulate_says_whether_mean_zc_is_determined(tmp_path, capsys):

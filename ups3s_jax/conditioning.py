@@ -18,9 +18,8 @@ conditioned loop moves in proportion to the offset (1e-5 rad moves a nominal rol
 by ~1e-5 relative), so the check separates the two kinds by orders of magnitude
 (docs/model.md section 6, "The conditioning check").
 
-It costs ``M`` extra rollouts (a 64 x 10 s sweep: 3.7x the plain one, docs/performance.md; the
-twins run in the same vmapped
-program), so it is opt-in: ``run_sweep(..., conditioning=ConditioningCheck())`` (CLI
+It costs ``M`` extra rollouts (a 64 x 10 s sweep: 2.7x the plain one, docs/performance.md; the
+twins run vmapped, in the same compiled program), so it is opt-in: ``run_sweep(..., conditioning=ConditioningCheck())`` (CLI
 ``ups3s sweep --conditioning``) adds the per-sample metrics ``zc_mean_spread`` and
 ``well_conditioned``; ``simulation.check_conditioning`` (CLI ``ups3s simulate --conditioning``)
 checks one simulation.
@@ -39,9 +38,9 @@ from .control.base import ReferenceSample
 from .metrics import comprehensive_error, window_mask, window_stats
 from .params import Params
 from .plant import PlantState, initial_state
-from .rollout import RolloutConfig, Trajectory, run_closed_loop
+from .rollout import RolloutConfig, run_closed_loop, run_from_rest
 
-__all__ = ["ConditioningCheck", "perturbed_starts", "run_with_twins", "relative_spread",
+__all__ = ["ConditioningCheck", "perturbed_starts", "twin_window_means", "relative_spread",
            "twin_mean_zc", "conditioning_line", "MAX_YAW_OFFSET"]
 
 # rad: the largest start offset the check accepts (a check, not a different start: the
@@ -89,16 +88,26 @@ def perturbed_starts(state0: PlantState, yaw_offsets) -> PlantState:
     return stacked._replace(q=stacked.q.at[:, 2].add(d))
 
 
-def run_with_twins(p: Params, controller, gains: Any, refs: ReferenceSample, key,
-                   sensor_config, config: RolloutConfig, check: ConditioningCheck,
-                   disturbance=None) -> Trajectory:
-    """The rollout from rest (``rollout.run_from_rest``) and its twins as one vmapped batch:
-    a Trajectory whose every leaf has a leading axis of 1 + M (row 0 the rollout itself). The
-    twins share the plant, gains, noise key, disturbance and step."""
+def twin_window_means(p: Params, controller, gains: Any, refs: ReferenceSample, key,
+                      sensor_config, t_start, config: RolloutConfig, check: ConditioningCheck,
+                      disturbance=None):
+    """Mean z_c (rad, from ``t_start`` s; NaN where diverged) of the twins, (M,): the rollout
+    from rest with the start's yaw offset by each of ``check.yaw_offsets`` (the same plant,
+    gains, noise key, disturbance and step), vmapped, and only their mean z_c (only q enters
+    it, so the rest of each twin's record is never derived). The rollout itself runs as it
+    runs without the check, so a checked sweep's metrics are the unchecked sweep's, bit for
+    bit."""
     state0 = initial_state(refs.q[0], p, config.plant)
-    starts = perturbed_starts(state0, check.yaw_offsets)
-    return jax.vmap(lambda s: run_closed_loop(p, controller, gains, refs, s, key, sensor_config,
-                                              config, disturbance))(starts)
+    starts = jax.tree.map(lambda a: a[1:], perturbed_starts(state0, check.yaw_offsets))
+    win = window_mask(refs.t, t_start)
+
+    def one(s):
+        tr = run_closed_loop(p, controller, gains, refs, s, key, sensor_config, config,
+                             disturbance)
+        zc = window_stats(comprehensive_error(tr), win).mean
+        return jnp.where(tr.diverged, jnp.nan, zc)
+
+    return jax.vmap(one)(starts)
 
 
 def relative_spread(base, twins):
@@ -115,13 +124,15 @@ def relative_spread(base, twins):
 def twin_mean_zc(p: Params, controller, gains, refs: ReferenceSample, key, sensor_config,
                  t_start, config: RolloutConfig, check: ConditioningCheck):
     """(mean z_c (1 + M,) rad from ``t_start`` s, NaN where diverged; diverged (1 + M,)) of the
-    rollout (row 0) and its twins (:func:`run_with_twins`); compiled once per controller,
-    config and check."""
-    tr = run_with_twins(p, controller, gains, refs, key, sensor_config, config, check)
-    z = jax.vmap(comprehensive_error)(tr)
+    rollout from rest (row 0, as ``rollout.run_from_rest`` runs it) and its twins
+    (:func:`twin_window_means`); compiled once per controller, config and check."""
+    tr = run_from_rest(p, controller, gains, refs, key, sensor_config, config)
     win = window_mask(refs.t, t_start)
-    zc = jax.vmap(lambda zz: window_stats(zz, win).mean)(z)
-    return jnp.where(tr.diverged, jnp.nan, zc), tr.diverged
+    base = jnp.where(tr.diverged, jnp.nan, window_stats(comprehensive_error(tr), win).mean)
+    twins = twin_window_means(p, controller, gains, refs, key, sensor_config, t_start, config,
+                              check)
+    return (jnp.concatenate([base[None], twins]),
+            jnp.concatenate([jnp.asarray(tr.diverged)[None], jnp.isnan(twins)]))
 
 
 def conditioning_line(result: dict) -> str:

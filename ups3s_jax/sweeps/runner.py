@@ -66,7 +66,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from ..control import (Controller, gains_from_dict, gains_to_dict, get_controller,
                        validate_gains)
 from ..params import Params, default_params, validate_params
-from ..conditioning import ConditioningCheck, relative_spread, run_with_twins
+from ..conditioning import ConditioningCheck, relative_spread, twin_window_means
 from ..io import atomic_open, atomic_savez, atomic_write_text, npz_damage
 from ..provenance import code_version
 from ..references import Reference, check_reference, paper_motion
@@ -114,18 +114,15 @@ def initialize_distributed(coordinator_address: str | None = None, num_processes
 # the compiled chunk program
 
 def _one_sample(p, s, k, t_start, gains, refs, controller, config, conditioning=None):
-    """The METRICS of one sample; with a :class:`ConditioningCheck` the rollout runs with its
-    twins (``conditioning.run_with_twins``) and ``zc_mean_spread`` / ``well_conditioned`` say
+    """The METRICS of one sample; with a :class:`ConditioningCheck` its twins run beside it
+    (``conditioning.twin_window_means``) and ``zc_mean_spread`` / ``well_conditioned`` say
     whether its mean z_c is determined (NaN / True without the check)."""
+    traj = run_from_rest(p, controller, gains, refs, k, s, config)
+    out = sample_metrics(traj, p.stroke, t_start, config.dt)
     if conditioning is None:
-        traj = run_from_rest(p, controller, gains, refs, k, s, config)
-        return sample_metrics(traj, p.stroke, t_start, config.dt)
-    trajs = run_with_twins(p, controller, gains, refs, k, s, config, conditioning)
-    every = jax.vmap(sample_metrics, in_axes=(0, None, None, None))(trajs, p.stroke, t_start,
-                                                                    config.dt)
-    out = {k: v[0] for k, v in every.items()}
-    zc = every["zc_mean"]
-    spread = relative_spread(zc[0], zc[1:])
+        return out
+    twins = twin_window_means(p, controller, gains, refs, k, s, t_start, config, conditioning)
+    spread = relative_spread(out["zc_mean"], twins)
     out["zc_mean_spread"] = spread
     out["well_conditioned"] = ~(spread > conditioning.tolerance)  # NaN (diverged): no verdict
     return out
