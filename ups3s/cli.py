@@ -427,7 +427,7 @@ def _add_sweep_arguments(sw, controllers, models) -> None:
                          "flags with this many substeps once the sweep is done (default 8; 0: "
                          "off)")
     sw.add_argument("--conditioning", action="store_true",
-                    help="run every sample with two twins (start yaw -1e-5, +1e-5 rad; 3-4x the "
+                    help="run every sample with two twins (start yaw -1e-5, +1e-5 rad; ~2.7x the "
                          "cost) and count the samples whose mean z_c they move by more than "
                          "0.5 %%: ill-conditioned, not determined by any step "
                          "(ups3s_jax/conditioning.py)")
@@ -533,7 +533,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict]:
                           "sensors.displacement_noise_std=0")
     sim.add_argument("--conditioning", action="store_true",
                      help="also run two twins (start yaw -1e-5, +1e-5 rad) and say whether mean "
-                          "z_c is determined to 0.5 %% (3-4x the cost; ups3s_jax/conditioning.py)")
+                          "z_c is determined to 0.5 %% (~3x the cost; ups3s_jax/conditioning.py)")
     sim.add_argument("--csv", action="store_true",
                      help="also write the trajectory as CSV (one row per control sample)")
     sim.add_argument("--out", default="out/simulate", help="output folder")

@@ -154,7 +154,7 @@ def print_summary(result, stream=None) -> None:
           + (" ..." if s["n_ill_conditioned"] > 10 else ""))
     else:
         p("  conditioning: not checked (--conditioning, run_sweep(conditioning=...): two twins "
-          "per sample flag the samples whose mean z_c no step determines; 3-4x the cost)")
+          "per sample flag the samples whose mean z_c no step determines; ~2.7x the cost)")
     if isinstance(result.timing.get("refinement"), str):
         p(f"  refinement {result.timing['refinement']}")
     if s["diverged_samples"]:
