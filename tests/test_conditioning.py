@@ -113,7 +113,7 @@ def test_a_sweep_reports_the_same_spread_as_the_check(tmp_path):
     import io
     text = io.StringIO()
     print_summary(res, text)
-    assert "conditioning check: 0 sample(s) ILL-CONDITIONED" in text.getvalue()
+    assert "conditioning check: every sample well conditioned" in text.getvalue()
     plain = run_sweep(spec, "pid", **kw)
     text = io.StringIO()
     print_summary(plain, text)

@@ -20,6 +20,8 @@ import json
 import pathlib
 import re
 
+import numpy as np
+
 __all__ = ["parse_grid_arg", "parse_dist_arg", "spec_from_options", "read_spec_file",
            "print_summary"]
 
@@ -145,7 +147,13 @@ def print_summary(result, stream=None) -> None:
         p(f"  {s['n_unresolved']} sample(s) NOT RESOLVED by the step (local error estimate over "
           f"its tolerance; excluded from the statistics; rerun them with more --substeps, "
           f"docs/model.md section 6): {shown}" + (" ..." if s["n_unresolved"] > 10 else ""))
-    if s.get("conditioning_checked"):
+    if s.get("conditioning_checked") and not s["n_ill_conditioned"]:
+        spread = np.asarray(result.metrics["zc_mean_spread"], float)
+        tol = result.config.get("conditioning", {}).get("tolerance")
+        p(f"  conditioning check: every sample well conditioned (twins with the start's yaw "
+          f"offset by a few 1e-5 rad move mean z_c by at most {np.nanmax(spread):.1e}"
+          + (f" <= {tol:g})" if tol is not None else ")"))
+    elif s.get("conditioning_checked"):
         shown = s["ill_conditioned_samples"][:10]
         p(f"  conditioning check: {s['n_ill_conditioned']} sample(s) ILL-CONDITIONED (a twin "
           f"with the start's yaw offset by a few 1e-5 rad moves mean z_c by more than the "
