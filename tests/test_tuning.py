@@ -287,7 +287,7 @@ def test_robust_comparison_reruns_unresolved_samples_finer():
             return FakeProblem(config)
 
         def rollout_gains(self, gains, plant, key):
-            level, low, bad = plant
+            level, low, bad, flagged = plant
             fine = self.config.substeps > 2
             level = level / 2 if fine else level
             low = jnp.where(fine, 1e5, low)
@@ -298,19 +298,26 @@ def test_robust_comparison_reruns_unresolved_samples_finer():
             q_ref = jnp.tile(jnp.array([0.0, 0.0, math.pi / 6]), (n, 1))
             q = q_ref.at[:, 0].add(gains * level)
             pressure = jnp.full((n, 3), 2e6).at[5, 1].set(low)
+            # the accuracy diagnostic: sample `flagged` is not resolved at the coarse step
+            resolved = ~(flagged & (not fine)) & ~bad
             return Trajectory(t, q, z3, q_ref, z3, z3, z3, z3, z3, pressure, pressure + 1e5, z3,
-                              z3, z3, bad, jnp.where(bad, 0.5, jnp.inf))
+                              z3, z3, bad, jnp.where(bad, 0.5, jnp.inf), jnp.zeros(n),
+                              resolved, 0.0, 0)
 
-    levels = jnp.array([1e-3, 2e-3, 3e-3, 4e-3])
-    lows = jnp.array([1e5, -2e4, 1e5, -9e3])          # sample 1 below -10 kPa, sample 3 above it
-    bad = jnp.array([False, False, True, False])       # sample 2 diverged at the coarse step
-    plants = (levels, lows, bad)
+    levels = jnp.array([1e-3, 2e-3, 3e-3, 4e-3, 5e-3])
+    lows = jnp.array([1e5, -2e4, 1e5, -9e3, 1e5])     # sample 1 below -10 kPa, sample 3 above it
+    bad = jnp.array([False, False, True, False, False])  # sample 2 diverged at the coarse step
+    flagged = jnp.array([False, False, False, False, True])  # the diagnostic flags sample 4
+    plants = (levels, lows, bad, flagged)
     stats = robust_comparison(FakeProblem(), {"g": 1.0}, plants)["g"]
-    assert stats["refined"] == [1, 2] and stats["n_refined"] == 2 and stats["refine_substeps"] == 8
+    assert stats["refined"] == [1, 2, 4] and stats["n_refined"] == 3
+    assert stats["refine_substeps"] == 8
+    assert stats["unresolved"] == [4] and stats["n_unresolved"] == 1
     assert stats["n_diverged"] == 0                    # the diverged sample resolves at 8 substeps
-    np.testing.assert_allclose(stats["per_sample"], [1e-3, 1e-3, 1.5e-3, 4e-3], rtol=1e-9)
+    np.testing.assert_allclose(stats["per_sample"], [1e-3, 1e-3, 1.5e-3, 4e-3, 2.5e-3],
+                               rtol=1e-9)
     np.testing.assert_allclose(stats["worst"], 4e-3, rtol=1e-9)
-    assert "| 2 |" in format_robust_table({"g": stats}) and "-10 kPa" in format_robust_table(
+    assert "| 3 |" in format_robust_table({"g": stats}) and "-10 kPa" in format_robust_table(
         {"g": stats})
     # off: the coarse values stand, the diverged sample is counted
     raw = robust_comparison(FakeProblem(), {"g": 1.0}, plants, refine_substeps=0)["g"]

@@ -167,15 +167,20 @@ def robust_comparison(problem, gains_by_label: dict, plants, key=None,
     nominal parameters) on every plant sample; per sample the mean and the peak z_c from
     ``t_start`` (pass a horizon > t_start). Returns {label: {"mean", "p95", "worst" of the
     per-sample mean z_c, "worst_peak" of the peaks, "n_diverged", "diverged" (indices),
-    "n_refined", "refined" (indices), "refine_substeps", "per_sample"}}. As in the sweeps, a
+    "n_unresolved", "unresolved" (indices: the samples the step's accuracy diagnostic flags at
+    the problem's step, before any refinement), "n_refined", "refined" (indices),
+    "refine_substeps", "per_sample"}}. As in the sweeps, a
     diverged sample is a failure: it is counted and listed, and excluded from the statistics,
     which are over the samples that did not diverge (NaN if none); its per-sample value is +inf.
 
     Refinement, as in the sweeps (``run_sweep``): the samples the rollout's step may not resolve
-    (diverged, or a chamber below ``unresolved_pressure``, default
+    (diverged, or flagged by the rollout's accuracy diagnostic, ``Trajectory.resolved`` False;
+    for a solver without an estimate, a chamber below ``unresolved_pressure``, default
     ``ups3s_jax.rollout.UNRESOLVED_PRESSURE_PA``) are run again with ``refine_substeps`` RK4
     substeps per tick (same plants and noise keys), and those results are reported instead; a
-    sample still diverged then counts as diverged. Without it a soft-oil sample's cavitating
+    sample still diverged then counts as diverged. (Until 2026-12-25 only the pressure rule
+    triggered it, which the gas-law chamber model never meets: in effect only diverged samples
+    were rerun; docs/tuning.md.) Without it a soft-oil sample's cavitating
     chamber can make the held-out figures of one set of gains an integration artefact
     (docs/tuning.md). ``refine_substeps`` None or 0, or not above the problem's substeps: off.
     ``problem`` needs ``rollout_gains(gains, plant, key)``, and for refinement ``config`` and
@@ -200,7 +205,9 @@ def robust_comparison(problem, gains_by_label: dict, plants, key=None,
             mean = jnp.where(bad, jnp.inf, jnp.sum(jnp.where(mask, z, 0.0)) / n)
             peak = jnp.where(bad, jnp.inf, jnp.max(jnp.where(mask, z, -jnp.inf)))
             low = jnp.minimum(jnp.min(traj.pressure_a), jnp.min(traj.pressure_b))
-            return mean, peak, bad, low
+            flagged = (jnp.zeros((), bool) if traj.resolved is None   # no estimate
+                       else ~jnp.asarray(traj.resolved, bool))
+            return mean, peak, bad, low, flagged
 
         return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
 
@@ -215,11 +222,12 @@ def robust_comparison(problem, gains_by_label: dict, plants, key=None,
         fine = evaluator(problem.with_config(problem.config._replace(substeps=refine_substeps)))
     out = {}
     for label, gains in gains_by_label.items():
-        mean, peak, bad, low = run(batched, gains)
-        suspect = bad | (np.nan_to_num(low, nan=-np.inf) < threshold)
+        mean, peak, bad, low, flagged = run(batched, gains)
+        unresolved = flagged.astype(bool) & ~bad
+        suspect = bad | unresolved | (np.nan_to_num(low, nan=-np.inf) < threshold)
         refined = np.flatnonzero(suspect) if fine is not None else np.zeros(0, int)
         if refined.size:
-            mean[refined], peak[refined], bad[refined], _ = run(fine, gains, refined)
+            mean[refined], peak[refined], bad[refined], _, _ = run(fine, gains, refined)
         nd = int(np.sum(bad))
         ok_mean, ok_peak = mean[~bad], peak[~bad]
         some = ok_mean.size > 0
@@ -228,6 +236,8 @@ def robust_comparison(problem, gains_by_label: dict, plants, key=None,
                       "worst": float(np.max(ok_mean)) if some else math.nan,
                       "worst_peak": float(np.max(ok_peak)) if some else math.nan,
                       "n_diverged": nd, "n": int(b), "diverged": np.flatnonzero(bad).tolist(),
+                      "n_unresolved": int(unresolved.sum()),
+                      "unresolved": np.flatnonzero(unresolved).tolist(),
                       "n_refined": int(refined.size), "refined": refined.tolist(),
                       "refine_substeps": int(refine_substeps) if fine is not None else 0,
                       "unresolved_pressure_pa": float(threshold), "per_sample": mean.tolist()}
@@ -239,8 +249,9 @@ def robust_comparison(problem, gains_by_label: dict, plants, key=None,
 def format_robust_table(stats: dict, t_start: float = 1.0) -> str:
     refine = max((s.get("refine_substeps", 0) for s in stats.values()), default=0)
     low = min((s.get("unresolved_pressure_pa", 0.0) for s in stats.values()), default=0.0)
-    note = (f"; samples the rollout's step may not resolve (diverged, or a chamber below "
-            f"{low / 1e3:g} kPa) rerun with {refine} RK4 substeps per tick" if refine else "")
+    note = (f"; samples the rollout's step may not resolve (diverged, flagged by its accuracy "
+            f"diagnostic, or, for a solver without one, a chamber below {low / 1e3:g} kPa) rerun "
+            f"with {refine} RK4 substeps per tick" if refine else "")
     lines = [f"Held-out plant samples: per-sample mean z_c from t = {t_start:g} s (rad); "
              f"statistics over the samples that did not diverge, diverged ones counted{note}\n",
              "| gains | mean | 95th percentile | worst | worst peak z_c | diverged |"
