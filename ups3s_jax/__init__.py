@@ -19,7 +19,8 @@ from .references import (Reference, paper_motion, sine_motion, chirp_motion, smo
                          sea_state_motion, leg_reference, check_reference)
 from .sensors import SensorConfig, validate_sensors
 from .rollout import RolloutConfig, Trajectory, reference_samples, run_closed_loop
-from .simulation import simulate, control_times
+from .simulation import simulate, control_times, check_conditioning
+from .conditioning import ConditioningCheck
 from .trajectory_io import load_trajectory, read_provenance, save_trajectory, trajectory_to_csv
 from .metrics import (comprehensive_error, command_speed, attitude_error, error_summary,
                       error_report, binned_error_vs_speed, smooth_comprehensive_error)
